@@ -1,0 +1,3 @@
+from leanbake.cli import main
+
+main()
