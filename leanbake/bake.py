@@ -1,0 +1,260 @@
+"""The bake: one height or normal map in, a mipmapped LEAN texture pair out.
+
+Library entry point: :func:`bake`.  The output set for a source named NAME:
+
+* ``NAME.lean1.{exr,dds}`` = (N.x, N.y, N.z, M.xy)
+* ``NAME.lean2.{exr,dds}`` = (B.x, B.y, M.xx, M.yy)
+* ``NAME.lean.json``, the manifest (see :mod:`leanbake.manifest`).
+
+:func:`write_textures` is shared with the layer tools, which store other
+4-channel quantities (mixture cross terms) the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from leanbake import dds, exr, inputs, manifest, maths
+from leanbake.encoding import ENCODINGS, Encoding, EncodedTexture, encode_levels
+from leanbake.errors import BadInput
+from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.progress import Progress
+
+#: Texture roles and the semantic channel each RGBA channel holds.
+LEAN_LAYOUT = {"lean1": ("N.x", "N.y", "N.z", "M.xy"),
+               "lean2": ("B.x", "B.y", "M.xx", "M.yy")}
+RGBA = ("R", "G", "B", "A")
+CONTAINERS = ("exr", "dds")
+EXR_TYPES = ("half", "float")
+#: --dds-format name -> (encoding, DXGI format number)
+DDS_FORMATS = {"unorm16": ("unorm16", 11), "snorm16": ("snorm16", 13), "float16": ("half", 10)}
+
+
+@dataclass(frozen=True)
+class BakeOptions:
+    """Every option that affects the bytes of a bake.
+
+    ``height_scale``: texels per stored height unit (unorm heights are [0, 1]).
+    ``bake_roughness``: a shininess S whose 1/S is added to M.xx and M.yy, or
+    None (the default: add 1/s at shading time).  ``max_clamped``: the largest
+    fraction of texels that may be clamped to n.z = NZ_MIN before the bake fails.
+    """
+    kind: str = "auto"
+    normal_y: str = "gl"
+    height_scale: float = 1.0
+    edge: str = "wrap"
+    slope_filter: str = "central"
+    mip_filter: str = "box"
+    bake_roughness: float | None = None
+    exr_type: str = "half"
+    dds_format: str = "unorm16"
+    formats: tuple[str, ...] = CONTAINERS
+    max_clamped: float = 0.01
+
+    def __post_init__(self) -> None:
+        choices = {"kind": inputs.KINDS, "normal_y": maths.NORMAL_Y, "edge": maths.EDGE_MODES,
+                   "slope_filter": maths.SLOPE_FILTERS, "mip_filter": maths.MIP_FILTERS,
+                   "exr_type": EXR_TYPES, "dds_format": tuple(DDS_FORMATS)}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise BadInput(f"{key} = {getattr(self, key)!r}; expected one of {', '.join(allowed)}")
+        if not self.formats or any(f not in CONTAINERS for f in self.formats):
+            raise BadInput(f"formats = {','.join(self.formats)!r}; expected some of exr,dds")
+        if not np.isfinite(self.height_scale):
+            raise BadInput(f"height_scale = {self.height_scale}; must be finite")
+        if self.bake_roughness is not None and not (self.bake_roughness > 0 and np.isfinite(self.bake_roughness)):
+            raise BadInput(f"bake_roughness = {self.bake_roughness}; must be a positive shininess")
+        if not 0 <= self.max_clamped <= 1:
+            raise BadInput(f"max_clamped = {self.max_clamped}; must be a fraction in [0, 1]")
+
+    def replace(self, **changes) -> "BakeOptions":
+        return dataclasses.replace(self, **changes)
+
+    def record(self) -> dict:
+        """JSON form, for manifests and build hashes."""
+        d = dataclasses.asdict(self)
+        d["formats"] = list(self.formats)
+        d["nz_min"] = maths.NZ_MIN
+        return d
+
+    def conventions(self) -> dict:
+        return {
+            "normal_y": self.normal_y,
+            "tangent_y": "up (+Y, OpenGL)" if self.normal_y == "gl" else "down (-Y, DirectX)",
+            "edge": self.edge, "mip_filter": self.mip_filter, "slope_filter": self.slope_filter,
+            "height_scale": self.height_scale,
+            "slope": "b = (n.x / n.z, n.y / n.z) = -grad(height)",
+            "units": "texel-space slopes (height per texel)",
+            "mip_rounding": "down",
+            "baked_roughness": None if self.bake_roughness is None else 1.0 / self.bake_roughness,
+        }
+
+    def encodings(self) -> dict[str, tuple[Encoding, dict]]:
+        """container -> (encoding, manifest pixel_format record), for each chosen container."""
+        out = {}
+        if "exr" in self.formats:
+            out["exr"] = (ENCODINGS[self.exr_type], {"exr_type": self.exr_type})
+        if "dds" in self.formats:
+            enc, dxgi = DDS_FORMATS[self.dds_format]
+            out["dds"] = (ENCODINGS[enc], {"dxgi_format": dxgi, "dxgi_name": dds.FORMAT_NAMES[dxgi]})
+        return out
+
+
+@dataclass
+class Source:
+    """A decoded input: its slopes and its manifest record."""
+    path: str
+    slopes: inputs.Slopes
+    record: dict
+
+    @property
+    def size(self) -> tuple[int, int]:
+        h, w = self.slopes.b.shape[:2]
+        return w, h
+
+
+def load_source(path, options: BakeOptions, base_dir) -> Source:
+    """Read, classify and decode one input; fail on too much clamping.
+
+    ``base_dir``: the manifest's directory, which the recorded path is relative to.
+    """
+    img = inputs.read_image(path)
+    kind = inputs.detect_kind(img, options.kind)
+    slopes = inputs.source_slopes(img, kind, height_scale=options.height_scale,
+                                  normal_y=options.normal_y, edge=options.edge,
+                                  slope_filter=options.slope_filter)
+    inputs.check_clamping(str(path), slopes, options.max_clamped)
+    h, w, c = img.shape
+    record = {"path": manifest.relpath(path, base_dir), "sha256": sha256_file(path), "kind": kind,
+              "kind_requested": options.kind, "width": w, "height": h, "channels": c,
+              "pixel_type": img.pixel_type}
+    return Source(str(path), slopes, record)
+
+
+def lean_levels(b: np.ndarray, options: BakeOptions) -> list[np.ndarray]:
+    """The float64 LEAN mip chain, (h, w, 8) per level, of level-0 slopes ``b``."""
+    levels = maths.mip_chain(maths.base_moments(b), mip_filter=options.mip_filter, edge=options.edge)
+    if options.bake_roughness is not None:
+        for lv in levels:
+            lv[..., 5] += 1.0 / options.bake_roughness
+            lv[..., 7] += 1.0 / options.bake_roughness
+    return levels
+
+
+def split_roles(levels: list[np.ndarray], layout: dict[str, tuple[str, ...]],
+                channel_names: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
+    """Pick each role's 4 channels out of (h, w, C) levels named ``channel_names``."""
+    out = {}
+    for role, semantics in layout.items():
+        idx = [channel_names.index(s) for s in semantics]
+        out[role] = [np.ascontiguousarray(lv[..., idx]) for lv in levels]
+    return out
+
+
+@dataclass
+class WrittenTextures:
+    """Records for a manifest, and what each container decodes to per role."""
+    records: list[dict] = field(default_factory=list)
+    encoded: dict[str, dict[str, EncodedTexture]] = field(default_factory=dict)
+
+
+def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[str, list[np.ndarray]],
+                   layout: dict[str, tuple[str, ...]], options: BakeOptions,
+                   progress: Progress) -> WrittenTextures:
+    """Quantize and stage every role in every chosen container.
+
+    ``role_levels``: role -> float64 mip chain of (h, w, 4).  Files are
+    ``NAME.ROLE.CONTAINER`` in ``outdir``; sha256 is taken of the staged bytes.
+    """
+    written = WrittenTextures()
+    wrap = "periodic" if options.edge == "wrap" else "clamp"
+    for container, (enc, pixel_format) in options.encodings().items():
+        written.encoded[container] = {}
+        for role, levels in role_levels.items():
+            progress.step(f"{name}: {role}.{container}")
+            coded = encode_levels(levels, enc)
+            target = outdir / f"{name}.{role}.{container}"
+            tmp = out.stage(target)
+            if container == "exr":
+                exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap)
+            else:
+                dds.write_dds(tmp, coded.stored, pixel_format["dxgi_format"])
+            h, w = levels[0].shape[:2]
+            written.records.append({
+                "role": role, "path": target.name, "sha256": sha256_file(tmp),
+                "container": container, "pixel_format": pixel_format, "encoding": enc.name,
+                "width": w, "height": h, "levels": len(levels), "rounding": "down",
+                "channels": [{"name": RGBA[k], "semantic": sem, "scale": float(coded.scale[k]),
+                              "offset": float(coded.offset[k]), "max_error": float(coded.bound[k])}
+                             for k, sem in enumerate(layout[role])],
+            })
+            written.encoded[container][role] = coded
+    return written
+
+
+def lean_precision(levels: list[np.ndarray], coded: dict[str, EncodedTexture]) -> dict:
+    """Olano's stored-variance error of a LEAN pair in one container.
+
+    eps_V = max(eps_M, 2 max|B| eps_B), taken over every texel of every level,
+    both from the actual quantization errors (``variance_error``) and from the
+    encoding's bounds (``variance_error_bound``).  ``max_safe_shininess`` is
+    1 / variance_error: shading with s above it may show artifacts.
+    """
+    l1, l2 = coded["lean1"], coded["lean2"]
+    actual = 0.0
+    for true, d1, d2 in zip(levels, l1.decoded, l2.decoded):
+        d_b = np.maximum(np.abs(d2[..., 0] - true[..., 3]), np.abs(d2[..., 1] - true[..., 4]))
+        d_m = np.maximum.reduce([np.abs(d2[..., 2] - true[..., 5]), np.abs(d1[..., 3] - true[..., 6]),
+                                 np.abs(d2[..., 3] - true[..., 7])])
+        b_max = np.maximum(np.abs(true[..., 3]), np.abs(true[..., 4]))
+        actual = max(actual, float(np.max(np.maximum(d_m, 2.0 * b_max * d_b))))
+    b_max = max(float(np.abs(lv[..., 3:5]).max()) for lv in levels)
+    bound = max(float(l2.bound[2]), float(l2.bound[3]), float(l1.bound[3]),
+                2.0 * b_max * float(max(l2.bound[0], l2.bound[1])))
+    return {"variance_error": actual, "variance_error_bound": bound,
+            "max_safe_shininess": (1.0 / actual) if actual > 0 else None}
+
+
+def default_name(path) -> str:
+    """Output base name of an input: its file name without extension."""
+    return Path(path).name.split(".")[0] or "texture"
+
+
+def manifest_path(outdir, name: str) -> Path:
+    return Path(outdir) / f"{name}{manifest.SUFFIX}"
+
+
+def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
+         progress: Progress | None = None) -> dict:
+    """Bake one height or normal map into ``outdir``; returns the manifest written.
+
+    Nothing in ``outdir`` changes unless every output was written completely.
+    """
+    progress = progress or Progress(quiet=True)
+    outdir = ensure_dir(outdir)
+    name = name or default_name(source)
+    progress.step(f"{name}: reading {source}")
+    src = load_source(source, options, outdir)
+    progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
+    levels = lean_levels(src.slopes.b, options)
+    with OutputSet() as out:
+        roles = split_roles(levels, LEAN_LAYOUT, maths.CHANNELS)
+        written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
+        doc = {
+            "format": manifest.FORMAT, "format_version": manifest.FORMAT_VERSION, "kind": "lean",
+            "tool": manifest.tool_record(), "name": name, "source": src.record,
+            "options": options.record(), "conventions": options.conventions(),
+            "stats": {"texels": src.slopes.texels, "clamped_texels": src.slopes.clamped,
+                      "invalid_texels": src.slopes.invalid},
+            "textures": written.records,
+            "precision": {c: lean_precision(levels, coded) for c, coded in written.encoded.items()},
+        }
+        manifest.validate(doc, str(manifest_path(outdir, name)))
+        out.write_text(manifest_path(outdir, name), manifest.dumps(doc))
+    progress.step(f"{name}: done")
+    return doc

@@ -1,0 +1,225 @@
+"""Uncompressed DX10 DDS with a mip chain: writer, reader and summary.
+
+File layout (all integers little-endian uint32):
+
+* bytes 0-3: magic ``b"DDS "``
+* bytes 4-127: DDS_HEADER (124 bytes): dwSize=124, dwFlags=0x2100F
+  (CAPS|HEIGHT|WIDTH|PITCH|PIXELFORMAT|MIPMAPCOUNT), dwHeight, dwWidth,
+  dwPitchOrLinearSize = width * bytes per pixel, dwDepth=0, dwMipMapCount = levels,
+  dwReserved1[11]=0, then DDS_PIXELFORMAT at byte 76 (dwSize=32, dwFlags=0x4 FOURCC,
+  dwFourCC=b"DX10", dwRGBBitCount and the four masks 0), dwCaps at byte 108
+  (0x401008 COMPLEX|TEXTURE|MIPMAP with more than one level, else 0x1000),
+  dwCaps2, dwCaps3, dwCaps4, dwReserved2 = 0
+* bytes 128-147: DDS_HEADER_DXT10: dxgiFormat, resourceDimension=3 (TEXTURE2D),
+  miscFlag=0, arraySize=1, miscFlags2=0
+* byte 148 on: the levels, largest first, each (h, w, C) with rows tightly packed,
+  channels interleaved, little-endian.  Level k+1 is max(1, d // 2) of level k in
+  each dimension.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from leanbake.errors import BadInput, LeanbakeError
+
+DXGI_FORMATS = {
+    "R32G32B32A32_FLOAT": 2,
+    "R16G16B16A16_FLOAT": 10,
+    "R16G16B16A16_UNORM": 11,
+    "R16G16B16A16_SNORM": 13,
+    "R16G16_FLOAT": 34,
+    "R16G16_UNORM": 35,
+    "R16G16_SNORM": 37,
+}
+FORMAT_NAMES = {num: name for name, num in DXGI_FORMATS.items()}
+# DXGI format number -> (little-endian numpy dtype, channel count)
+FORMAT_LAYOUT = {
+    2: (np.dtype("<f4"), 4),
+    10: (np.dtype("<f2"), 4),
+    11: (np.dtype("<u2"), 4),
+    13: (np.dtype("<i2"), 4),
+    34: (np.dtype("<f2"), 2),
+    35: (np.dtype("<u2"), 2),
+    37: (np.dtype("<i2"), 2),
+}
+
+MAX_SIDE = 16384  # DirectXTex's default limit
+MAX_LEVELS = 15  # a full chain for 16384
+DATA_OFFSET = 148
+_FLAGS = 0x1 | 0x2 | 0x4 | 0x8 | 0x1000 | 0x20000  # = 0x2100F
+_CAPS_TEXTURE, _CAPS_MIPMAPPED = 0x1000, 0x401008
+_DDPF_FOURCC = 0x4
+_DIM_TEXTURE2D = 3
+
+# Every uint32 field of the 144 bytes after the magic, in file order.
+_FIELDS = (
+    ["size", "flags", "height", "width", "pitch_or_linear_size", "depth", "mip_map_count"]
+    + [f"reserved1_{i}" for i in range(11)]
+    + ["pf_size", "pf_flags", "pf_fourcc", "pf_rgb_bit_count",
+       "pf_r_mask", "pf_g_mask", "pf_b_mask", "pf_a_mask"]
+    + ["caps", "caps2", "caps3", "caps4", "reserved2"]
+    + ["dxgi_format", "resource_dimension", "misc_flag", "array_size", "misc_flags2"]
+)
+_HEADER = struct.Struct("<4s" + "I" * len(_FIELDS))  # 148 bytes
+_FOURCC_DX10 = struct.unpack("<I", b"DX10")[0]
+
+
+def _next_size(w: int, h: int) -> tuple[int, int]:
+    return max(1, w // 2), max(1, h // 2)
+
+
+def dds_bytes(levels: list[np.ndarray], dxgi_format: int) -> bytes:
+    """Encode ``levels`` (each (h, w, C), largest first) as a DX10 DDS file.
+
+    Arrays must already hold the format's dtype and channel count (see FORMAT_LAYOUT);
+    the chain may stop before 1x1 but must start at the base level.
+    Raises LeanbakeError on any mismatch.
+    """
+    if dxgi_format not in FORMAT_LAYOUT:
+        raise LeanbakeError(f"DDS: unsupported DXGI format {dxgi_format!r}")
+    dtype, chans = FORMAT_LAYOUT[dxgi_format]
+    name = FORMAT_NAMES[dxgi_format]
+    levels = [np.asarray(lv) for lv in levels]
+    if not levels:
+        raise LeanbakeError("DDS: no mip levels given")
+    if len(levels) > MAX_LEVELS:
+        raise LeanbakeError(f"DDS: {len(levels)} mip levels, at most {MAX_LEVELS} allowed")
+    prev = expect = None
+    for k, lv in enumerate(levels):
+        if lv.ndim != 3 or lv.shape[2] != chans:
+            raise LeanbakeError(
+                f"DDS: level {k} has shape {lv.shape}, {name} needs (h, w, {chans})")
+        if (lv.dtype.kind, lv.dtype.itemsize) != (dtype.kind, dtype.itemsize):
+            raise LeanbakeError(f"DDS: level {k} has dtype {lv.dtype}, {name} needs {dtype}")
+        h, w = lv.shape[:2]
+        if k == 0:
+            if h < 1 or w < 1:
+                raise LeanbakeError(f"DDS: zero-sized base level {w}x{h}")
+            if h > MAX_SIDE or w > MAX_SIDE:
+                raise LeanbakeError(f"DDS: base level {w}x{h} has a side over {MAX_SIDE}")
+        elif prev == (1, 1):
+            raise LeanbakeError(f"DDS: level {k} follows a 1x1 level; the chain ends at 1x1")
+        elif (w, h) != expect:
+            raise LeanbakeError(
+                f"DDS: level {k} is {w}x{h}, expected {expect[0]}x{expect[1]} (max(1, d // 2))")
+        prev, expect = (w, h), _next_size(w, h)
+    h0, w0 = levels[0].shape[:2]
+    n = len(levels)
+    hdr = dict.fromkeys(_FIELDS, 0)
+    hdr.update(size=124, flags=_FLAGS, height=h0, width=w0, mip_map_count=n,
+               pitch_or_linear_size=w0 * chans * dtype.itemsize,
+               pf_size=32, pf_flags=_DDPF_FOURCC, pf_fourcc=_FOURCC_DX10,
+               caps=_CAPS_MIPMAPPED if n > 1 else _CAPS_TEXTURE,
+               dxgi_format=dxgi_format, resource_dimension=_DIM_TEXTURE2D, array_size=1)
+    parts = [_HEADER.pack(b"DDS ", *(hdr[f] for f in _FIELDS))]
+    parts += [np.ascontiguousarray(lv, dtype=dtype).tobytes() for lv in levels]
+    return b"".join(parts)
+
+
+def write_dds(path, levels: list[np.ndarray], dxgi_format: int) -> None:
+    """Write ``dds_bytes(levels, dxgi_format)`` to ``path`` (a plain, non-atomic write)."""
+    data = dds_bytes(levels, dxgi_format)
+    try:
+        Path(path).write_bytes(data)
+    except OSError as e:
+        raise LeanbakeError(f"{path}: cannot write DDS: {e.strerror or e}") from None
+
+
+@dataclass
+class DdsImage:
+    """A parsed DDS file: ``levels[k]`` is (h_k, w_k, C) in the format's dtype."""
+
+    width: int
+    height: int
+    mip_count: int
+    dxgi_format: int
+    format_name: str
+    header: dict
+    levels: list
+
+
+def read_dds(source) -> DdsImage:
+    """Parse a DX10 uncompressed DDS from a path or from ``bytes``.
+
+    Raises BadInput("<path>: <problem>") for anything that is not a single 2D texture
+    in one of DXGI_FORMATS with all of its declared levels present.
+    """
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        label, data = "<bytes>", bytes(source)
+    else:
+        label = str(source)
+        try:
+            data = Path(source).read_bytes()
+        except OSError as e:
+            raise BadInput(f"{label}: cannot read: {e.strerror or e}") from None
+
+    def bad(msg):
+        return BadInput(f"{label}: {msg}")
+
+    if data[:4] != b"DDS ":
+        raise bad("not a DDS file (magic is not 'DDS ')")
+    if len(data) < 128:
+        raise bad(f"truncated DDS header ({len(data)} bytes, need 128)")
+    magic, *vals = _HEADER.unpack_from(data + bytes(max(0, DATA_OFFSET - len(data))))
+    hdr = {"magic": magic.decode("latin-1"), **dict(zip(_FIELDS, vals))}
+    if hdr["size"] != 124 or hdr["pf_size"] != 32:
+        raise bad(f"bad header sizes (dwSize {hdr['size']}, ddspf.dwSize {hdr['pf_size']})")
+    if not hdr["pf_flags"] & _DDPF_FOURCC:
+        raise bad(f"legacy DDS without a DX10 header (ddspf.dwFlags {hdr['pf_flags']:#x}); "
+                  "only uncompressed DX10 DDS is supported")
+    if hdr["pf_fourcc"] != _FOURCC_DX10:
+        fourcc = struct.pack("<I", hdr["pf_fourcc"]).decode("latin-1")
+        raise bad(f"fourCC is {fourcc!r}, not 'DX10'; only uncompressed DX10 DDS is supported")
+    if len(data) < DATA_OFFSET:
+        raise bad(f"truncated DX10 header ({len(data)} bytes, need {DATA_OFFSET})")
+    fmt = hdr["dxgi_format"]
+    if fmt not in FORMAT_LAYOUT:
+        raise bad(f"unsupported DXGI format {fmt}; supported: {sorted(FORMAT_NAMES)}")
+    single_2d = hdr["resource_dimension"] == _DIM_TEXTURE2D and hdr["array_size"] == 1
+    if not single_2d or hdr["misc_flag"] & 0x4:  # 0x4 = TEXTURECUBE
+        raise bad(f"not a single 2D texture (resourceDimension {hdr['resource_dimension']}, "
+                  f"arraySize {hdr['array_size']}, miscFlag {hdr['misc_flag']:#x})")
+    w, h = hdr["width"], hdr["height"]
+    if not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE):
+        raise bad(f"size {w}x{h} out of range (1..{MAX_SIDE})")
+    n = hdr["mip_map_count"] or 1  # 0 means no mip chain in practice
+    full = max(w, h).bit_length()
+    if n > min(full, MAX_LEVELS):
+        raise bad(f"mip count {n} too large for {w}x{h} (at most {min(full, MAX_LEVELS)})")
+    dtype, chans = FORMAT_LAYOUT[fmt]
+    levels, off, lw, lh = [], DATA_OFFSET, w, h
+    for k in range(n):
+        nbytes = lw * lh * chans * dtype.itemsize
+        if off + nbytes > len(data):
+            raise bad(f"truncated: level {k} ({lw}x{lh}) needs bytes {off}..{off + nbytes}, "
+                      f"file has {len(data)}")
+        flat = np.frombuffer(data, dtype, lw * lh * chans, off)
+        levels.append(flat.reshape(lh, lw, chans).copy())
+        off += nbytes
+        lw, lh = _next_size(lw, lh)
+    return DdsImage(w, h, n, fmt, FORMAT_NAMES[fmt], hdr, levels)
+
+
+def describe(img: DdsImage) -> dict:
+    """A JSON-serialisable summary of ``img`` for ``leanbake info``."""
+    dtype, chans = FORMAT_LAYOUT[img.dxgi_format]
+    return {
+        "container": "DDS (DX10)",
+        "format": img.format_name,
+        "dxgi_format": img.dxgi_format,
+        "dtype": dtype.str,
+        "channels": chans,
+        "width": img.width,
+        "height": img.height,
+        "mip_count": img.mip_count,
+        "levels": [[int(lv.shape[1]), int(lv.shape[0])] for lv in img.levels],
+        "flags": f"{img.header['flags']:#x}",
+        "caps": f"{img.header['caps']:#x}",
+        "caps2": f"{img.header['caps2']:#x}",
+        "pitch": img.header["pitch_or_linear_size"],
+    }

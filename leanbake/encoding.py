@@ -1,0 +1,141 @@
+"""Storage encodings: how float64 LEAN values become 16- or 32-bit texels.
+
+Every stored channel decodes as ``value = stored * scale + offset``, where
+``stored`` is what a GPU sampler returns:
+
+========== ================= =====================================================
+encoding   stored            scale / offset
+========== ================= =====================================================
+half       the half value    1 / 0 (raw, never biased)
+float      the float value   1 / 0 (raw)
+unorm16    q / 65535, [0,1]  per channel from the data: scale = hi - lo, offset = lo
+snorm16    q / 32767, [-1,1] per channel from the data: scale = max|v|, offset = 0
+========== ================= =====================================================
+
+``lo`` and ``hi`` are the channel's extremes over all mip levels, so each
+quantity spans the full 16-bit range.  A constant channel gets scale 1 and
+stores zeros, which decode to the constant exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from leanbake.errors import BadInput
+
+HALF_MAX = 65504.0
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """One storage encoding.
+
+    ``name``: half | float | unorm16 | snorm16.  ``dtype``: numpy storage
+    dtype (little-endian).  ``levels``: quantization steps of ``stored`` for the
+    integer encodings (65535 or 32767), 0 for floats.
+    """
+    name: str
+    dtype: str
+    levels: int = 0
+
+    @property
+    def is_float(self) -> bool:
+        return self.levels == 0
+
+    def choose_range(self, levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Per-channel (scale, offset), each shape (C,), for (h, w, C) float64 levels."""
+        channels = levels[0].shape[-1]
+        if self.is_float:
+            return np.ones(channels), np.zeros(channels)
+        lo = np.min([lv.reshape(-1, channels).min(axis=0) for lv in levels], axis=0)
+        hi = np.max([lv.reshape(-1, channels).max(axis=0) for lv in levels], axis=0)
+        if self.name == "unorm16":
+            scale, offset = hi - lo, lo
+        else:
+            scale, offset = np.maximum(np.abs(lo), np.abs(hi)), np.zeros(channels)
+        scale = np.where(scale > 0, scale, 1.0)
+        return scale, offset
+
+    def quantize(self, values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """Stored texels (dtype ``self.dtype``) for float64 ``values`` (..., C)."""
+        if self.is_float:
+            if self.name == "half" and np.abs(values).max(initial=0.0) > HALF_MAX:
+                raise BadInput(f"a value of {np.abs(values).max():.6g} exceeds the half-float range")
+            return values.astype(self.dtype)
+        unit = (values - offset) / scale
+        lo = 0.0 if self.name == "unorm16" else -1.0
+        q = np.rint(np.clip(unit, lo, 1.0) * self.levels)
+        return q.astype(self.dtype)
+
+    def decode(self, stored: np.ndarray, scale, offset) -> np.ndarray:
+        """float64 values from stored texels: ``stored_normalized * scale + offset``."""
+        s = stored.astype(np.float64)
+        if not self.is_float:
+            s = np.maximum(s / self.levels, -1.0)  # snorm: -32768 also means -1
+        return s * np.asarray(scale, np.float64) + np.asarray(offset, np.float64)
+
+    def error_bound(self, values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """Per-texel bound (..., C) on |decoded - values|.
+
+        Floats: half an ulp (relative 2^-11 for half, 2^-24 for float, with the
+        subnormal floor).  Integers: half a step, ``scale / (2 * levels)``,
+        plus the float32 rounding of a shader's ``stored * scale + offset``.
+        """
+        a = np.abs(values)
+        if self.name == "half":
+            return np.maximum(a * 2.0**-11, 2.0**-25)
+        if self.name == "float":
+            return np.maximum(a * 2.0**-24, 2.0**-150)
+        step = scale / (2.0 * self.levels)
+        return np.broadcast_to(step + (np.abs(scale) + np.abs(offset) + a) * 2.0**-23, a.shape)
+
+
+ENCODINGS = {
+    "half": Encoding("half", "<f2"),
+    "float": Encoding("float", "<f4"),
+    "unorm16": Encoding("unorm16", "<u2", 65535),
+    "snorm16": Encoding("snorm16", "<i2", 32767),
+}
+
+
+@dataclass
+class EncodedTexture:
+    """A quantized mip chain of one 4-channel texture.
+
+    ``stored``: levels of (h, w, C) arrays in the encoding's dtype.
+    ``decoded``: the float64 values a sampler-and-decode returns.
+    ``scale``/``offset``: (C,) decode constants.  ``bound``: (C,) largest
+    per-texel error bound over all levels; ``error``: (C,) largest actual
+    |decoded - value| over all levels.
+    """
+    encoding: Encoding
+    stored: list[np.ndarray]
+    decoded: list[np.ndarray]
+    scale: np.ndarray
+    offset: np.ndarray
+    bound: np.ndarray
+    error: np.ndarray
+
+
+def _channel_max(a: np.ndarray) -> np.ndarray:
+    """Largest value of each channel of an (..., C) array, shape (C,)."""
+    return a.reshape(-1, a.shape[-1]).max(axis=0)
+
+
+def encode_levels(levels: list[np.ndarray], encoding: Encoding) -> EncodedTexture:
+    """Quantize a float64 mip chain (list of (h, w, C)) with ``encoding``."""
+    scale, offset = encoding.choose_range(levels)
+    stored, decoded = [], []
+    channels = levels[0].shape[-1]
+    bound = np.zeros(channels)
+    error = np.zeros(channels)
+    for lv in levels:
+        q = encoding.quantize(lv, scale, offset)
+        d = encoding.decode(q, scale, offset)
+        stored.append(q)
+        decoded.append(d)
+        bound = np.maximum(bound, _channel_max(encoding.error_bound(lv, scale, offset)))
+        error = np.maximum(error, _channel_max(np.abs(d - lv)))
+    return EncodedTexture(encoding, stored, decoded, scale, offset, bound, error)

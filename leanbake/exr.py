@@ -1,0 +1,116 @@
+"""OpenEXR container: tiled MIPMAP_LEVELS, ROUND_DOWN, ZIP, written through OpenImageIO.
+
+Levels are (h, w, C) numpy arrays, largest first, of dtype float16 (stored as
+EXR HALF) or float32 (EXR FLOAT), holding raw values (never biased).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import OpenImageIO as oiio
+
+from leanbake.errors import BadInput, OutputError
+
+TILE = 64
+PIXEL_TYPES = {"half": (oiio.HALF, np.float16), "float": (oiio.FLOAT, np.float32)}
+
+
+def _spec(level: np.ndarray, channel_names: tuple[str, ...], pixel_type: str,
+          wrap: str) -> oiio.ImageSpec:
+    h, w, c = level.shape
+    spec = oiio.ImageSpec(w, h, c, PIXEL_TYPES[pixel_type][0])
+    spec.channelnames = tuple(channel_names)
+    spec.tile_width = spec.tile_height = TILE
+    spec.attribute("compression", "zip")
+    spec.attribute("openexr:roundingmode", 0)  # ROUND_DOWN
+    spec.attribute("textureformat", "Plain Texture")
+    spec.attribute("wrapmodes", f"{wrap},{wrap}")
+    spec.attribute("oiio:ColorSpace", "data")
+    # An empty DateTime stops OpenImageIO from stamping the write time
+    # (capDate), so identical inputs give byte-identical files.
+    spec.attribute("DateTime", "")
+    return spec
+
+
+def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...],
+              pixel_type: str = "half", wrap: str = "periodic") -> None:
+    """Write a mip chain as one tiled, ZIP-compressed, MIPMAP_LEVELS EXR file.
+
+    ``levels``: (h, w, C) arrays, largest first, each half the size (rounded
+    down) of the one before.  ``pixel_type``: half | float.  ``wrap``: the
+    wrap mode recorded for texture samplers (periodic | clamp).
+    """
+    dtype = PIXEL_TYPES[pixel_type][1]
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise OutputError(f"{path}: cannot create an EXR writer: {oiio.geterror()}")
+    try:
+        for i, level in enumerate(levels):
+            spec = _spec(level, channel_names, pixel_type, wrap)
+            mode = "Create" if i == 0 else "AppendMIPLevel"
+            if not out.open(path, spec, mode):
+                raise OutputError(f"{path}: cannot write EXR level {i}: {out.geterror()}")
+            if not out.write_image(np.ascontiguousarray(level, dtype=dtype)):
+                raise OutputError(f"{path}: cannot write EXR level {i}: {out.geterror()}")
+    finally:
+        out.close()
+
+
+@dataclass
+class ExrImage:
+    """An EXR mip chain as read back: header facts and (h, w, C) levels."""
+    path: str
+    pixel_type: str
+    channel_names: tuple[str, ...]
+    tiled: bool
+    tile_size: tuple[int, int]
+    compression: str
+    level_mode: str
+    rounding: str
+    attributes: dict = field(default_factory=dict)
+    levels: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def width(self) -> int:
+        return self.levels[0].shape[1]
+
+    @property
+    def height(self) -> int:
+        return self.levels[0].shape[0]
+
+
+def read_exr(path: str, read_pixels: bool = True) -> ExrImage:
+    """Read every mip level of an EXR with OpenImageIO, in its stored pixel type."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise BadInput(f"{path}: cannot read EXR: {oiio.geterror().strip() or 'unknown error'}")
+    try:
+        spec0 = inp.spec()
+        fmt = str(spec0.format)
+        if fmt not in ("half", "float"):
+            raise BadInput(f"{path}: EXR pixel type {fmt} is not half or float")
+        attrs = {a.name: spec0.getattribute(a.name) for a in spec0.extra_attribs}
+        levels = []
+        miplevel = 0
+        while inp.seek_subimage(0, miplevel):
+            spec = inp.spec()
+            if read_pixels:
+                data = inp.read_image(0, miplevel, 0, spec.nchannels, PIXEL_TYPES[fmt][0])
+                if data is None:
+                    raise BadInput(f"{path}: cannot read EXR level {miplevel}: {inp.geterror()}")
+                levels.append(np.asarray(data).reshape(spec.height, spec.width, spec.nchannels))
+            else:
+                levels.append(np.empty((spec.height, spec.width, 0)))
+            miplevel += 1
+        rounding = attrs.get("openexr:roundingmode")
+        return ExrImage(
+            path=str(path), pixel_type=fmt, channel_names=tuple(spec0.channelnames),
+            tiled=spec0.tile_width > 0, tile_size=(spec0.tile_width, spec0.tile_height),
+            compression=str(attrs.get("compression", "")),
+            level_mode="MIPMAP_LEVELS" if miplevel > 1 else "ONE_LEVEL",
+            rounding={0: "down", 1: "up"}.get(rounding, "unknown"),
+            attributes=attrs, levels=levels)
+    finally:
+        inp.close()

@@ -1,0 +1,256 @@
+"""The LEAN maths: slopes, moments, mip filtering and covariance.
+
+Conventions (see ``../shared/LEAN-NOTES.md`` and README "Conventions"):
+
+* Arrays are indexed ``[row, column]``; shapes are ``(H, W)`` for scalar fields
+  and ``(H, W, C)`` for vector fields.  Row 0 is the top of the image.
+* Tangent-space x points along increasing column.  Tangent-space y points
+  *up* (decreasing row) for the OpenGL convention ``"gl"`` and *down*
+  (increasing row) for the DirectX convention ``"dx"``.
+* A bump slope is ``b = (n.x / n.z, n.y / n.z)``; for a height field ``h``
+  (in texel units) it is ``b = -grad h``, so ``n = normalize(b.x, b.y, 1)``.
+* Slopes and moments are dimensionless (height per texel).
+* Everything is computed in float64; quantization happens only when writing.
+
+The per-texel LEAN quantities are packed in one ``(H, W, 8)`` float64 array
+with channel order :data:`CHANNELS` = N.x, N.y, N.z, B.x, B.y, M.xx, M.xy,
+M.yy.  All eight are linear in the texel footprint, so every mip level is a
+non-negative linear filter of level 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Channel order of a LEAN moment array, shape (H, W, 8).
+CHANNELS = ("N.x", "N.y", "N.z", "B.x", "B.y", "M.xx", "M.xy", "M.yy")
+#: Channel order of a mixture (cross-term) array, shape (H, W, 4):
+#: E[bf.x bg.x], E[bf.y bg.y], E[bf.x bg.y], E[bg.x bf.y].
+MIX_CHANNELS = ("C.xx", "C.yy", "C.xy", "C.yx")
+
+#: Smallest n.z a normal may keep.  Steeper normals are clamped to this, so
+#: every slope satisfies |b| <= MAX_SLOPE (about 100) and every second moment
+#: stays below 1e4, inside the range of half floats (65504).
+NZ_MIN = 0.01
+MAX_SLOPE = math.sqrt(1.0 - NZ_MIN**2) / NZ_MIN
+
+EDGE_MODES = ("wrap", "clamp")
+SLOPE_FILTERS = ("central", "sobel")
+MIP_FILTERS = ("box", "tent")
+NORMAL_Y = ("gl", "dx")
+
+
+# --------------------------------------------------------------------------
+# Slopes
+# --------------------------------------------------------------------------
+
+def _shift(a: np.ndarray, offset: int, axis: int, edge: str) -> np.ndarray:
+    """``a`` sampled at ``index + offset`` along ``axis``, wrapping or clamping."""
+    n = a.shape[axis]
+    idx = np.arange(n) + offset
+    idx = idx % n if edge == "wrap" else np.clip(idx, 0, n - 1)
+    return np.take(a, idx, axis=axis)
+
+
+def _derivative(h: np.ndarray, axis: int, edge: str, slope_filter: str) -> np.ndarray:
+    """d h / d index along ``axis`` in height units per texel.
+
+    ``central``: (h[i+1] - h[i-1]) / 2.  ``sobel``: the same central difference
+    smoothed by (1, 2, 1) / 4 across the other axis.  With ``clamp`` the
+    outermost samples repeat, so the difference at an edge is one-sided / 2.
+    """
+    d = (_shift(h, 1, axis, edge) - _shift(h, -1, axis, edge)) * 0.5
+    if slope_filter == "sobel":
+        other = 1 - axis
+        d = 0.25 * (_shift(d, -1, other, edge) + 2.0 * d + _shift(d, 1, other, edge))
+    elif slope_filter != "central":
+        raise ValueError(f"unknown slope filter {slope_filter!r}")
+    return d
+
+
+def slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = "wrap",
+                       slope_filter: str = "central", normal_y: str = "gl") -> np.ndarray:
+    """Bump slopes ``b = -grad(height_scale * h)`` of a height field.
+
+    ``h``: (H, W) heights in stored units; ``height_scale`` converts them to
+    texels.  Returns (H, W, 2) float64 slopes (dimensionless) in the
+    tangent frame of ``normal_y``.
+    """
+    h = np.asarray(h, dtype=np.float64) * float(height_scale)
+    dh_dcol = _derivative(h, 1, edge, slope_filter)
+    dh_drow = _derivative(h, 0, edge, slope_filter)
+    bx = -dh_dcol
+    # gl: +y is up (decreasing row), so dh/dy = -dh/drow and b.y = +dh/drow.
+    by = dh_drow if normal_y == "gl" else -dh_drow
+    return np.stack([bx, by], axis=-1)
+
+
+def slopes_from_normals(n: np.ndarray) -> np.ndarray:
+    """Slopes ``b = n.xy / n.z`` of (H, W, 3) unit normals; n.z must be > 0."""
+    return n[..., :2] / n[..., 2:3]
+
+
+def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, int]:
+    """Scale every slope longer than ``max_slope`` back to that length.
+
+    This is the same as clamping n.z to ``NZ_MIN`` and renormalizing n.xy.
+    Returns the clamped (H, W, 2) slopes and the number of texels clamped.
+    """
+    length = np.hypot(b[..., 0], b[..., 1])
+    over = length > max_slope
+    count = int(np.count_nonzero(over))
+    if count:
+        b = b.copy()
+        b[over] *= (max_slope / length[over])[:, None]
+    return b, count
+
+
+def normals_from_slopes(b: np.ndarray) -> np.ndarray:
+    """Unit normals normalize(b.x, b.y, 1), shape (H, W, 3)."""
+    inv = 1.0 / np.sqrt(1.0 + b[..., 0] ** 2 + b[..., 1] ** 2)
+    return np.stack([b[..., 0] * inv, b[..., 1] * inv, inv], axis=-1)
+
+
+def base_moments(b: np.ndarray) -> np.ndarray:
+    """Level-0 LEAN array (H, W, 8) in :data:`CHANNELS` order from (H, W, 2) slopes."""
+    n = normals_from_slopes(b)
+    bx, by = b[..., 0], b[..., 1]
+    return np.concatenate([n, b, np.stack([bx * bx, bx * by, by * by], axis=-1)], axis=-1)
+
+
+def cross_moments(bf: np.ndarray, bg: np.ndarray) -> np.ndarray:
+    """Level-0 mixture array (H, W, 4) in :data:`MIX_CHANNELS` order."""
+    return np.stack([bf[..., 0] * bg[..., 0], bf[..., 1] * bg[..., 1],
+                     bf[..., 0] * bg[..., 1], bg[..., 0] * bf[..., 1]], axis=-1)
+
+
+# --------------------------------------------------------------------------
+# Mip chain
+# --------------------------------------------------------------------------
+
+def level_sizes(width: int, height: int) -> list[tuple[int, int]]:
+    """(width, height) of every level of a full ROUND_DOWN chain, down to 1x1."""
+    sizes = [(width, height)]
+    while sizes[-1] != (1, 1):
+        w, h = sizes[-1]
+        sizes.append((max(1, w // 2), max(1, h // 2)))
+    return sizes
+
+
+@dataclass(frozen=True)
+class _Taps:
+    """A 1-D resampling filter: out[i] = sum_k weight[i, k] * in[index[i, k]]."""
+    index: np.ndarray   # (n_out, K) int
+    weight: np.ndarray  # (n_out, K) float64, non-negative, rows sum to 1
+
+
+def _box_taps(n_in: int, n_out: int) -> _Taps:
+    """Exact-area box: output i covers [i*r, (i+1)*r) of the input, r = n_in/n_out.
+
+    Every input texel contributes exactly its overlap with that interval, so no
+    row or column is dropped for odd sizes.
+    """
+    r = n_in / n_out
+    k = int(math.ceil(r)) + 1
+    lo = np.arange(n_out) * r
+    first = np.floor(lo).astype(np.int64)
+    index = first[:, None] + np.arange(k)[None, :]
+    left = np.maximum(index, lo[:, None])
+    right = np.minimum(index + 1, lo[:, None] + r)
+    weight = np.clip(right - left, 0.0, None) / r
+    return _Taps(np.clip(index, 0, n_in - 1), weight)
+
+
+def _tent_integral(x: np.ndarray) -> np.ndarray:
+    """Integral from -inf to x of the unit tent max(0, 1 - |x|)."""
+    x = np.clip(x, -1.0, 1.0)
+    return np.where(x < 0, 0.5 * (1 + x) ** 2, 1 - 0.5 * (1 - x) ** 2)
+
+
+def _tent_taps(n_in: int, n_out: int, edge: str) -> _Taps:
+    """Tent of half-width r = n_in/n_out (twice the box footprint), non-negative.
+
+    Input texel j receives the tent's integral over [j, j+1].  Taps past the
+    edge wrap (``wrap``) or fold onto the edge texel (``clamp``).
+    """
+    r = n_in / n_out
+    k = 2 * int(math.ceil(r)) + 2
+    centre = (np.arange(n_out) + 0.5) * r
+    first = np.floor(centre - r).astype(np.int64)
+    index = first[:, None] + np.arange(k)[None, :]
+    weight = (_tent_integral((index + 1 - centre[:, None]) / r)
+              - _tent_integral((index - centre[:, None]) / r))
+    index = index % n_in if edge == "wrap" else np.clip(index, 0, n_in - 1)
+    return _Taps(index, weight / weight.sum(axis=1, keepdims=True))
+
+
+def _taps(n_in: int, n_out: int, mip_filter: str, edge: str) -> _Taps:
+    if n_in == n_out:
+        return _Taps(np.arange(n_in)[:, None], np.ones((n_in, 1)))
+    if mip_filter == "box":
+        return _box_taps(n_in, n_out)
+    if mip_filter == "tent":
+        return _tent_taps(n_in, n_out, edge)
+    raise ValueError(f"unknown mip filter {mip_filter!r}")
+
+
+def _resample_axis(a: np.ndarray, taps: _Taps, axis: int) -> np.ndarray:
+    out = None
+    for k in range(taps.index.shape[1]):
+        w = taps.weight[:, k]
+        if not np.any(w):
+            continue
+        shape = [1] * a.ndim
+        shape[axis] = -1
+        term = np.take(a, taps.index[:, k], axis=axis) * w.reshape(shape)
+        out = term if out is None else out + term
+    return out
+
+
+def downsample(a: np.ndarray, size: tuple[int, int], *, mip_filter: str = "box",
+               edge: str = "wrap") -> np.ndarray:
+    """Filter (H, W, C) ``a`` down to ``size`` = (width, height) with non-negative weights."""
+    h, w = a.shape[:2]
+    a = _resample_axis(a, _taps(h, size[1], mip_filter, edge), 0)
+    return _resample_axis(a, _taps(w, size[0], mip_filter, edge), 1)
+
+
+def mip_chain(level0: np.ndarray, *, mip_filter: str = "box", edge: str = "wrap") -> list[np.ndarray]:
+    """Full ROUND_DOWN mip chain of a linear (H, W, C) quantity, level 0 first.
+
+    Each level is filtered from the previous one.  With the box filter the
+    result equals the exact area average of the level-0 texels under each
+    texel, at every level and for any size.
+    """
+    h, w = level0.shape[:2]
+    levels = [level0]
+    for size in level_sizes(w, h)[1:]:
+        levels.append(downsample(levels[-1], size, mip_filter=mip_filter, edge=edge))
+    return levels
+
+
+# --------------------------------------------------------------------------
+# Covariance
+# --------------------------------------------------------------------------
+
+def sigma(moments: np.ndarray) -> np.ndarray:
+    """Covariance (..., 3) = (S.xx, S.xy, S.yy) from a (..., 8) LEAN array."""
+    bx, by = moments[..., 3], moments[..., 4]
+    return np.stack([moments[..., 5] - bx * bx, moments[..., 6] - bx * by,
+                     moments[..., 7] - by * by], axis=-1)
+
+
+def psd_violation(s: np.ndarray) -> np.ndarray:
+    """How far (..., 3) covariances are from positive semi-definite.
+
+    Returns, per texel, ``max(0, -lambda_min)``: the amount that must be added
+    to the diagonal to make Sigma PSD (0 for a valid covariance).  Compare it
+    against the stored-variance error bound.
+    """
+    sxx, sxy, syy = s[..., 0], s[..., 1], s[..., 2]
+    half_trace = 0.5 * (sxx + syy)
+    radius = np.hypot(0.5 * (sxx - syy), sxy)
+    return np.maximum(0.0, radius - half_trace)

@@ -1,0 +1,63 @@
+"""Progress on stderr: one line per step, or a single updating line on a terminal.
+
+Quiet (``--quiet``) prints nothing.  Machine-readable results never go here;
+they go to stdout with ``--json``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+
+class Progress:
+    """Reports named steps of long work, with elapsed seconds.
+
+    ``total``: the number of items (inputs, assets) when known, shown as
+    ``[i/total]``; call :meth:`advance` when one item is done.  Thread-safe.
+    """
+
+    def __init__(self, quiet: bool = False, stream=None, total: int | None = None) -> None:
+        self.quiet = quiet
+        self.stream = stream if stream is not None else sys.stderr
+        self.total = total
+        self.done = 0
+        self.start = time.monotonic()
+        self._lock = threading.Lock()
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def _prefix(self) -> str:
+        count = f"[{self.done}/{self.total}] " if self.total else ""
+        return f"leanbake {time.monotonic() - self.start:6.1f}s {count}"
+
+    def step(self, text: str) -> None:
+        if self.quiet:
+            return
+        with self._lock:
+            line = self._prefix() + text
+            if self._tty:
+                self.stream.write("\r\x1b[K" + line[:200])
+            else:
+                self.stream.write(line + "\n")
+            self.stream.flush()
+
+    def advance(self, text: str = "") -> None:
+        with self._lock:
+            self.done += 1
+        if text:
+            self.step(text)
+
+    def message(self, text: str) -> None:
+        """A line that stays (warnings, summaries), even on a terminal."""
+        if self.quiet:
+            return
+        with self._lock:
+            self.stream.write(("\r\x1b[K" if self._tty else "") + text + "\n")
+            self.stream.flush()
+
+    def finish(self) -> None:
+        if not self.quiet and self._tty:
+            with self._lock:
+                self.stream.write("\r\x1b[K")
+                self.stream.flush()
