@@ -1,2 +1,86 @@
+"""The ``leanbake`` command line: a thin click layer over the library.
+
+Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
+traceback); 2 usage error (click's own); 130 interrupted.
+
+Commands live in ``cli`` (bake, info) and in ``cli_layers``, ``cli_scene``
+and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from leanbake import __version__, bake as bake_mod, cli_layers, cli_report, cli_scene, info as info_mod
+from leanbake.cliutil import bake_options, emit_json, json_option, quiet_option, resolve_options, user_errors
+from leanbake.errors import LeanbakeError
+from leanbake.progress import Progress
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="leanbake")
 def main():
-    pass
+    """Bake mipmapped 16-bit LEAN-mapping textures from height and normal maps."""
+
+
+@main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--name", help="Output base name (one input only) [the input's file name].")
+@bake_options
+@quiet_option
+@json_option
+@user_errors
+def bake(inputs, outdir, name, quiet, as_json, **kwargs):
+    """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
+    options, _extra = resolve_options(kwargs)
+    if name and len(inputs) > 1:
+        raise click.UsageError("--name needs a single input")
+    names = [name or bake_mod.default_name(p) for p in inputs]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
+                            "bake them into different directories or use --name")
+    progress = Progress(quiet=quiet, total=len(inputs))
+    results = []
+    for path, n in zip(inputs, names):
+        doc = bake_mod.bake(path, outdir, options, name=n, progress=progress)
+        progress.advance()
+        results.append(summary(outdir, doc))
+        progress.message(f"leanbake: {path} ({doc['source']['kind']}) -> "
+                         f"{', '.join(t['path'] for t in doc['textures'])}")
+    progress.finish()
+    if as_json:
+        emit_json({"ok": True, "results": results})
+
+
+def summary(outdir, doc: dict) -> dict:
+    """The --json record of one bake."""
+    return {
+        "name": doc["name"], "kind": doc["source"]["kind"],
+        "source": doc["source"]["path"],
+        "manifest": str(bake_mod.manifest_path(outdir, doc["name"])),
+        "textures": [str(Path(outdir) / t["path"]) for t in doc["textures"]],
+        "clamped_texels": doc["stats"]["clamped_texels"],
+        "precision": doc["precision"],
+    }
+
+
+@main.command()
+@click.argument("file", type=click.Path(dir_okay=False))
+@json_option
+@user_errors
+def info(file, as_json):
+    """Show the header, levels and channels of a leanbake EXR, DDS or manifest."""
+    doc = info_mod.describe_file(file)
+    if as_json:
+        emit_json(doc)
+    else:
+        click.echo(info_mod.format_text(doc))
+
+
+for _module in (cli_layers, cli_scene, cli_report):
+    for _command in _module.COMMANDS:
+        main.add_command(_command)

@@ -217,7 +217,7 @@ def describe(img: DdsImage) -> dict:
         "width": img.width,
         "height": img.height,
         "mip_count": img.mip_count,
-        "levels": [[int(lv.shape[1]), int(lv.shape[0])] for lv in img.levels],
+        "level_sizes": [[int(lv.shape[1]), int(lv.shape[0])] for lv in img.levels],
         "flags": f"{img.header['flags']:#x}",
         "caps": f"{img.header['caps']:#x}",
         "caps2": f"{img.header['caps2']:#x}",

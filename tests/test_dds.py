@@ -112,7 +112,7 @@ def test_partial_chain_and_describe():
     json.dumps(d)
     assert d["format"] == "R16G16_UNORM" and d["dxgi_format"] == 35
     assert (d["width"], d["height"], d["mip_count"]) == (32, 16, 2)
-    assert d["levels"] == [[32, 16], [16, 8]]
+    assert d["level_sizes"] == [[32, 16], [16, 8]]
     assert d["flags"] == "0x2100f" and d["caps"] == "0x401008"
 
 

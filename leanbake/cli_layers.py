@@ -1,0 +1,3 @@
+"""`leanbake mix` and `leanbake combine`: bump layers (issue 3)."""
+
+COMMANDS: list = []

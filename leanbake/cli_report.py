@@ -1,0 +1,3 @@
+"""`leanbake report` and `leanbake preview`: error against run time (issue 4)."""
+
+COMMANDS: list = []

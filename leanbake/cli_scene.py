@@ -1,0 +1,3 @@
+"""`leanbake plan`, `build` and `check`: scenes and asset checks (issue 3)."""
+
+COMMANDS: list = []

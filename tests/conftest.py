@@ -1,0 +1,52 @@
+"""Shared test helpers: write real image files with OpenImageIO, run the CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+TYPES = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16, np.float16: oiio.HALF, np.float32: oiio.FLOAT}
+
+
+def write_image(path, pixels: np.ndarray) -> Path:
+    """Write (H, W) or (H, W, C) ``pixels`` in their own dtype (uint8/16, float16/32)."""
+    path = Path(path)
+    a = pixels if pixels.ndim == 3 else pixels[..., None]
+    h, w, c = a.shape
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None, oiio.geterror()
+    spec = oiio.ImageSpec(w, h, c, TYPES[a.dtype.type])
+    spec.attribute("oiio:ColorSpace", "lin_rec709_scene")
+    assert out.open(str(path), spec), out.geterror()
+    assert out.write_image(np.ascontiguousarray(a)), out.geterror()
+    out.close()
+    return path
+
+
+def height_png(path, h: np.ndarray) -> Path:
+    """Heights in [0, 1] as a 16-bit PNG (exactly representable if h = k/65535)."""
+    return write_image(path, np.rint(np.clip(h, 0, 1) * 65535).astype(np.uint16))
+
+
+def normal_png(path, n: np.ndarray) -> Path:
+    """Unit normals (H, W, 3) as an 8-bit RGB PNG, rgb = n * 0.5 + 0.5."""
+    return write_image(path, np.rint((n * 0.5 + 0.5) * 255).astype(np.uint8))
+
+
+def run_cli(*args, check: bool = False) -> subprocess.CompletedProcess:
+    """Run ``python -m leanbake ARGS`` in a subprocess, capturing text output."""
+    p = subprocess.run([sys.executable, "-m", "leanbake", *map(str, args)],
+                       capture_output=True, text=True, timeout=300)
+    if check and p.returncode != 0:
+        raise AssertionError(f"leanbake {' '.join(map(str, args))} failed:\n{p.stderr}")
+    return p
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
