@@ -43,9 +43,13 @@ class BakeOptions:
     ``bake_roughness``: a shininess S whose 1/S is added to M.xx and M.yy, or
     None (the default: add 1/s at shading time).  ``max_clamped``: the largest
     fraction of texels that may be clamped to n.z = NZ_MIN before the bake fails.
+    ``normal_y`` is the tangent-space convention of the outputs (and of the
+    height-map slopes); ``input_normal_y`` that of an input normal map, when
+    it differs (None: the same), in which case n.y is flipped on reading.
     """
     kind: str = "auto"
     normal_y: str = "gl"
+    input_normal_y: str | None = None
     height_scale: float = 1.0
     edge: str = "wrap"
     slope_filter: str = "central"
@@ -60,6 +64,8 @@ class BakeOptions:
         choices = {"kind": inputs.KINDS, "normal_y": maths.NORMAL_Y, "edge": maths.EDGE_MODES,
                    "slope_filter": maths.SLOPE_FILTERS, "mip_filter": maths.MIP_FILTERS,
                    "exr_type": EXR_TYPES, "dds_format": tuple(DDS_FORMATS)}
+        if self.input_normal_y is not None and self.input_normal_y not in maths.NORMAL_Y:
+            raise BadInput(f"input_normal_y = {self.input_normal_y!r}; expected gl or dx")
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise BadInput(f"{key} = {getattr(self, key)!r}; expected one of {', '.join(allowed)}")
@@ -127,7 +133,8 @@ def load_source(path, options: BakeOptions, base_dir) -> Source:
     kind = inputs.detect_kind(img, options.kind)
     slopes = inputs.source_slopes(img, kind, height_scale=options.height_scale,
                                   normal_y=options.normal_y, edge=options.edge,
-                                  slope_filter=options.slope_filter)
+                                  slope_filter=options.slope_filter,
+                                  input_normal_y=options.input_normal_y)
     inputs.check_clamping(str(path), slopes, options.max_clamped)
     h, w, c = img.shape
     record = {"path": manifest.relpath(path, base_dir), "sha256": sha256_file(path), "kind": kind,

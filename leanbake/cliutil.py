@@ -64,6 +64,8 @@ def bake_options(fn):
                      help="Input kind [auto: 1 channel or grey RGB = height, else normal]."),
         click.option("--normal-y", type=click.Choice(["gl", "dx"]),
                      help="Tangent-space Y of inputs and outputs: gl = +Y up, dx = -Y [gl]."),
+        click.option("--input-normal-y", type=click.Choice(["gl", "dx"]),
+                     help="Y convention of input normal maps when it differs from --normal-y."),
         click.option("--height-scale", type=float, help="Texels per stored height unit [1]."),
         click.option("--slope-filter", type=click.Choice(["central", "sobel"]),
                      help="Height-map derivative [central]."),
@@ -85,7 +87,7 @@ def bake_options(fn):
 
 def resolve_options(kwargs: dict) -> tuple[bake_mod.BakeOptions, dict]:
     """Pop the bake options out of a command's kwargs: defaults < preset < flags."""
-    names = ["kind", "normal_y", "height_scale", "slope_filter", "edge", "mip_filter",
+    names = ["kind", "normal_y", "input_normal_y", "height_scale", "slope_filter", "edge", "mip_filter",
              "bake_roughness", "exr_type", "dds_format", "formats", "max_clamped"]
     preset = kwargs.pop("preset", None)
     given = {}

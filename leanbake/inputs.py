@@ -11,7 +11,7 @@ taken as it is.  No colour transform is ever applied (no sRGB decode).
   data as it is.  Two channels (RG, BC5-style) get ``z = sqrt(1 - x^2 - y^2)``.
   Every normal is renormalized; n.z is clamped to at least
   :data:`leanbake.maths.NZ_MIN`.  The map is read in the ``normal_y``
-  convention, and the outputs stay in it.
+  convention (or ``input_normal_y``, flipping y), and the outputs are in ``normal_y``.
 """
 
 from __future__ import annotations
@@ -166,8 +166,12 @@ def normal_map_slopes(n: np.ndarray, invalid: np.ndarray) -> tuple[np.ndarray, i
 
 def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
                   normal_y: str = "gl", edge: str = "wrap",
-                  slope_filter: str = "central") -> Slopes:
-    """Level-0 slopes of a decoded image of the given kind."""
+                  slope_filter: str = "central", input_normal_y: str | None = None) -> Slopes:
+    """Level-0 slopes of a decoded image of the given kind, in the ``normal_y`` frame.
+
+    A normal map is read in ``input_normal_y`` (default: ``normal_y``); when the
+    two differ its y is flipped.  Height-map slopes are computed in ``normal_y``.
+    """
     if kind == "height":
         b = maths.slopes_from_height(img.pixels[..., 0], height_scale, edge=edge,
                                      slope_filter=slope_filter, normal_y=normal_y)
@@ -175,6 +179,8 @@ def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
         return Slopes(b, kind, clamped, 0)
     n, invalid = decode_normals(img)
     b, clamped = normal_map_slopes(n, invalid)
+    if (input_normal_y or normal_y) != normal_y:
+        b[..., 1] = -b[..., 1]
     return Slopes(b, kind, clamped, int(np.count_nonzero(invalid)))
 
 
