@@ -13,7 +13,7 @@ Library entry point: :func:`bake`.  The output set for a source named NAME:
 from __future__ import annotations
 
 import dataclasses
-import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,13 +143,18 @@ def load_source(path, options: BakeOptions, base_dir) -> Source:
     return Source(str(path), slopes, record)
 
 
-def lean_levels(b: np.ndarray, options: BakeOptions) -> list[np.ndarray]:
-    """The float64 LEAN mip chain, (h, w, 8) per level, of level-0 slopes ``b``."""
-    levels = maths.mip_chain(maths.base_moments(b), mip_filter=options.mip_filter, edge=options.edge)
+def lean_levels(b: np.ndarray, options: BakeOptions,
+                channels: tuple[str, ...] = maths.CHANNELS) -> list[np.ndarray]:
+    """The float64 LEAN mip chain of level-0 slopes ``b``: (h, w, len(channels)) per level.
+
+    ``--bake-roughness`` S adds 1/S to the M.xx and M.yy channels.
+    """
+    levels = maths.mip_chain(maths.moments(b, channels), mip_filter=options.mip_filter,
+                             edge=options.edge)
     if options.bake_roughness is not None:
+        diagonal = [k for k, c in enumerate(channels) if c in ("M.xx", "M.yy")]
         for lv in levels:
-            lv[..., 5] += 1.0 / options.bake_roughness
-            lv[..., 7] += 1.0 / options.bake_roughness
+            lv[..., diagonal] += 1.0 / options.bake_roughness
     return levels
 
 
@@ -159,7 +164,8 @@ def split_roles(levels: list[np.ndarray], layout: dict[str, tuple[str, ...]],
     out = {}
     for role, semantics in layout.items():
         idx = [channel_names.index(s) for s in semantics]
-        out[role] = [np.ascontiguousarray(lv[..., idx]) for lv in levels]
+        # np.stack of channel views copies far faster than fancy indexing.
+        out[role] = [np.stack([lv[..., i] for i in idx], axis=-1) for lv in levels]
     return out
 
 
@@ -177,53 +183,61 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
 
     ``role_levels``: role -> float64 mip chain of (h, w, 4).  Files are
     ``NAME.ROLE.CONTAINER`` in ``outdir``; sha256 is taken of the staged bytes.
+    The textures are encoded on two threads (numpy and OpenImageIO release the
+    GIL); records keep a fixed order, so the output stays deterministic.
     """
-    written = WrittenTextures()
+    jobs = [(container, enc, pixel_format, role, out.stage(outdir / f"{name}.{role}.{container}"))
+            for container, (enc, pixel_format) in options.encodings().items()
+            for role in role_levels]
     wrap = "periodic" if options.edge == "wrap" else "clamp"
-    for container, (enc, pixel_format) in options.encodings().items():
-        written.encoded[container] = {}
-        for role, levels in role_levels.items():
-            progress.step(f"{name}: {role}.{container}")
-            coded = encode_levels(levels, enc)
-            target = outdir / f"{name}.{role}.{container}"
-            tmp = out.stage(target)
-            if container == "exr":
-                exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap)
-            else:
-                dds.write_dds(tmp, coded.stored, pixel_format["dxgi_format"])
-            h, w = levels[0].shape[:2]
-            written.records.append({
-                "role": role, "path": target.name, "sha256": sha256_file(tmp),
-                "container": container, "pixel_format": pixel_format, "encoding": enc.name,
-                "width": w, "height": h, "levels": len(levels), "rounding": "down",
-                "channels": [{"name": RGBA[k], "semantic": sem, "scale": float(coded.scale[k]),
-                              "offset": float(coded.offset[k]), "max_error": float(coded.bound[k])}
-                             for k, sem in enumerate(layout[role])],
-            })
-            written.encoded[container][role] = coded
+
+    def run(job) -> tuple[dict, EncodedTexture]:
+        container, enc, pixel_format, role, tmp = job
+        progress.step(f"{name}: {role}.{container}")
+        levels = role_levels[role]
+        coded = encode_levels(levels, enc, keep_decoded=False)
+        if container == "exr":
+            exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap)
+        else:
+            dds.write_dds(tmp, coded.stored, pixel_format["dxgi_format"])
+        h, w = levels[0].shape[:2]
+        record = {
+            "role": role, "path": f"{name}.{role}.{container}", "sha256": sha256_file(tmp),
+            "container": container, "pixel_format": pixel_format, "encoding": enc.name,
+            "width": w, "height": h, "levels": len(levels), "rounding": "down",
+            "channels": [{"name": RGBA[k], "semantic": sem, "scale": float(coded.scale[k]),
+                          "offset": float(coded.offset[k]), "max_error": float(coded.bound[k])}
+                         for k, sem in enumerate(layout[role])],
+        }
+        coded.stored = []  # written; free the memory
+        return record, coded
+
+    written = WrittenTextures()
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for job, (record, coded) in zip(jobs, pool.map(run, jobs)):
+            written.records.append(record)
+            written.encoded.setdefault(job[0], {})[job[3]] = coded
     return written
 
 
-def lean_precision(levels: list[np.ndarray], coded: dict[str, EncodedTexture]) -> dict:
+def lean_precision(b_max: float, coded: dict[str, EncodedTexture]) -> dict:
     """Olano's stored-variance error of a LEAN pair in one container.
 
-    eps_V = max(eps_M, 2 max|B| eps_B), taken over every texel of every level,
-    both from the actual quantization errors (``variance_error``) and from the
-    encoding's bounds (``variance_error_bound``).  ``max_safe_shininess`` is
-    1 / variance_error: shading with s above it may show artifacts.
+    eps_V = max(eps_M, 2 max|B| eps_B), with eps_M and eps_B the largest errors
+    of the M and B channels over every texel of every level and ``b_max`` the
+    largest |B.x|, |B.y|: from the actual quantization errors
+    (``variance_error``) and from the encoding's bounds
+    (``variance_error_bound``).  ``max_safe_shininess`` is 1 / variance_error:
+    shading with s above it may show artifacts.
     """
     l1, l2 = coded["lean1"], coded["lean2"]
-    actual = 0.0
-    for true, d1, d2 in zip(levels, l1.decoded, l2.decoded):
-        d_b = np.maximum(np.abs(d2[..., 0] - true[..., 3]), np.abs(d2[..., 1] - true[..., 4]))
-        d_m = np.maximum.reduce([np.abs(d2[..., 2] - true[..., 5]), np.abs(d1[..., 3] - true[..., 6]),
-                                 np.abs(d2[..., 3] - true[..., 7])])
-        b_max = np.maximum(np.abs(true[..., 3]), np.abs(true[..., 4]))
-        actual = max(actual, float(np.max(np.maximum(d_m, 2.0 * b_max * d_b))))
-    b_max = max(float(np.abs(lv[..., 3:5]).max()) for lv in levels)
-    bound = max(float(l2.bound[2]), float(l2.bound[3]), float(l1.bound[3]),
-                2.0 * b_max * float(max(l2.bound[0], l2.bound[1])))
-    return {"variance_error": actual, "variance_error_bound": bound,
+
+    def eps_v(err1: np.ndarray, err2: np.ndarray) -> float:
+        # lean1 = (N.x, N.y, N.z, M.xy); lean2 = (B.x, B.y, M.xx, M.yy)
+        return float(max(err1[3], err2[2], err2[3], 2.0 * b_max * max(err2[0], err2[1])))
+
+    actual = eps_v(l1.error, l2.error)
+    return {"variance_error": actual, "variance_error_bound": eps_v(l1.bound, l2.bound),
             "max_safe_shininess": (1.0 / actual) if actual > 0 else None}
 
 
@@ -237,10 +251,12 @@ def manifest_path(outdir, name: str) -> Path:
 
 
 def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
-         progress: Progress | None = None) -> dict:
+         progress: Progress | None = None, build: dict | None = None) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
     Nothing in ``outdir`` changes unless every output was written completely.
+    ``build``: an optional record (e.g. a scene build's key) stored as the
+    manifest's ``build`` entry.
     """
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
@@ -248,18 +264,19 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     progress.step(f"{name}: reading {source}")
     src = load_source(source, options, outdir)
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
-    levels = lean_levels(src.slopes.b, options)
+    roles = {role: lean_levels(src.slopes.b, options, channels) for role, channels in LEAN_LAYOUT.items()}
+    b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
     with OutputSet() as out:
-        roles = split_roles(levels, LEAN_LAYOUT, maths.CHANNELS)
         written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
         doc = {
             "format": manifest.FORMAT, "format_version": manifest.FORMAT_VERSION, "kind": "lean",
-            "tool": manifest.tool_record(), "name": name, "source": src.record,
+            "tool": manifest.tool_record(), "name": name,
+            **({"build": build} if build is not None else {}), "source": src.record,
             "options": options.record(), "conventions": options.conventions(),
             "stats": {"texels": src.slopes.texels, "clamped_texels": src.slopes.clamped,
                       "invalid_texels": src.slopes.invalid},
             "textures": written.records,
-            "precision": {c: lean_precision(levels, coded) for c, coded in written.encoded.items()},
+            "precision": {c: lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         }
         manifest.validate(doc, str(manifest_path(outdir, name)))
         out.write_text(manifest_path(outdir, name), manifest.dumps(doc))

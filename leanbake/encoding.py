@@ -64,20 +64,26 @@ class Encoding:
             if self.name == "half" and np.abs(values).max(initial=0.0) > HALF_MAX:
                 raise BadInput(f"a value of {np.abs(values).max():.6g} exceeds the half-float range")
             return values.astype(self.dtype)
-        unit = (values - offset) / scale
-        lo = 0.0 if self.name == "unorm16" else -1.0
-        q = np.rint(np.clip(unit, lo, 1.0) * self.levels)
-        return q.astype(self.dtype)
+        unit = values - offset
+        unit *= self.levels / scale
+        np.clip(unit, 0.0 if self.name == "unorm16" else -self.levels, self.levels, out=unit)
+        return np.rint(unit, out=unit).astype(self.dtype)
 
     def decode(self, stored: np.ndarray, scale, offset) -> np.ndarray:
         """float64 values from stored texels: ``stored_normalized * scale + offset``."""
         s = stored.astype(np.float64)
         if not self.is_float:
-            s = np.maximum(s / self.levels, -1.0)  # snorm: -32768 also means -1
-        return s * np.asarray(scale, np.float64) + np.asarray(offset, np.float64)
+            s *= 1.0 / self.levels
+            np.maximum(s, -1.0, out=s)  # snorm: -32768 also means -1
+        s *= np.asarray(scale, np.float64)
+        s += np.asarray(offset, np.float64)
+        return s
 
     def error_bound(self, values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
         """Per-texel bound (..., C) on |decoded - values|.
+
+        The bound grows with |values|, so the bound at a channel's largest
+        |value| bounds the whole channel.
 
         Floats: half an ulp (relative 2^-11 for half, 2^-24 for float, with the
         subnormal floor).  Integers: half a step, ``scale / (2 * levels)``,
@@ -121,21 +127,29 @@ class EncodedTexture:
 
 def _channel_max(a: np.ndarray) -> np.ndarray:
     """Largest value of each channel of an (..., C) array, shape (C,)."""
-    return a.reshape(-1, a.shape[-1]).max(axis=0)
+    return a.max(axis=tuple(range(a.ndim - 1))) if a.ndim > 1 else a
 
 
-def encode_levels(levels: list[np.ndarray], encoding: Encoding) -> EncodedTexture:
-    """Quantize a float64 mip chain (list of (h, w, C)) with ``encoding``."""
+def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bool = True) -> EncodedTexture:
+    """Quantize a float64 mip chain (list of (h, w, C)) with ``encoding``.
+
+    ``keep_decoded=False`` saves memory: ``decoded`` is then left empty (the
+    actual errors are still measured).
+    """
     scale, offset = encoding.choose_range(levels)
     stored, decoded = [], []
     channels = levels[0].shape[-1]
-    bound = np.zeros(channels)
     error = np.zeros(channels)
+    max_abs = np.zeros(channels)
     for lv in levels:
         q = encoding.quantize(lv, scale, offset)
         d = encoding.decode(q, scale, offset)
         stored.append(q)
-        decoded.append(d)
-        bound = np.maximum(bound, _channel_max(encoding.error_bound(lv, scale, offset)))
-        error = np.maximum(error, _channel_max(np.abs(d - lv)))
+        max_abs = np.maximum(max_abs, _channel_max(np.abs(lv)))
+        d -= lv
+        error = np.maximum(error, _channel_max(np.abs(d, out=d)))
+        if keep_decoded:
+            d += lv
+            decoded.append(d)
+    bound = encoding.error_bound(max_abs, scale, offset)
     return EncodedTexture(encoding, stored, decoded, scale, offset, bound, error)

@@ -16,7 +16,10 @@ taken as it is.  No colour transform is ever applied (no sRGB decode).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,9 +71,48 @@ class Slopes:
         return self.b.shape[0] * self.b.shape[1]
 
 
+@contextlib.contextmanager
+def _library_messages(notes: list[str]):
+    """Catch what C libraries print on file descriptor 2 while reading.
+
+    libpng's default error handler prints "libpng error: ..." itself; those
+    lines are collected into ``notes`` (to go into our one-line error) instead
+    of appearing as stray stderr lines.  Any other output is passed on.
+    """
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        sys.stderr.flush()
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            for line in tmp.read().decode("utf-8", "replace").splitlines():
+                if line.startswith("libpng"):
+                    notes.append(line.partition(":")[2].strip())
+                elif line.strip():
+                    sys.stderr.write(line + "\n")
+
+
 def read_image(path: str) -> SourceImage:
     """Read an image with OpenImageIO and check it is something we can bake."""
-    path = str(path)
+    notes: list[str] = []
+    try:
+        with _library_messages(notes):
+            return _read_image(str(path))
+    except BadInput as e:
+        if notes and notes[-1] not in str(e):
+            raise BadInput(f"{e} ({notes[-1]})") from None
+        raise
+
+
+def _read_image(path: str) -> SourceImage:
     if not os.path.exists(path):
         raise BadInput(f"{path}: no such file")
     if os.path.isdir(path):
@@ -90,14 +132,21 @@ def read_image(path: str) -> SourceImage:
             raise BadInput(f"{path}: {c} channels; expected 1 (height), 2 (RG normal), "
                            "3 or 4 (RGB[A] normal or grey height)")
         pixel_type = str(spec.format)
-        data = inp.read_image(0, 0, 0, c, oiio.FLOAT if pixel_type not in ("double",) else oiio.DOUBLE)
+        # Unsigned integers are read natively and scaled in float64 (exact
+        # c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
+        native = pixel_type in INTEGER_TYPES
+        data = inp.read_image(0, 0, 0, c, oiio.UNKNOWN if native else
+                              oiio.FLOAT if pixel_type != "double" else oiio.DOUBLE)
         if data is None:
             msg = inp.geterror().strip().splitlines()
             raise BadInput(f"{path}: cannot read pixels: {msg[-1] if msg else 'truncated or corrupt'}")
         err = inp.geterror().strip()
         if err:
             raise BadInput(f"{path}: cannot read pixels: {err.splitlines()[-1]}")
-        pixels = np.asarray(data, dtype=np.float64).reshape(h, w, c)
+        raw = np.asarray(data)
+        pixels = raw.astype(np.float64).reshape(h, w, c)
+        if raw.dtype.kind == "u":
+            pixels /= np.iinfo(raw.dtype).max
     finally:
         inp.close()
     if not np.all(np.isfinite(pixels)):

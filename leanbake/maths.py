@@ -114,11 +114,39 @@ def normals_from_slopes(b: np.ndarray) -> np.ndarray:
     return np.stack([b[..., 0] * inv, b[..., 1] * inv, inv], axis=-1)
 
 
+def moments(b: np.ndarray, channels: tuple[str, ...] = CHANNELS) -> np.ndarray:
+    """Level-0 LEAN quantities named ``channels`` (from :data:`CHANNELS`), (H, W, len).
+
+    ``b``: (H, W, 2) slopes.  N = normalize(b.x, b.y, 1), B = b, M = b b^T.
+    """
+    bx, by = b[..., 0], b[..., 1]
+    out = np.empty(b.shape[:2] + (len(channels),))
+    inv = 1.0 / np.sqrt(1.0 + bx * bx + by * by) if {"N.x", "N.y", "N.z"} & set(channels) else None
+    for k, name in enumerate(channels):
+        if name == "N.x":
+            np.multiply(bx, inv, out=out[..., k])
+        elif name == "N.y":
+            np.multiply(by, inv, out=out[..., k])
+        elif name == "N.z":
+            out[..., k] = inv
+        elif name == "B.x":
+            out[..., k] = bx
+        elif name == "B.y":
+            out[..., k] = by
+        elif name == "M.xx":
+            np.multiply(bx, bx, out=out[..., k])
+        elif name == "M.xy":
+            np.multiply(bx, by, out=out[..., k])
+        elif name == "M.yy":
+            np.multiply(by, by, out=out[..., k])
+        else:
+            raise ValueError(f"unknown LEAN channel {name!r}")
+    return out
+
+
 def base_moments(b: np.ndarray) -> np.ndarray:
     """Level-0 LEAN array (H, W, 8) in :data:`CHANNELS` order from (H, W, 2) slopes."""
-    n = normals_from_slopes(b)
-    bx, by = b[..., 0], b[..., 1]
-    return np.concatenate([n, b, np.stack([bx * bx, bx * by, by * by], axis=-1)], axis=-1)
+    return moments(b, CHANNELS)
 
 
 def cross_moments(bf: np.ndarray, bg: np.ndarray) -> np.ndarray:
@@ -214,6 +242,11 @@ def downsample(a: np.ndarray, size: tuple[int, int], *, mip_filter: str = "box",
                edge: str = "wrap") -> np.ndarray:
     """Filter (H, W, C) ``a`` down to ``size`` = (width, height) with non-negative weights."""
     h, w = a.shape[:2]
+    if mip_filter == "box" and h == 2 * size[1] and w == 2 * size[0]:
+        # Fast path, the same exact-area box: mean of each 2x2 block.
+        c = a.shape[2:]
+        quads = a.reshape(size[1], 2, size[0], 2, *c)
+        return (quads[:, 0, :, 0] + quads[:, 0, :, 1] + quads[:, 1, :, 0] + quads[:, 1, :, 1]) * 0.25
     a = _resample_axis(a, _taps(h, size[1], mip_filter, edge), 0)
     return _resample_axis(a, _taps(w, size[0], mip_filter, edge), 1)
 
@@ -221,14 +254,24 @@ def downsample(a: np.ndarray, size: tuple[int, int], *, mip_filter: str = "box",
 def mip_chain(level0: np.ndarray, *, mip_filter: str = "box", edge: str = "wrap") -> list[np.ndarray]:
     """Full ROUND_DOWN mip chain of a linear (H, W, C) quantity, level 0 first.
 
-    Each level is filtered from the previous one.  With the box filter the
-    result equals the exact area average of the level-0 texels under each
-    texel, at every level and for any size.
+    With the box filter the result equals the exact area average of the
+    level-0 texels under each texel, at every level and for any size.  A box
+    level is filtered from the smallest earlier level whose texels nest
+    exactly inside its own (each side a multiple of the new side), which is
+    the previous level for power-of-two sizes and level 0 at worst: chaining
+    box filters across a non-integer ratio (e.g. 15 -> 7 -> 3) would weight a
+    straddling texel's whole footprint and is not an exact area average.
+    The tent filter is always applied to the previous level.
     """
     h, w = level0.shape[:2]
     levels = [level0]
     for size in level_sizes(w, h)[1:]:
-        levels.append(downsample(levels[-1], size, mip_filter=mip_filter, edge=edge))
+        src = levels[-1]
+        if mip_filter == "box":
+            src = next(lv for lv in reversed(levels)
+                       if lv is level0
+                       or (lv.shape[1] % size[0] == 0 and lv.shape[0] % size[1] == 0))
+        levels.append(downsample(src, size, mip_filter=mip_filter, edge=edge))
     return levels
 
 
