@@ -18,7 +18,10 @@ $(TSTAMP): $(STAMP) pyproject.toml
 	touch $@
 
 bake: $(STAMP)
-	$(PY) -m leanbake bake sample_assets/*.png -o build
+	$(PY) -m leanbake bake sample_assets/rock_height.png --height-scale 8 -o build
+	$(PY) -m leanbake bake sample_assets/pebbles_normal.png -o build
+	$(PY) -m leanbake bake sample_assets/water_a_height.png --height-scale 16 -o build
+	$(PY) -m leanbake bake sample_assets/water_b_height.png --height-scale 5 -o build
 
 test: $(TSTAMP)
 	$(PY) -m pytest
@@ -27,5 +30,5 @@ bench: $(STAMP)
 	$(PY) -m leanbake.bench
 
 clean:
-	rm -rf build .pytest_cache
+	rm -rf build bench_out .pytest_cache .hypothesis
 	find . -name __pycache__ -prune -exec rm -rf {} +

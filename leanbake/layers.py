@@ -386,6 +386,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
     levels = bake_mod.lean_levels(b, options)
+    b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     path = bake_mod.manifest_path(outdir, name)
     with OutputSet() as out:
         roles = bake_mod.split_roles(levels, bake_mod.LEAN_LAYOUT, maths.CHANNELS)
@@ -397,7 +398,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
             "stats": {"texels": int(b.shape[0] * b.shape[1]), "clamped_texels": clamped,
                       "invalid_texels": sum(ll.source.slopes.invalid for ll in loaded)},
             "textures": written.records,
-            "precision": {c: bake_mod.lean_precision(levels, coded) for c, coded in written.encoded.items()},
+            "precision": {c: bake_mod.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         })
         _finish(out, doc, path)
     progress.step(f"{name}: done")

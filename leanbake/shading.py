@@ -279,23 +279,3 @@ def vmf_variance(r: np.ndarray) -> np.ndarray:
     """
     r = np.clip(r, 1e-12, 1.0)
     return (1.0 - r * r) / (3.0 * r - r**3)
-
-
-def mixture_moments(Bf, Mf, Bg, Mg, C, t: float, u: float) -> tuple[np.ndarray, np.ndarray]:
-    """Moments (B, M) of the layered slope ``b = t bf + u bg`` (LEAN-NOTES "Layers").
-
-    ``Bf``, ``Bg``: (..., 2); ``Mf``, ``Mg``: (..., 3) = (M.xx, M.xy, M.yy);
-    ``C``: (..., 4) cross terms in :data:`leanbake.maths.MIX_CHANNELS` order
-    (exact: the mixture texture; approximate: :func:`uncorrelated_cross`).
-    """
-    B = t * Bf + u * Bg
-    M = np.stack([t * t * Mf[..., 0] + u * u * Mg[..., 0] + 2 * t * u * C[..., 0],
-                  t * t * Mf[..., 1] + u * u * Mg[..., 1] + t * u * (C[..., 2] + C[..., 3]),
-                  t * t * Mf[..., 2] + u * u * Mg[..., 2] + 2 * t * u * C[..., 1]], axis=-1)
-    return B, M
-
-
-def uncorrelated_cross(Bf: np.ndarray, Bg: np.ndarray) -> np.ndarray:
-    """The runtime approximation E[bf bg^T] ~ Bf Bg^T, (..., 4) in MIX_CHANNELS order."""
-    return np.stack([Bf[..., 0] * Bg[..., 0], Bf[..., 1] * Bg[..., 1],
-                     Bf[..., 0] * Bg[..., 1], Bg[..., 0] * Bf[..., 1]], axis=-1)

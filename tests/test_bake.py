@@ -68,22 +68,6 @@ def test_every_level_is_box_average_and_sigma_psd(tmp_path, rng, w, h, edge, opt
             assert np.all(lam >= -sigma_error_bound(b, d["error"]) - F64), container
 
 
-def test_odd_sizes_use_every_row_and_column(tmp_path):
-    """A single spike in the last row/column of a 15x17 map still shows in the 1x1 level."""
-    heights = np.zeros((17, 15))
-    src = write_image(tmp_path / "n.exr", np.dstack([np.zeros((17, 15, 2)), np.ones((17, 15, 1))])
-                      .astype(np.float32))
-    n = np.zeros((17, 15, 3))
-    n[..., 2] = 1.0
-    n[16, 14] = (0.6, 0.0, 0.8)  # slope 0.75 in the bottom-right corner texel
-    src = write_image(tmp_path / "n.exr", n.astype(np.float32))
-    _, dec = run_bake(tmp_path, src, kind="normal", exr_type="float", formats=("exr",))
-    top = dec["exr"]["levels"][-1][0, 0]
-    assert top[IDX["B.x"]] == pytest.approx(0.75 / (15 * 17), rel=1e-6)
-    assert top[IDX["M.xx"]] == pytest.approx(0.75**2 / (15 * 17), rel=1e-6)
-    del heights
-
-
 @pytest.mark.parametrize("slope_filter", ["central", "sobel"])
 @pytest.mark.parametrize("wavelength", [8, 16])
 @pytest.mark.parametrize("opts", OPTION_SETS, ids=lambda o: f"{o['exr_type']}-{o['dds_format']}")

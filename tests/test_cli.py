@@ -1,0 +1,307 @@
+"""The command line end to end: outputs, --json, --quiet, exit codes, presets, ``info``,
+every bad-input case with its own one-line error, and nothing lost on failure or
+interruption."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+
+import numpy as np
+import pytest
+
+from conftest import height_png, normal_png, run_cli, write_image
+from leanbake import bake as bake_mod, dds, exr
+from leanbake.bake import BakeOptions
+from leanbake.errors import OutputError
+from leanref import decode_manifest
+
+
+@pytest.fixture
+def heights(tmp_path, rng):
+    return height_png(tmp_path / "rock.png", rng.random((20, 24)))
+
+
+def files_of(d):
+    """{name: bytes} of every file in ``d``."""
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())} if d.exists() else {}
+
+
+def temp_files(d):
+    return [p.name for p in d.iterdir() if p.name.startswith(".") and ".tmp" in p.name]
+
+
+def assert_one_line_error(p, *fragments):
+    """Exit 1, a single 'leanbake: error:' line on stderr naming every fragment, no traceback."""
+    assert p.returncode == 1, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in p.stderr
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("leanbake: error: ")
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+
+
+# --------------------------------------------------------------------------
+# Successful runs
+# --------------------------------------------------------------------------
+
+def test_bake_writes_the_pair_and_reports_the_kind(heights, tmp_path):
+    """A plain run writes NAME.lean1/2 .exr/.dds + manifest, and says which kind was used."""
+    out = tmp_path / "out"
+    p = run_cli("bake", heights, "-o", out, "--height-scale", "3")
+    assert p.returncode == 0, p.stderr
+    assert sorted(files_of(out)) == ["rock.lean.json", "rock.lean1.dds", "rock.lean1.exr",
+                                     "rock.lean2.dds", "rock.lean2.exr"]
+    assert "(height)" in p.stderr and p.stdout == ""
+    assert not temp_files(out)
+
+
+def test_json_summary(heights, tmp_path, rng):
+    """--json prints one JSON document on stdout listing each input's kind, files and precision."""
+    nmap = normal_png(tmp_path / "pebbles.png", np.broadcast_to([0.0, 0.0, 1.0], (8, 8, 3)))
+    out = tmp_path / "out"
+    p = run_cli("bake", heights, nmap, "-o", out, "--json", "--quiet")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["ok"] is True
+    assert [(r["name"], r["kind"]) for r in doc["results"]] == [("rock", "height"), ("pebbles", "normal")]
+    for r in doc["results"]:
+        assert all(os.path.exists(t) for t in r["textures"]) and len(r["textures"]) == 4
+        assert os.path.exists(r["manifest"])
+        assert set(r["precision"]) == {"exr", "dds"}
+
+
+def test_quiet_is_silent(heights, tmp_path):
+    """--quiet: nothing at all on stderr or stdout."""
+    p = run_cli("bake", heights, "-o", tmp_path / "out", "--quiet")
+    assert (p.returncode, p.stdout, p.stderr) == (0, "", "")
+
+
+@pytest.mark.parametrize("args", [
+    ["bake", "x.png"],                                  # missing -o
+    ["bake", "x.png", "-o", "o", "--kind", "bump"],     # bad choice
+    ["bake", "x.png", "-o", "o", "--frobnicate"],       # unknown option
+    ["bake", "-o", "o"],                                # no input
+    ["bake", "a.png", "b.png", "-o", "o", "--name", "n"],  # --name with several inputs
+])
+def test_usage_errors_exit_2(args, tmp_path):
+    assert run_cli(*args).returncode == 2
+
+
+def test_info_on_every_output(heights, tmp_path):
+    """``leanbake info`` reads the EXR, the DDS and the manifest (text and --json)."""
+    out = tmp_path / "out"
+    run_cli("bake", heights, "-o", out, "-q", check=True)
+    for f, container in [("rock.lean1.exr", "exr"), ("rock.lean2.dds", "dds"), ("rock.lean.json", "manifest")]:
+        p = run_cli("info", out / f, "--json")
+        assert p.returncode == 0, p.stderr
+        doc = json.loads(p.stdout)
+        assert doc["container"] == container
+        if container != "manifest":
+            assert doc["mip_count"] == 5 and doc["level_sizes"][0] == [24, 20]
+        assert run_cli("info", out / f).returncode == 0
+    assert_one_line_error(run_cli("info", heights), "rock.png", "not a DDS, EXR or leanbake manifest")
+
+
+# --------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------
+
+def test_presets_select_containers_and_convention(heights, tmp_path):
+    """unreal: DDS only, -Y; godot: EXR only, +Y; explicit flags override the preset."""
+    run_cli("bake", heights, "-o", tmp_path / "ue", "--preset", "unreal", "-q", check=True)
+    run_cli("bake", heights, "-o", tmp_path / "gd", "--preset", "godot", "-q", check=True)
+    run_cli("bake", heights, "-o", tmp_path / "ov", "--preset", "unreal", "--format", "exr,dds",
+            "--normal-y", "gl", "-q", check=True)
+    docs = {d: json.loads((tmp_path / d / "rock.lean.json").read_text()) for d in ("ue", "gd", "ov")}
+    assert {t["container"] for t in docs["ue"]["textures"]} == {"dds"}
+    assert {t["container"] for t in docs["gd"]["textures"]} == {"exr"}
+    assert {t["container"] for t in docs["ov"]["textures"]} == {"exr", "dds"}
+    assert [docs[d]["conventions"]["normal_y"] for d in ("ue", "gd", "ov")] == ["dx", "gl", "gl"]
+    # -Y really flips B.y: unreal's B.y is the negative of the gl bake's
+    by_ue = decode_manifest(tmp_path / "ue" / "rock.lean.json")["dds"]["levels"][0][..., 4]
+    by_gl = decode_manifest(tmp_path / "ov" / "rock.lean.json")["dds"]["levels"][0][..., 4]
+    assert np.abs(by_ue + by_gl).max() <= 1e-4 < np.abs(by_gl).max()
+
+
+def test_preset_from_path_and_bad_presets(heights, tmp_path):
+    """A .toml path works; an unknown preset name or key is a one-line error."""
+    good = tmp_path / "mine.toml"
+    good.write_text('[bake]\nformats = ["exr"]\nexr_type = "float"\nedge = "clamp"\n')
+    run_cli("bake", heights, "-o", tmp_path / "o", "--preset", good, "-q", check=True)
+    doc = json.loads((tmp_path / "o" / "rock.lean.json").read_text())
+    assert [t["pixel_format"] for t in doc["textures"]] == [{"exr_type": "float"}] * 2
+    assert doc["conventions"]["edge"] == "clamp"
+    assert_one_line_error(run_cli("bake", heights, "-o", tmp_path / "o", "--preset", "quake"),
+                          "unknown preset 'quake'")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bake]\nsharpen = 3\n")
+    assert_one_line_error(run_cli("bake", heights, "-o", tmp_path / "o", "--preset", bad),
+                          "bad.toml", "unknown key(s) in [bake]: sharpen")
+
+
+# --------------------------------------------------------------------------
+# Bad input: one test each, one clear line naming the file and the problem
+# --------------------------------------------------------------------------
+
+def bake_fails(tmp_path, path, *fragments, extra=()):
+    out = tmp_path / "out"
+    p = run_cli("bake", path, "-o", out, *extra)
+    assert_one_line_error(p, str(path), *fragments)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_missing_file(tmp_path):
+    bake_fails(tmp_path, tmp_path / "nope.png", "no such file")
+
+
+def test_corrupt_file(tmp_path, rng):
+    bad = tmp_path / "junk.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + rng.integers(0, 256, 300, dtype=np.uint8).tobytes())
+    bake_fails(tmp_path, bad, "cannot read image")
+
+
+def test_unknown_format(tmp_path):
+    bad = tmp_path / "notes.png"
+    bad.write_text("just some text, not an image\n")
+    bake_fails(tmp_path, bad, "cannot read image")
+
+
+def test_truncated_png(tmp_path, rng):
+    """A real PNG cut in half: the pixel data ends early."""
+    full = height_png(tmp_path / "full.png", rng.random((64, 64))).read_bytes()
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(full[: len(full) // 2])
+    bake_fails(tmp_path, cut, "cannot read pixels")
+
+
+def _png(width, height):
+    """A PNG whose IHDR declares ``width`` x ``height`` (CRCs valid), 16-bit grey."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b""))
+
+
+def test_zero_size_image(tmp_path):
+    """OpenImageIO cannot write a 0x4 image, so this is a PNG whose header says width 0."""
+    zero = tmp_path / "zero.png"
+    zero.write_bytes(_png(0, 4))
+    bake_fails(tmp_path, zero, "IHDR")
+
+
+@pytest.mark.parametrize("ext", ["tif", "exr"])
+def test_five_channels(tmp_path, rng, ext):
+    path = write_image(tmp_path / f"five.{ext}", rng.random((4, 4, 5)).astype(np.float32))
+    bake_fails(tmp_path, path, "5 channels")
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_nan_and_inf_pixels(tmp_path, value):
+    h = np.zeros((6, 6), np.float32)
+    h[2, 3] = value
+    path = write_image(tmp_path / "bad.exr", h)
+    bake_fails(tmp_path, path, "1 pixel values are NaN or Inf")
+
+
+def test_normal_map_facing_away(tmp_path, rng):
+    """z <= 0 on most texels: not a tangent-space normal map (even with --max-clamped 1)."""
+    n = np.dstack([rng.uniform(-0.3, 0.3, (8, 8, 2)), -np.ones((8, 8, 1))])
+    n[:2, :, 2] = 1  # a quarter of the map is fine
+    path = write_image(tmp_path / "away.exr", n.astype(np.float32))
+    bake_fails(tmp_path, path, "n.z <= 0 at 48 of 64 texels", extra=("--max-clamped", "1"))
+
+
+def test_too_large(tmp_path):
+    path = write_image(tmp_path / "wide.png", np.zeros((1, 16385), np.uint8))
+    bake_fails(tmp_path, path, "16385x1", "16384")
+
+
+def test_output_dir_under_a_regular_file(heights, tmp_path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file, not a directory")
+    p = run_cli("bake", heights, "-o", blocker / "out")
+    assert_one_line_error(p, str(blocker / "out"), "cannot create output directory")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write into read-only directories")
+def test_output_dir_read_only(heights, tmp_path):
+    out = tmp_path / "ro"
+    out.mkdir()
+    out.chmod(0o555)
+    try:
+        assert_one_line_error(run_cli("bake", heights, "-o", out), str(out), "not writable")
+    finally:
+        out.chmod(0o755)
+
+
+# --------------------------------------------------------------------------
+# Nothing lost
+# --------------------------------------------------------------------------
+
+def test_failed_bake_keeps_earlier_outputs(heights, tmp_path):
+    """A later bake of bad data under the same name changes nothing and leaves no temp files."""
+    out = tmp_path / "out"
+    run_cli("bake", heights, "-o", out, "-q", check=True)
+    before = files_of(out)
+    nan = np.zeros((4, 4), np.float32)
+    nan[0, 0] = np.nan
+    bad = write_image(tmp_path / "rock.exr", nan)
+    assert run_cli("bake", bad, "-o", out).returncode == 1
+    assert files_of(out) == before
+    assert not temp_files(out)
+
+
+@pytest.mark.parametrize("target", ["exr", "dds"])
+def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypatch, target):
+    """A writer that dies after some files were staged: the earlier outputs are byte-identical
+    and every staged temporary file is gone."""
+    out = tmp_path / "out"
+    bake_mod.bake(heights, out, BakeOptions(height_scale=2.0))
+    before = files_of(out)
+    calls = []
+    real = {"exr": exr.write_exr, "dds": dds.write_dds}[target]
+
+    def dying(path, *a, **kw):
+        calls.append(path)
+        if len(calls) == 2:  # the second texture of this container
+            with open(path, "wb") as f:
+                f.write(b"partial")
+            raise OutputError(f"{path}: disk full (simulated)")
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(exr if target == "exr" else dds, f"write_{target}", dying)
+    with pytest.raises(OutputError, match="simulated"):
+        bake_mod.bake(heights, out, BakeOptions(height_scale=5.0))
+    assert len(calls) == 2
+    assert files_of(out) == before
+    assert not temp_files(out)
+
+
+def test_sigterm_during_bake_keeps_earlier_outputs(tmp_path, rng):
+    """SIGTERM to a running bake (a 1024^2 map) once it has staged a file: exit 130, the
+    earlier outputs of the same name are byte-identical and no temporary file remains."""
+    out = tmp_path / "out"
+    small = height_png(tmp_path / "small.png", rng.random((16, 16)))
+    run_cli("bake", small, "-o", out, "--name", "tex", "-q", check=True)
+    before = files_of(out)
+    big = height_png(tmp_path / "big.png", rng.random((1024, 1024)))
+    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(big), "-o", str(out),
+                             "--name", "tex", "-q"], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not temp_files(out) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert proc.poll() is None, "the bake finished before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert files_of(out) == before
+    assert not temp_files(out)

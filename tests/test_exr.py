@@ -1,0 +1,85 @@
+"""EXR outputs against the OpenEXR format: header read with the OpenEXR bindings,
+levels with OpenImageIO, level 0 cross-read by both; and the baked DDS read at the
+documented byte offsets agrees with the package reader and with the manifest."""
+
+from __future__ import annotations
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from conftest import height_png
+from leanbake import bake as bake_mod, dds, exr
+from leanbake.bake import BakeOptions
+from leanref import level_sizes, read_dds_raw, read_exr0_openexr, read_exr_levels_oiio
+
+
+@pytest.fixture
+def baked(tmp_path, rng, request):
+    """Bake a random w x h height map with the requested options; return (outdir, doc)."""
+    (w, h), opts = request.param
+    src = height_png(tmp_path / "h.png", rng.random((h, w)))
+    doc = bake_mod.bake(src, tmp_path / "out", BakeOptions(height_scale=2.0, **opts))
+    return tmp_path / "out", doc
+
+
+SIZE_CASES = [(16, 16), (64, 4), (15, 17), (1, 9), (9, 1), (1, 1), (100, 37)]
+
+
+@pytest.mark.parametrize("baked", [(s, {"exr_type": t}) for s in SIZE_CASES for t in ("half", "float")],
+                         indirect=True, ids=lambda p: f"{p[0][0]}x{p[0][1]}-{p[1]['exr_type']}")
+def test_exr_header_levels_and_level0(baked):
+    """Tiled MIPMAP_LEVELS ROUND_DOWN, ZIP, RGBA, the full chain of max(1, d//2) sizes, and
+    level 0 identical through the OpenEXR bindings and OpenImageIO."""
+    outdir, doc = baked
+    w, h = doc["source"]["width"], doc["source"]["height"]
+    pixel = {"half": np.float16, "float": np.float32}[doc["options"]["exr_type"]]
+    for role in ("lean1", "lean2"):
+        path = outdir / f"h.{role}.exr"
+        header, level0 = read_exr0_openexr(path)
+        assert header["type"] == OpenEXR.tiledimage
+        assert header["compression"] == OpenEXR.ZIP_COMPRESSION
+        tiles = header["tiles"]
+        assert tiles.mode == OpenEXR.MIPMAP_LEVELS
+        assert tiles.roundingMode == OpenEXR.ROUND_DOWN
+        assert sorted(c.name for c in header["channels"]) == ["A", "B", "G", "R"]
+        assert level0.dtype == pixel and level0.shape == (h, w, 4)
+
+        levels = read_exr_levels_oiio(path)
+        assert [(lv.shape[1], lv.shape[0]) for lv in levels] == level_sizes(w, h)
+        assert len(levels) == int(np.floor(np.log2(max(w, h)))) + 1
+        assert all(lv.dtype == pixel for lv in levels)
+        assert np.array_equal(levels[0], level0)
+        ours = exr.read_exr(path)
+        assert all(np.array_equal(a, b) for a, b in zip(ours.levels, levels))
+        assert (ours.tiled, ours.compression, ours.rounding) == (True, "zip", "down")
+
+
+@pytest.mark.parametrize("baked", [((15, 17), {"dds_format": f}) for f in ("unorm16", "snorm16", "float16")],
+                         indirect=True, ids=lambda p: p[1]["dds_format"])
+def test_baked_dds_by_offset_matches_reader_and_manifest(baked):
+    """The baked DDS parsed at the documented offsets: DXGI number of --dds-format, the full
+    mip chain with nothing trailing, and the same texels as leanbake's reader."""
+    outdir, doc = baked
+    dxgi = {"unorm16": 11, "snorm16": 13, "float16": 10}[doc["options"]["dds_format"]]
+    for tex in (t for t in doc["textures"] if t["container"] == "dds"):
+        hdr, levels = read_dds_raw(outdir / tex["path"])
+        assert (hdr["magic"], hdr["fourcc"], hdr["dxgi"], hdr["dimension"]) == (b"DDS ", b"DX10", dxgi, 3)
+        assert (hdr["width"], hdr["height"], hdr["mips"]) == (15, 17, 5) == (tex["width"], tex["height"],
+                                                                           tex["levels"])
+        assert hdr["trailing_bytes"] == 0
+        assert tex["pixel_format"]["dxgi_format"] == dxgi
+        ours = dds.read_dds(outdir / tex["path"])
+        assert all(np.array_equal(a, b) for a, b in zip(ours.levels, levels))
+
+
+def test_exr_roundtrip_is_exact(tmp_path, rng):
+    """write_exr stores half/float values bit for bit, at every level, with RGBA names."""
+    for pixel, dt in (("half", np.float16), ("float", np.float32)):
+        levels = [rng.standard_normal((h, w, 4)).astype(dt) for w, h in level_sizes(13, 6)]
+        path = str(tmp_path / f"x_{pixel}.exr")
+        exr.write_exr(path, levels, ("R", "G", "B", "A"), pixel)
+        back = read_exr_levels_oiio(path)
+        assert len(back) == len(levels)
+        assert all(np.array_equal(a, b) for a, b in zip(levels, back))
+        assert np.array_equal(read_exr0_openexr(path)[1], levels[0])

@@ -1,0 +1,135 @@
+"""Input decoding against the documented rules: unorm 2c-1, float as is, 2-channel z
+reconstruction, renormalization, n.z clamping and its counts, the Y conventions, exact
+16-bit reading, and ``--kind auto``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import write_image
+from leanbake import bake as bake_mod, inputs
+from leanbake.bake import BakeOptions
+from leanbake.errors import BadInput
+
+NZ_MIN = 0.01  # the documented n.z clamp
+
+
+def slopes_of(path, **kw) -> inputs.Slopes:
+    img = inputs.read_image(path)
+    return inputs.source_slopes(img, inputs.detect_kind(img, kw.pop("kind", "auto")), **kw)
+
+
+def unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def test_integer_inputs_read_exactly(tmp_path):
+    """uint8 / uint16 read as c / (2^bits - 1) exactly in float64 (no float32 detour)."""
+    k16 = np.arange(0, 65536, 61, dtype=np.uint16)[:1000].reshape(20, 50)
+    img = inputs.read_image(write_image(tmp_path / "a.png", k16))
+    assert img.pixel_type == "uint16" and img.unorm
+    assert np.array_equal(img.pixels[..., 0], k16 / 65535.0)
+    k8 = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    img = inputs.read_image(write_image(tmp_path / "b.png", k8))
+    assert np.array_equal(img.pixels[..., 0], k8 / 255.0)
+
+
+def test_unorm_normals_decode_as_2c_minus_1_and_renormalize(tmp_path, rng):
+    """8-bit RGB: n = normalize(2 c / 255 - 1); slopes n.x / n.z, n.y / n.z."""
+    c = rng.integers(0, 256, (6, 7, 3)).astype(np.uint8)
+    c[..., 2] = rng.integers(200, 256, (6, 7))
+    s = slopes_of(write_image(tmp_path / "n.png", c))
+    v = 2 * c.astype(np.float64) / 255 - 1
+    assert s.kind == "normal"
+    assert np.allclose(s.b, v[..., :2] / v[..., 2:3], rtol=1e-12, atol=1e-15)
+    n, _ = inputs.decode_normals(inputs.read_image(tmp_path / "n.png"))
+    assert np.allclose(n, unit(v), atol=1e-15)
+
+
+def test_float_normals_are_taken_as_is(tmp_path, rng):
+    """Float data is not remapped (no 2c-1), only renormalized: a length-3 normal is fine."""
+    v = np.dstack([rng.uniform(-0.5, 0.5, (4, 5, 2)), np.ones((4, 5, 1))]) * 3.0
+    path = write_image(tmp_path / "n.exr", v.astype(np.float32))
+    s = slopes_of(path)
+    v32 = v.astype(np.float32).astype(np.float64)
+    assert np.allclose(s.b, v32[..., :2] / v32[..., 2:3], rtol=1e-12)
+    n, invalid = inputs.decode_normals(inputs.read_image(path))
+    assert np.allclose(np.linalg.norm(n, axis=-1), 1.0) and not invalid.any()
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_two_channel_normals_reconstruct_z(tmp_path, dtype):
+    """RG (BC5-style) maps: z = sqrt(1 - x^2 - y^2), so b = (x, y) / z."""
+    xy = np.array([[[0.6, 0.0], [0.0, -0.6], [0.3, 0.4], [0.0, 0.0]]])
+    data = np.rint((xy * 0.5 + 0.5) * 255).astype(np.uint8) if dtype == np.uint8 else xy.astype(np.float32)
+    s = slopes_of(write_image(tmp_path / f"rg_{dtype.__name__}.tif", data))
+    dec = 2 * data.astype(np.float64) / 255 - 1 if dtype == np.uint8 else data.astype(np.float64)
+    z = np.sqrt(1 - (dec**2).sum(-1, keepdims=True))
+    assert s.kind == "normal"
+    assert np.allclose(s.b, dec / z, rtol=1e-9, atol=1e-12)
+
+
+def test_steep_normals_are_clamped_and_counted(tmp_path):
+    """n.z < 0.01 is clamped to 0.01 (|b| <= sqrt(1 - 0.01^2) / 0.01) and counted; n.z <= 0
+    counts as invalid too; the bake fails above --max-clamped."""
+    v = np.zeros((2, 4, 3), np.float32)
+    v[..., 2] = 1
+    v[0, 0] = (1, 0, 0.001)   # steep: clamped
+    v[0, 1] = (0, 1, -0.5)    # below the horizon: invalid and clamped
+    v[0, 2] = (0.5, 0, 0.5)   # slope 1: untouched
+    path = write_image(tmp_path / "steep.exr", v)
+    s = slopes_of(path)
+    limit = np.sqrt(1 - NZ_MIN**2) / NZ_MIN
+    assert (s.clamped, s.invalid) == (2, 1)
+    assert np.hypot(*s.b[0, 0]) == pytest.approx(limit)
+    assert s.b[0, 0, 0] > 0 and s.b[0, 1, 1] > 0  # direction kept
+    assert np.hypot(*s.b[0, 1]) == pytest.approx(limit)
+    assert s.b[0, 2] == pytest.approx([1, 0])
+    with pytest.raises(BadInput, match=r"steep.exr: 2 of 8 texels .* clamped"):
+        bake_mod.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.1))
+    doc = bake_mod.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.25))
+    assert (doc["stats"]["clamped_texels"], doc["stats"]["invalid_texels"]) == (2, 1)
+
+
+def test_normal_y_conventions(tmp_path):
+    """A normal with green up (+y in gl) has b.y > 0 read as gl, b.y < 0 read as dx; and
+    --input-normal-y gl with --normal-y dx flips it into the dx frame."""
+    c = np.full((2, 2, 3), 128, np.uint8)
+    c[..., 1], c[..., 2] = 200, 230
+    path = write_image(tmp_path / "up.png", c)
+    gl = slopes_of(path, normal_y="gl").b[..., 1]
+    dx = slopes_of(path, normal_y="dx").b[..., 1]
+    conv = slopes_of(path, normal_y="dx", input_normal_y="gl").b[..., 1]
+    assert np.all(gl > 0)
+    assert np.array_equal(dx, gl)  # read as dx already: stored as is
+    assert np.array_equal(conv, -gl)
+
+
+@pytest.mark.parametrize("name,pixels,expected", [
+    ("grey1", np.full((3, 3), 7, np.uint8), "height"),
+    ("greyrgb", np.repeat(np.arange(9, dtype=np.uint8).reshape(3, 3, 1), 3, axis=2), "height"),
+    ("greyrgba", np.dstack([np.repeat(np.arange(9, dtype=np.uint8).reshape(3, 3, 1), 3, 2),
+                            np.full((3, 3, 1), 255, np.uint8)]), "height"),
+    ("rgb", np.dstack([np.full((3, 3), 128), np.full((3, 3), 130), np.full((3, 3), 255)]).astype(np.uint8),
+     "normal"),
+    ("rgba", np.dstack([np.full((3, 3), 128), np.full((3, 3), 120), np.full((3, 3), 255),
+                        np.full((3, 3), 255)]).astype(np.uint8), "normal"),
+    ("rg", np.full((3, 3, 2), 128, np.uint8), "normal"),
+])
+def test_kind_auto(tmp_path, name, pixels, expected):
+    """auto: 1 channel or RGB(A) with R == G == B is a height map; other 2-4 channels normals."""
+    img = inputs.read_image(write_image(tmp_path / f"{name}.tif", pixels))
+    assert inputs.detect_kind(img, "auto") == expected
+
+
+def test_kind_forced_and_impossible(tmp_path):
+    """--kind overrides auto; a 1-channel normal map or a 2-channel height map is an error."""
+    grey = inputs.read_image(write_image(tmp_path / "g.png", np.full((2, 2, 3), 9, np.uint8)))
+    assert inputs.detect_kind(grey, "normal") == "normal"
+    one = inputs.read_image(write_image(tmp_path / "one.png", np.zeros((2, 2), np.uint8)))
+    with pytest.raises(BadInput, match="one.png: a 1-channel image cannot be a normal map"):
+        inputs.detect_kind(one, "normal")
+    rg = inputs.read_image(write_image(tmp_path / "rg.tif", np.zeros((2, 2, 2), np.uint8)))
+    with pytest.raises(BadInput, match="rg.tif: a 2-channel image cannot be a height map"):
+        inputs.detect_kind(rg, "height")
