@@ -130,11 +130,15 @@ def _channel_max(a: np.ndarray) -> np.ndarray:
     return a.max(axis=tuple(range(a.ndim - 1))) if a.ndim > 1 else a
 
 
+ROWS_PER_CHUNK = 256  # bounds the float64 temporaries of one encode to a few MB per row of 4096
+
+
 def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bool = True) -> EncodedTexture:
     """Quantize a float64 mip chain (list of (h, w, C)) with ``encoding``.
 
-    ``keep_decoded=False`` saves memory: ``decoded`` is then left empty (the
-    actual errors are still measured).
+    Works in chunks of rows to keep temporaries small.  ``keep_decoded=False``
+    saves memory: ``decoded`` is then left empty (the actual errors are still
+    measured).
     """
     scale, offset = encoding.choose_range(levels)
     stored, decoded = [], []
@@ -142,14 +146,19 @@ def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bo
     error = np.zeros(channels)
     max_abs = np.zeros(channels)
     for lv in levels:
-        q = encoding.quantize(lv, scale, offset)
-        d = encoding.decode(q, scale, offset)
+        q = np.empty(lv.shape, encoding.dtype)
+        d_level = np.empty(lv.shape) if keep_decoded else None
+        for r0 in range(0, lv.shape[0], ROWS_PER_CHUNK):
+            block = lv[r0:r0 + ROWS_PER_CHUNK]
+            q[r0:r0 + ROWS_PER_CHUNK] = encoding.quantize(block, scale, offset)
+            d = encoding.decode(q[r0:r0 + ROWS_PER_CHUNK], scale, offset)
+            if d_level is not None:
+                d_level[r0:r0 + ROWS_PER_CHUNK] = d
+            max_abs = np.maximum(max_abs, _channel_max(np.abs(block)))
+            d -= block
+            error = np.maximum(error, _channel_max(np.abs(d, out=d)))
         stored.append(q)
-        max_abs = np.maximum(max_abs, _channel_max(np.abs(lv)))
-        d -= lv
-        error = np.maximum(error, _channel_max(np.abs(d, out=d)))
-        if keep_decoded:
-            d += lv
-            decoded.append(d)
+        if d_level is not None:
+            decoded.append(d_level)
     bound = encoding.error_bound(max_abs, scale, offset)
     return EncodedTexture(encoding, stored, decoded, scale, offset, bound, error)

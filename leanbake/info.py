@@ -21,7 +21,8 @@ def describe_file(path) -> dict:
     if head is None:
         raise BadInput(f"{path}: no such file")
     if head == b"DDS ":
-        return {"file": str(path), "container": "dds", **dds.describe(dds.read_dds(path))}
+        # "container" is "dds" like the manifest's (dds.describe says "DDS (DX10)").
+        return {"file": str(path), **dds.describe(dds.read_dds(path)), "container": "dds"}
     if head == EXR_MAGIC:
         img = exr.read_exr(path, read_pixels=False)
         return {"file": str(path), "container": "exr", "pixel_type": img.pixel_type,

@@ -28,7 +28,7 @@ class Progress:
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def _prefix(self) -> str:
-        count = f"[{self.done}/{self.total}] " if self.total else ""
+        count = f"[{min(self.done + 1, self.total)}/{self.total}] " if self.total else ""
         return f"leanbake {time.monotonic() - self.start:6.1f}s {count}"
 
     def step(self, text: str) -> None:

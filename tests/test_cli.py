@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -23,6 +24,9 @@ from leanbake.errors import OutputError
 from leanref import decode_manifest
 
 
+PROGRESS = re.compile(r"^leanbake +\d+\.\ds ")
+
+
 @pytest.fixture
 def heights(tmp_path, rng):
     return height_png(tmp_path / "rock.png", rng.random((20, 24)))
@@ -38,9 +42,12 @@ def temp_files(d):
 
 
 def assert_one_line_error(p, *fragments):
-    """Exit 1, a single 'leanbake: error:' line on stderr naming every fragment, no traceback."""
+    """Exit 1, a single 'leanbake: error:' line on stderr naming every fragment, no traceback.
+
+    Progress lines ("leanbake   0.0s ...") may precede it; nothing else may appear.
+    """
     assert p.returncode == 1, p.stderr
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not PROGRESS.match(ln)]
     assert "Traceback" not in p.stderr
     assert len(lines) == 1, lines
     assert lines[0].startswith("leanbake: error: ")

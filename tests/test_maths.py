@@ -1,0 +1,101 @@
+"""The maths module against the formulas: slopes and their sign conventions, the exact-area
+box filter for any size (hypothesis over sizes), non-negative tent weights, clamping and
+the PSD measure, each checked against :mod:`leanref` or a closed form."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from leanbake import maths
+from leanref import level_sizes, min_eigenvalue, ref_levels, ref_moments, ref_slopes, sigma
+
+sizes = st.tuples(st.integers(1, 40), st.integers(1, 40))
+
+
+@settings(max_examples=40, deadline=None)
+@given(sizes, st.integers(0, 2**32 - 1))
+def test_box_chain_is_exact_area_average_for_any_size(size, seed):
+    """mip_chain(box) = box average of level 0 onto every ROUND_DOWN size (w, h up to 40)."""
+    w, h = size
+    a = np.random.default_rng(seed).standard_normal((h, w, 3))
+    got = maths.mip_chain(a, mip_filter="box")
+    want = ref_levels(a)
+    assert [g.shape for g in got] == [x.shape for x in want]
+    for g, x in zip(got, want):
+        np.testing.assert_allclose(g, x, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("w,h", [(1, 1), (1, 7), (7, 1), (16, 16), (15, 17), (100, 3)])
+def test_level_sizes(w, h):
+    assert maths.level_sizes(w, h) == level_sizes(w, h)
+    assert len(maths.level_sizes(w, h)) == int(np.floor(np.log2(max(w, h)))) + 1
+
+
+@pytest.mark.parametrize("edge", ["wrap", "clamp"])
+@settings(max_examples=15, deadline=None)
+@given(sizes, st.integers(0, 2**32 - 1))
+def test_tent_weights_are_non_negative_and_preserve_constants(edge, size, seed):
+    """The tent filter never produces values outside the input range (non-negative weights
+    summing to 1) and keeps Sigma PSD."""
+    w, h = size
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((h, w, 1))
+    for lv in maths.mip_chain(a, mip_filter="tent", edge=edge)[1:]:
+        assert lv.min() >= a.min() - 1e-12 and lv.max() <= a.max() + 1e-12
+    b = rng.standard_normal((h, w, 2))
+    for lv in maths.mip_chain(maths.base_moments(b), mip_filter="tent", edge=edge):
+        assert np.all(min_eigenvalue(sigma(lv)) >= -1e-12)
+    ones = maths.mip_chain(np.ones((h, w, 1)), mip_filter="tent", edge=edge)
+    assert all(np.allclose(lv, 1.0) for lv in ones)
+
+
+@pytest.mark.parametrize("slope_filter", ["central", "sobel"])
+@pytest.mark.parametrize("edge", ["wrap", "clamp"])
+@pytest.mark.parametrize("normal_y", ["gl", "dx"])
+def test_slopes_from_height_match_reference(slope_filter, edge, normal_y, rng):
+    h = rng.random((9, 11))
+    got = maths.slopes_from_height(h, 2.5, edge=edge, slope_filter=slope_filter, normal_y=normal_y)
+    np.testing.assert_allclose(got, ref_slopes(h, 2.5, edge, slope_filter, normal_y), atol=1e-14)
+
+
+def test_slope_sign_convention():
+    """A height rising to the right has b.x < 0; rising toward the top of the image (row 0)
+    has b.y < 0 in gl (y up) and b.y > 0 in dx (y down); n = normalize(b, 1)."""
+    r, c = np.mgrid[0:5, 0:5].astype(float)
+    right = maths.slopes_from_height(c, edge="clamp")[2, 2]
+    assert right == pytest.approx([-1, 0])
+    up = -r  # higher at row 0
+    assert maths.slopes_from_height(up, edge="clamp", normal_y="gl")[2, 2] == pytest.approx([0, -1])
+    assert maths.slopes_from_height(up, edge="clamp", normal_y="dx")[2, 2] == pytest.approx([0, 1])
+    n = maths.normals_from_slopes(np.array([[[-1.0, 0.0]]]))[0, 0]
+    assert n == pytest.approx([-1 / np.sqrt(2), 0, 1 / np.sqrt(2)])
+
+
+def test_base_moments_layout(rng):
+    b = rng.standard_normal((3, 4, 2))
+    np.testing.assert_allclose(maths.base_moments(b), ref_moments(b), atol=1e-15)
+    assert maths.CHANNELS == ("N.x", "N.y", "N.z", "B.x", "B.y", "M.xx", "M.xy", "M.yy")
+
+
+def test_clamp_slopes_limits_length_and_counts(rng):
+    b = rng.standard_normal((10, 10, 2)) * 60
+    out, count = maths.clamp_slopes(b)
+    length = np.hypot(b[..., 0], b[..., 1])
+    assert count == int((length > maths.MAX_SLOPE).sum()) > 0
+    assert np.hypot(out[..., 0], out[..., 1]).max() <= maths.MAX_SLOPE * (1 + 1e-15)
+    keep = length <= maths.MAX_SLOPE
+    assert np.array_equal(out[keep], b[keep])
+    # clamped slopes keep their direction, and correspond to n.z = NZ_MIN
+    over = ~keep
+    np.testing.assert_allclose(out[over] / np.hypot(*out[over].T)[:, None],
+                               b[over] / length[over][:, None], atol=1e-12)
+    assert maths.normals_from_slopes(out)[over][:, 2] == pytest.approx(maths.NZ_MIN)
+
+
+def test_psd_violation_is_minus_the_smallest_eigenvalue(rng):
+    s = rng.standard_normal((200, 3))
+    np.testing.assert_allclose(maths.psd_violation(s), np.maximum(0, -min_eigenvalue(s)), atol=1e-12)
+    # a negative Sigma.xy is legitimate
+    assert maths.psd_violation(np.array([1.0, -0.9, 1.0])) == 0

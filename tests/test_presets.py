@@ -1,0 +1,47 @@
+"""Presets: the shipped files, their precedence (defaults < preset < explicit flags), and the
+extra keys (shininess) handed back to the caller."""
+
+from __future__ import annotations
+
+import pytest
+
+from leanbake import presets
+from leanbake.bake import BakeOptions
+from leanbake.errors import BadInput
+
+
+def test_shipped_presets():
+    """default, unreal (DDS, -Y), unity (DDS, +Y) and godot (EXR, +Y) all load."""
+    assert {"default", "unreal", "unity", "godot"} <= set(presets.available())
+    expect = {"unreal": (("dds",), "dx"), "unity": (("dds",), "gl"), "godot": (("exr",), "gl"),
+              "default": (("exr", "dds"), "gl")}
+    for name, (formats, normal_y) in expect.items():
+        opts, extra = presets.resolve(name, {})
+        assert (opts.formats, opts.normal_y, extra) == (formats, normal_y, {}), name
+
+
+def test_default_preset_matches_the_library_defaults():
+    """The default preset changes nothing: a bake with it equals BakeOptions()."""
+    assert presets.resolve("default", {})[0] == BakeOptions()
+
+
+def test_flags_override_preset_and_extras_are_returned(tmp_path):
+    """Explicit values beat the preset; shininess comes back as an extra, not an option."""
+    p = tmp_path / "p.toml"
+    p.write_text('[bake]\nformats = ["dds"]\nnormal_y = "dx"\nheight_scale = 4.0\nshininess = 2000\n')
+    opts, extra = presets.resolve(str(p), {"normal_y": "gl"})
+    assert (opts.formats, opts.normal_y, opts.height_scale) == (("dds",), "gl", 4.0)
+    assert extra == {"shininess": 2000}
+    opts, extra = presets.resolve(str(p), {"shininess": 10.0})
+    assert extra == {"shininess": 10.0}
+
+
+def test_bad_preset_values(tmp_path):
+    """Invalid values and TOML are one clear BadInput naming the problem."""
+    p = tmp_path / "bad.toml"
+    p.write_text('[bake]\nedge = "mirror"\n')
+    with pytest.raises(BadInput, match="edge = 'mirror'"):
+        presets.resolve(str(p), {})
+    p.write_text("[bake\n")
+    with pytest.raises(BadInput, match="bad.toml: invalid TOML"):
+        presets.resolve(str(p), {})
