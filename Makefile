@@ -17,11 +17,13 @@ $(TSTAMP): $(STAMP) pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,report]'
 	touch $@
 
+# Incremental: a second `make bake` rebuilds nothing and says so.
 bake: $(STAMP)
-	$(PY) -m leanbake bake sample_assets/rock_height.png --height-scale 8 -o build
-	$(PY) -m leanbake bake sample_assets/pebbles_normal.png -o build
-	$(PY) -m leanbake bake sample_assets/water_a_height.png --height-scale 16 -o build
-	$(PY) -m leanbake bake sample_assets/water_b_height.png --height-scale 5 -o build
+	$(PY) -m leanbake build sample_assets/scene.toml -o build
+
+# Depends on bake, so `make -j bake check` never checks a half-built build/.
+check: bake
+	$(PY) -m leanbake check build --scene sample_assets/scene.toml
 
 test: $(TSTAMP)
 	$(PY) -m pytest

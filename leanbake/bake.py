@@ -241,6 +241,77 @@ def lean_precision(b_max: float, coded: dict[str, EncodedTexture]) -> dict:
             "max_safe_shininess": (1.0 / actual) if actual > 0 else None}
 
 
+#: Every encoding a LEAN pair can be stored in, as named in messages -> encoding.
+ENCODING_LABELS = {"EXR half": "half", "DDS float16": "half", "DDS unorm16": "unorm16",
+                   "DDS snorm16": "snorm16", "EXR float": "float"}
+
+
+def written_labels(options: BakeOptions) -> list[str]:
+    """The ENCODING_LABELS of the containers ``options`` writes."""
+    return ([f"EXR {options.exr_type}"] if "exr" in options.formats else []) + \
+           ([f"DDS {options.dds_format}"] if "dds" in options.formats else [])
+
+
+def safe_shininess(roles: dict[str, list[np.ndarray]], b_max: float) -> dict[str, float | None]:
+    """``max_safe_shininess`` of a LEAN pair in every encoding, quantized in memory (no files).
+
+    ``roles``: lean1/lean2 float64 mip chains; ``b_max``: the largest |B.x|, |B.y|.
+    Returns ENCODING_LABELS label -> 1/eps_V (None: no quantization error at all).
+    """
+    per_encoding = {}
+    for enc in dict.fromkeys(ENCODING_LABELS.values()):
+        coded = {role: encode_levels(levels, ENCODINGS[enc], keep_decoded=False)
+                 for role, levels in roles.items()}
+        per_encoding[enc] = lean_precision(b_max, coded)["max_safe_shininess"]
+    return {label: per_encoding[enc] for label, enc in ENCODING_LABELS.items()}
+
+
+def format_shininess(s: float | None) -> str:
+    """A safe limit for messages, rounded *down* to 2 significant digits: 690, 27,000, 10⁸."""
+    if s is None:
+        return "any s"
+    e = int(np.floor(np.log10(s)))
+    if s < 1e6:
+        step = 10.0 ** max(e - 1, -3)
+        v = np.floor(s / step) * step
+        return f"{v:,.0f}" if v >= 10 else f"{v:g}"
+    m = np.floor(s / 10.0**e * 10) / 10
+    sup = str(e).translate(str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹"))
+    return f"10{sup}" if m == 1 else f"{m:g}·10{sup}"
+
+
+def shininess_message(shininess: float, table: dict[str, float | None], unsafe: list[str]) -> str:
+    """One line: which written encodings cannot hold ``shininess``, what each encoding holds."""
+    def key(label):
+        return np.inf if table[label] is None else table[label]
+    holds = "; ".join(f"{label} holds s ≤ {format_shininess(table[label])}"
+                      + (" for this map" if i == 0 else "")
+                      for i, label in enumerate(sorted(table, key=key)))
+    enough = [label for label in sorted(table, key=key) if key(label) >= shininess]
+    return (f"shininess {shininess:g} is above the safe limit of {', '.join(unsafe)}: {holds}"
+            + (f"; {', '.join(enough)} would hold it" if enough else "; no encoding holds it"))
+
+
+def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options: BakeOptions,
+                    shininess: float, allow_unsafe: bool, where: str) -> dict:
+    """The manifest's ``shininess`` record for a requested shading exponent.
+
+    Fails (BadInput) when ``shininess`` exceeds the max safe shininess of any
+    encoding that ``options`` writes, unless ``allow_unsafe``; the record's
+    ``unsafe`` list then names them (the caller warns).
+    """
+    if not (shininess > 0 and np.isfinite(shininess)):
+        raise BadInput(f"shininess = {shininess}; must be a positive number")
+    table = safe_shininess(roles, b_max)
+    unsafe = [label for label in written_labels(options)
+              if table[label] is not None and table[label] < shininess]
+    if unsafe and not allow_unsafe:
+        raise BadInput(f"{where}: {shininess_message(shininess, table, unsafe)}; "
+                       "choose another encoding or pass --allow-unsafe")
+    return {"requested": float(shininess), "allow_unsafe": bool(allow_unsafe),
+            "max_safe": table, "unsafe": unsafe}
+
+
 def default_name(path) -> str:
     """Output base name of an input: its file name without extension."""
     return Path(path).name.split(".")[0] or "texture"
@@ -251,12 +322,16 @@ def manifest_path(outdir, name: str) -> Path:
 
 
 def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
-         progress: Progress | None = None, build: dict | None = None) -> dict:
+         progress: Progress | None = None, build: dict | None = None,
+         shininess: float | None = None, allow_unsafe: bool = False) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
     Nothing in ``outdir`` changes unless every output was written completely.
     ``build``: an optional record (e.g. a scene build's key) stored as the
-    manifest's ``build`` entry.
+    manifest's ``build`` entry.  ``shininess``: the shading exponent the map
+    is meant for; above the max safe shininess of a written encoding the bake
+    fails before writing anything, unless ``allow_unsafe`` (see
+    :func:`check_shininess`; the manifest's ``shininess`` entry records it).
     """
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
@@ -266,6 +341,8 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = {role: lean_levels(src.slopes.b, options, channels) for role, channels in LEAN_LAYOUT.items()}
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
+    shading = None if shininess is None else check_shininess(
+        roles, b_max, options, shininess, allow_unsafe, str(source))
     with OutputSet() as out:
         written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
         doc = {
@@ -277,6 +354,7 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
                       "invalid_texels": src.slopes.invalid},
             "textures": written.records,
             "precision": {c: lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+            **({"shininess": shading} if shading is not None else {}),
         }
         manifest.validate(doc, str(manifest_path(outdir, name)))
         out.write_text(manifest_path(outdir, name), manifest.dumps(doc))

@@ -106,6 +106,70 @@ def bench_bake(workdir: Path, rounds: int) -> None:
     print("  (leanbake: EXR half pair + DDS unorm16 pair + manifest; maketx: one 6-channel half EXR)")
 
 
+def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
+    """Time the reference shader on one megapixel and ``leanbake report`` on the benchmark map.
+
+    In-process (numpy); prints each stage's seconds so it is clear where the time goes.
+    """
+    from leanbake import bake as bake_mod, evaluate, report, shading
+    from leanbake.bake import BakeOptions
+    from leanbake.progress import Progress
+
+    n = 1 << 20
+    rng = np.random.default_rng(3)
+    B = rng.normal(0, 0.3, (n, 2))
+    A = rng.normal(0, 0.2, (n, 2, 2))
+    cov = np.einsum("nij,nkj->nik", A, A)
+    M = np.stack([cov[:, 0, 0] + B[:, 0] ** 2, cov[:, 0, 1] + B[:, 0] * B[:, 1],
+                  cov[:, 1, 1] + B[:, 1] ** 2], axis=-1)
+    l = shading.normalize(np.concatenate([rng.normal(0, 0.3, (n, 2)), np.ones((n, 1))], axis=1))
+    v = shading.normalize(np.concatenate([rng.normal(0, 0.3, (n, 2)), np.ones((n, 1))], axis=1))
+    stages = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        stages[name] = time.perf_counter() - t0
+        return out
+
+    center, sigma = timed("moments -> (B, Sigma)", lambda: shading.lean_lobe(B, M))
+    h = timed("half-vector", lambda: shading.half_vector(l, v))
+    timed("eigen-decomposition of Sigma", lambda: shading.eigen2(sigma))
+    timed("log D (log_ndf, incl. eigen)", lambda: shading.log_ndf(h, center, sigma, shininess))
+    timed("specular D/(4 l.z v.z)", lambda: shading.specular(l, v, center, sigma, shininess))
+    timed("specular + Schlick F + Smith G", lambda: shading.specular(l, v, center, sigma, shininess,
+                                                                  f0=0.04, shadowing=True))
+    print()
+    print(f"reference LEAN shading of 1 megapixel ({n} texel/half-vector pairs), s = {shininess:g}:")
+    for k, t in stages.items():
+        print(f"  {k:34s} {t * 1e3:8.1f} ms")
+
+    src_path = make_height_map(workdir / "bench_height.png")
+    options = BakeOptions(height_scale=64.0, max_clamped=1.0)
+    t0 = time.perf_counter()
+    src = bake_mod.load_source(src_path, options, workdir)
+    load_s = time.perf_counter() - t0
+    surface = evaluate.Surface("bench", src.slopes.b)
+    t0 = time.perf_counter()
+    doc = report.run([surface], [shininess], options, progress=Progress(quiet=True))
+    total = time.perf_counter() - t0
+    tm = doc["surfaces"][0]["timings_s"]
+    accounted = sum(tm.values())
+    print()
+    print(f"leanbake report on the {SIZE}x{SIZE} map, s = {shininess:g}, 5 techniques x 4 encodings "
+          f"(defaults: 256 texels/level, 48 half-vectors): {total:.1f} s (+ {load_s:.1f} s reading)")
+    for k, label in (("footprints_s", "footprint weights"), ("truth_s", "ground truth (mixtures)"),
+                     ("bake_s", "technique bakes (float64 mips)"), ("encode_s", "quantize + decode"),
+                     ("shade_s", "shading + metrics")):
+        print(f"  {label:34s} {tm[k]:8.2f} s")
+    print(f"  {'shading-time measurement, other':34s} {total - accounted:8.2f} s")
+    lean = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "lean"
+                and r["encoding"] == "exr-half")
+    plain = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "plain"
+                 and r["encoding"] == "exr-half")
+    print(f"  coarse lobe error, EXR half: LEAN {lean['lobe_coarse']:.3f}, plain {plain['lobe_coarse']:.3f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3, help="runs of each tool (at least 3)")
@@ -114,6 +178,7 @@ def main(argv: list[str] | None = None) -> None:
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     bench_bake(workdir, max(3, args.rounds))
+    bench_report(workdir)
 
 
 if __name__ == "__main__":

@@ -211,8 +211,8 @@ def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:
 
 
 def _check_plan(scene_path, outdir: Path, found: set[str], report: Report) -> None:
-    from leanbake import build as b  # the planner needs the cache in the scene manifest
-    p = b.make_plan(scene_path, outdir)
+    b = build_mod
+    p = b.make_plan(scene_path, outdir)  # reuses the measurements cached in the scene manifest
     planned = {j.manifest: j for j in p.jobs}
     for m, job in planned.items():
         if m not in found:

@@ -30,12 +30,18 @@ def main():
 @click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--name", help="Output base name (one input only) [the input's file name].")
 @bake_options
+@click.option("--shininess", type=float, metavar="S",
+              help="Shading exponent the map is for: fail if a written encoding cannot hold it "
+                   "(max safe shininess, see the manifest's precision) [the preset's, else none].")
+@click.option("--allow-unsafe", is_flag=True, help="With --shininess: warn instead of failing.")
 @quiet_option
 @json_option
 @user_errors
-def bake(inputs, outdir, name, quiet, as_json, **kwargs):
+def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs):
     """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
-    options, _extra = resolve_options(kwargs)
+    options, extra = resolve_options(kwargs)
+    if shininess is None:
+        shininess = extra.get("shininess")
     if name and len(inputs) > 1:
         raise click.UsageError("--name needs a single input")
     names = [name or bake_mod.default_name(p) for p in inputs]
@@ -46,8 +52,13 @@ def bake(inputs, outdir, name, quiet, as_json, **kwargs):
     progress = Progress(quiet=quiet, total=len(inputs))
     results = []
     for path, n in zip(inputs, names):
-        doc = bake_mod.bake(path, outdir, options, name=n, progress=progress)
+        doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
+                            shininess=shininess, allow_unsafe=allow_unsafe)
         progress.advance()
+        shading = doc.get("shininess")
+        if shading and shading["unsafe"]:  # a warning is shown even with --quiet
+            click.echo(f"leanbake: warning: {path}: " + bake_mod.shininess_message(
+                shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
         results.append(summary(outdir, doc))
         progress.message(f"leanbake: {path} ({doc['source']['kind']}) -> "
                          f"{', '.join(t['path'] for t in doc['textures'])}")
@@ -65,6 +76,7 @@ def summary(outdir, doc: dict) -> dict:
         "textures": [str(Path(outdir) / t["path"]) for t in doc["textures"]],
         "clamped_texels": doc["stats"]["clamped_texels"],
         "precision": doc["precision"],
+        **({"shininess": doc["shininess"]} if "shininess" in doc else {}),
     }
 
 

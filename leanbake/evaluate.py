@@ -300,7 +300,7 @@ def build_truth(surface: Surface, samples, weights, exact_levels, s: float, poin
     tr = Truth(s, [], [], [], [], [], [])
     for smp, w, m8 in zip(samples, weights, exact_levels):
         B, sig = shading.lean_lobe(m8[:, 3:5], m8[:, 5:8])
-        x = groundtruth.evaluation_slopes(B, sig, s, points)
+        x = groundtruth.evaluation_slopes(surface.b, smp, w, B, sig, s, points)
         h = shading.direction_of(x)
         log_g = groundtruth.ground_truth(surface.b, smp, w, x, s)
         floor = lobe_errors(shading.log_ndf(h, B[:, None], sig[:, None], s), log_g)

@@ -13,12 +13,17 @@ a time), so for the box filter and power-of-two sizes they are the exact-area
 box footprint, and for any size or filter they are consistent with the
 baked moments (``sum_i w_i b_i`` is the level-L B, and so on).
 
-Evaluation points: per texel a fixed set of K half-vectors, with slopes
-``ht_k = B + A z_k``.  ``B`` and ``A A^T = Sigma + I/s`` are the texel's
-exact (float64) footprint mean and covariance, and ``z_k`` is a Fibonacci
-(sunflower) set, uniform by area in the disc of radius :data:`RADIUS`, so
-the points cover the footprint's 3-sigma ellipse uniformly.  They depend only
-on the source, never on a technique.
+Evaluation points: per texel a fixed set of K half-vectors, in two parts
+that depend only on the source, never on a technique:
+
+* ``K - K//3`` *ellipse points* ``ht_k = B + A z_k``: ``B`` and
+  ``A A^T = Sigma + I/s`` are the texel's exact (float64) footprint mean and
+  covariance, ``z_k`` a Fibonacci (sunflower) set uniform by area in the disc
+  of radius :data:`RADIUS`: where a single-lobe fit puts its energy;
+* ``K//3`` *mode points*: the slopes of base texels of the footprint, picked
+  by stratified sampling of the cumulative filter weight: where the truth
+  has its peaks (at high s a footprint of a few texels is a set of glints
+  that ellipse points alone would miss).
 
 Texels are subsampled deterministically (seeded, jittered rows and columns,
 which do not alias with periodic content) under a per-level texel budget and
@@ -58,14 +63,39 @@ def sqrt_cov(cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluation_slopes(B: np.ndarray, sigma: np.ndarray, s: float, k: int) -> np.ndarray:
-    """(T, k, 2) half-vector slopes per texel from exact footprint moments.
+def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, k: int) -> np.ndarray:
+    """(T, k, 2) ellipse points per texel from exact footprint moments.
 
     ``B``: (T, 2); ``sigma``: (T, 3) surface covariance (1/s is added here).
     """
     A = sqrt_cov(shading.total_covariance(sigma, s))
     z = unit_points(k)
     return B[:, None, :] + np.einsum("tij,kj->tki", A, z)
+
+
+def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, k: int) -> np.ndarray:
+    """(T, k, 2) mode points: base slopes at the quantiles (j + 0.5)/k of each
+    texel's cumulative footprint weight (row-major over the footprint)."""
+    ridx, rval = _support(weights[0])
+    cidx, cval = _support(weights[1])
+    r, c = np.meshgrid(np.arange(len(sample.rows)), np.arange(len(sample.cols)), indexing="ij")
+    r, c = r.ravel(), c.ravel()
+    q = (np.arange(k) + 0.5) / k
+    out = np.empty((len(r), k, 2))
+    for t, (i, j) in enumerate(zip(r, c)):
+        w = (rval[i][:, None] * cval[j][None, :]).ravel()
+        cum = np.cumsum(w)
+        pick = np.minimum(np.searchsorted(cum, q * cum[-1]), len(w) - 1)
+        fr, fc = np.divmod(pick, cidx.shape[1])
+        out[t] = b0[ridx[i][fr], cidx[j][fc]]
+    return out
+
+
+def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndarray,
+                      sigma: np.ndarray, s: float, k: int) -> np.ndarray:
+    """(T, k, 2) evaluation slopes of one level: ellipse points, then mode points."""
+    km = k // 3
+    return np.concatenate([ellipse_slopes(B, sigma, s, k - km), mode_slopes(b0, sample, weights, km)], axis=1)
 
 
 # --------------------------------------------------------------------------

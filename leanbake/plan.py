@@ -205,14 +205,20 @@ def approximation_error(scene: Scene, mat: Material, options: BakeOptions, sha: 
     return cache[key]["max_sigma_rel"]
 
 
+def _in_target(path: str) -> str:
+    """A path relative to OUTDIR shown relative to its target's directory."""
+    parts = PurePosixPath(path).parts
+    return PurePosixPath(*parts[1:]).as_posix() if len(parts) > 1 else path
+
+
 def format_table(p: Plan, status: dict[str, str] | None = None) -> str:
     """The plan as a text table; ``status``: job id -> 'up to date' / 'build' (optional)."""
     rows = [("TARGET", "MATERIAL", "OUTPUT", "KIND", "STATUS", "REASON")]
     for j in p.jobs:
-        files = ", ".join(PurePosixPath(f).name for f in j.files()[:-1])
+        files = ", ".join(_in_target(f) for f in j.files()[:-1])
         rows.append((j.target, j.material, files, j.kind, (status or {}).get(j.id, "planned"), j.reason))
     for x in p.left_out:
-        rows.append((x.target, x.material, x.output, "-", "left out", x.reason))
+        rows.append((x.target, x.material, _in_target(x.output), "-", "left out", x.reason))
     widths = [max(len(r[i]) for r in rows) for i in range(5)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r[:5], widths)) + "  " + r[5] for r in rows]
     lines.append(f"{len(p.jobs)} outputs planned, {len(p.left_out)} left out")

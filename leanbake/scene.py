@@ -308,7 +308,7 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
         if len(w) != len(decls) or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in w):
             raise ck.error(where + ("weights",), f"expected {len(decls)} numbers, one per layer, got {w!r}")
         weights = tuple(float(x) for x in w)
-    elif len(decls) != 2:
+    elif mode != "single" and len(decls) != 2:
         raise ck.error(where + ("layers",), f"{mode.replace('_', ' ')} needs exactly two layers, got {len(decls)}")
     output = t.get("output", name)
     why = check_output_path(output)

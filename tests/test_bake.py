@@ -199,7 +199,7 @@ def test_height_and_derived_normal_map_bake_alike(tmp_path, rng, normal_y, input
     eh, en = from_h["exr"], from_n["exr"]
     err = {k: eh["error"][k] + en["error"][k] for k in SEMANTICS}
     assert_levels_match(en["levels"], eh["levels"], err, slack)
-    # and the sign convention is really in play: the flipped bake differs
+    # B.y is far from 0, so a wrong y sign in either path could not pass the comparison
     assert np.abs(eh["levels"][0][..., IDX["B.y"]]).max() > 100 * db
 
 

@@ -292,20 +292,35 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
     assert not temp_files(out)
 
 
+#: Runs the real CLI, but holds the bake for 30 s just before it stages the manifest (all
+#: textures staged, nothing committed), so SIGTERM lands mid-bake however loaded the machine.
+HELD_BAKE = """
+import sys, time
+from leanbake import fileio
+stage_manifest = fileio.OutputSet.write_text
+def held(self, *args):
+    time.sleep(30)
+    return stage_manifest(self, *args)
+fileio.OutputSet.write_text = held
+from leanbake.cli import main
+main(sys.argv[1:], prog_name="leanbake")
+"""
+
+
 def test_sigterm_during_bake_keeps_earlier_outputs(tmp_path, rng):
-    """SIGTERM to a running bake (a 1024^2 map) once it has staged a file: exit 130, the
+    """SIGTERM to a running bake subprocess once its textures are staged: exit 130, the
     earlier outputs of the same name are byte-identical and no temporary file remains."""
     out = tmp_path / "out"
     small = height_png(tmp_path / "small.png", rng.random((16, 16)))
     run_cli("bake", small, "-o", out, "--name", "tex", "-q", check=True)
     before = files_of(out)
-    big = height_png(tmp_path / "big.png", rng.random((1024, 1024)))
-    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(big), "-o", str(out),
+    other = height_png(tmp_path / "other.png", rng.random((64, 48)))
+    proc = subprocess.Popen([sys.executable, "-c", HELD_BAKE, "bake", str(other), "-o", str(out),
                              "--name", "tex", "-q"], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while not temp_files(out) and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.005)
-    assert proc.poll() is None, "the bake finished before it could be interrupted"
+    while len(temp_files(out)) < 4 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the bake ended before it could be interrupted"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

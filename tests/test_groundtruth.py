@@ -1,0 +1,100 @@
+"""Ground truth: footprints consistent with the mip chain, the mixture by brute force."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from leanbake import evaluate, groundtruth, maths, shading
+
+
+@pytest.mark.parametrize("size,mip_filter,edge", [((16, 16), "box", "wrap"), ((37, 22), "box", "clamp"),
+                                                  ((20, 13), "tent", "wrap"), ((9, 30), "tent", "clamp")])
+def test_footprint_weights_reproduce_the_mip_chain(size, mip_filter, edge, rng):
+    w, h = size
+    b = rng.normal(0, 0.4, (h, w, 2))
+    samples = groundtruth.select_texels(w, h, max_texels=16)
+    weights = groundtruth.footprints(w, h, samples, mip_filter=mip_filter, edge=edge)
+    chain = maths.mip_chain(maths.base_moments(b), mip_filter=mip_filter, edge=edge)
+    for smp, wts, lv in zip(samples, weights, chain):
+        r, c = smp.grid()
+        np.testing.assert_allclose(groundtruth.footprint_moments(b, wts), lv[r, c], atol=1e-12)
+        assert np.all(wts[0] >= 0) and np.all(wts[1] >= 0)
+        np.testing.assert_allclose(wts[0].sum(1), 1) and np.testing.assert_allclose(wts[1].sum(1), 1)
+
+
+def test_box_footprint_is_exactly_the_covered_texels():
+    samples = groundtruth.select_texels(16, 16, max_texels=4)
+    wr, wc = groundtruth.footprints(16, 16, samples)[2]      # level 2: 4x4 texels each
+    for i, row in zip(samples[2].rows, wr):
+        want = np.zeros(16)
+        want[4 * i:4 * i + 4] = 0.25
+        np.testing.assert_allclose(row, want)
+
+
+def test_texel_selection_is_deterministic_and_within_budget():
+    a = groundtruth.select_texels(512, 256, max_texels=100, footprint_budget=5000)
+    b = groundtruth.select_texels(512, 256, max_texels=100, footprint_budget=5000)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.rows, y.rows) and np.array_equal(x.cols, y.cols)
+        assert 1 <= x.texels <= 100
+        assert x.texels == 1 or x.texels * x.footprint <= 5000
+        assert len(set(x.rows)) == len(x.rows)
+
+
+@pytest.mark.parametrize("s", [64.0, 1e3, 1e6])
+def test_mixture_matches_brute_force(s, rng):
+    # brute force: log sum_i w_i D_i(h) with D_i from the general shader, via mpmath-free logsumexp
+    T, K, F = 3, 7, 50
+    b = rng.normal(0, 0.3, (T, F, 2))
+    w = rng.random((T, F))
+    w[:, -5:] = 0.0          # padding
+    w /= w.sum(1, keepdims=True)
+    x = b[:, :K] + rng.normal(0, 1 / math.sqrt(s), (T, K, 2))
+    h = shading.direction_of(x)
+    comp = shading.log_ndf(h[:, :, None], b[:, None], np.zeros(3), s)   # (T, K, F)
+    with np.errstate(divide="ignore"):
+        lw = np.log(w)[:, None, :]
+    m = np.max(comp + lw, axis=-1, keepdims=True)
+    want = (m + np.log(np.sum(np.exp(comp + lw - m), axis=-1, keepdims=True)))[..., 0]
+    for budget in (1 << 22, 16):    # chunked streaming gives the same answer
+        got = groundtruth.mixture_log_ndf(x, b, w, s, budget=budget)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+def test_level0_truth_is_the_base_lobe(rng):
+    b = rng.normal(0, 0.3, (8, 8, 2))
+    ev = evaluate.evaluate_surface(evaluate.Surface("r", b), [1e3, 1e5], evaluate.BakeOptions(),
+                                   encodings=["exr-float"], max_texels=64)
+    for tr in ev.truths:
+        assert np.max(tr.floor[0]) < 1e-9          # one base texel = one Beckmann lobe
+        assert np.all(np.isfinite(tr.log_g[0]))
+    plain0 = next(r for r in ev.results if r["technique"] == "plain")["lobe_levels"][0]
+    assert plain0 < 1e-2                            # plain = exact at level 0, up to float32
+
+
+def test_lobe_error_metric():
+    g = np.log(np.array([[1.0, 2.0, 3.0]]))
+    assert evaluate.lobe_errors(g, g)[0] == 0
+    assert evaluate.lobe_errors(g + math.log(2), g)[0] == pytest.approx(1.0)
+    # scale-free and underflow-safe: the same at log values around -1e5
+    assert evaluate.lobe_errors(g - 1e5 + math.log(1.5), g - 1e5)[0] == pytest.approx(0.5)
+
+
+def test_evaluation_points_cover_ellipse_and_modes(rng):
+    z = groundtruth.unit_points(300)
+    r = np.hypot(z[:, 0], z[:, 1])
+    assert r.max() <= groundtruth.RADIUS
+    # uniform by area: half the points inside radius R / sqrt(2)
+    assert np.mean(r < groundtruth.RADIUS / math.sqrt(2)) == pytest.approx(0.5, abs=0.01)
+    b = rng.normal(0, 0.3, (16, 16, 2))
+    samples = groundtruth.select_texels(16, 16, max_texels=4)
+    wts = groundtruth.footprints(16, 16, samples)
+    modes = groundtruth.mode_slopes(b, samples[3], wts[3], 6)
+    rr, cc = samples[3].grid()
+    for t, (i, j) in enumerate(zip(rr, cc)):
+        patch = b[8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(-1, 2)
+        for m in modes[t]:
+            assert np.min(np.abs(patch - m).sum(1)) == 0     # every mode point is a base slope

@@ -1,0 +1,75 @@
+"""`leanbake report` end to end: outputs, formats, one-line errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import OpenImageIO as oiio
+
+from conftest import height_png, run_cli
+
+FAST = ["--max-texels", "16", "--footprint-budget", "1024", "--points", "12", "--shade-pixels", "4096"]
+
+
+def _maps(tmp_path, rng):
+    y, x = np.mgrid[0:32, 0:32]
+    a = height_png(tmp_path / "a.png", 0.5 + 0.5 * np.sin(2 * np.pi * (2 * x + y) / 32))
+    b = height_png(tmp_path / "b.png", rng.random((32, 32)))
+    return a, b
+
+
+def test_report_writes_table_json_csv_and_plots(tmp_path, rng):
+    a, b = _maps(tmp_path, rng)
+    out = tmp_path / "rep"
+    p = run_cli("report", a, b, "--height-scales", "3,1", "--layer", a, b, "-s", "1000", "-s", "64",
+                "-o", out, "-q", *FAST)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == ""
+    assert "| LEAN |" in p.stdout and "| LEAN mixture exact |" in p.stdout
+    assert "Single-Gaussian floor" in p.stdout
+    doc = json.loads((out / "report.json").read_text())
+    assert [s["name"] for s in doc["surfaces"]] == ["a", "b", "a+b"]
+    single = {(r["technique"], r["encoding"], r["shininess"]) for r in doc["surfaces"][0]["results"]}
+    assert len(single) == 5 * 4 * 2
+    layered = {r["technique"] for r in doc["surfaces"][2]["results"]}
+    assert {"per-frame", "mixture-exact", "mixture-approx"} <= layered
+    for r in doc["surfaces"][0]["results"]:
+        assert len(r["lobe_levels"]) == 6 and r["bake_ms"] > 0 and r["shade_ms_per_mp"] > 0
+    lean = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "lean")
+    plain = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "plain")
+    assert lean["bytes_per_texel"] == 2 * plain["bytes_per_texel"]
+    # 2 LEAN textures x 4 channels x 2 bytes x (1 + 1/4 + ... ) for 32x32 half
+    assert lean["bytes_per_texel"] == 16 * sum(4 ** -k for k in range(6))
+    rows = list(csv.DictReader((out / "report.csv").open()))
+    assert len(rows) == sum(len(s["results"]) for s in doc["surfaces"]) * (6 + 2)
+    for name in ("error_vs_time.png", "error_vs_level.png"):
+        img = oiio.ImageInput.open(str(out / name))
+        assert img is not None and img.spec().width > 300
+        img.close()
+
+
+def test_report_json_on_stdout(tmp_path, rng):
+    a, _ = _maps(tmp_path, rng)
+    p = run_cli("report", a, "-s", "500", "--json", "-q", *FAST)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert doc["ok"] is True and doc["settings"]["shininess"] == [500.0]
+    assert set(doc["metrics"]) >= {"lobe", "mean", "cov", "floor"}
+
+
+def test_report_bad_input_is_one_line(tmp_path, rng):
+    a, b = _maps(tmp_path, rng)
+    cases = [
+        [tmp_path / "missing.png"],
+        [a, "-s", "-5"],
+        [a, b, "--height-scales", "1"],
+        [a, "--layer", a, b],
+        [a, "--layer", a, a, "--layer-weights", "1,x"],
+    ]
+    for args in cases:
+        p = run_cli("report", *args, "-q", *FAST)
+        assert p.returncode == 1, (args, p.stderr)
+        assert p.stderr.count("\n") == 1 and p.stderr.startswith("leanbake: error:"), p.stderr
+        assert "Traceback" not in p.stderr
