@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
 
 from leanbake.errors import OutputError
@@ -67,14 +69,27 @@ class OutputSet:
             f.write(text)
 
     def commit(self) -> None:
-        """Rename every staged file into place, in the order staged."""
-        for tmp, target in self._staged:
-            try:
-                os.chmod(tmp, 0o644)
-                os.replace(tmp, target)
-            except OSError as e:
-                raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
-        self._staged.clear()
+        """Rename every staged file into place, in the order staged.
+
+        SIGINT and SIGTERM are held back during the renames, so an
+        interruption cannot leave a mix of old and new outputs; it takes
+        effect right after.
+        """
+        held = {signal.SIGINT, signal.SIGTERM}
+        main = threading.current_thread() is threading.main_thread()
+        if main:
+            signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        try:
+            for tmp, target in self._staged:
+                try:
+                    os.chmod(tmp, 0o644)
+                    os.replace(tmp, target)
+                except OSError as e:
+                    raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
+            self._staged.clear()
+        finally:
+            if main:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
 
     def abort(self) -> None:
         for tmp, _ in self._staged:
