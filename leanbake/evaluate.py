@@ -30,7 +30,6 @@ no single-lobe technique is guaranteed to beat.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -295,6 +294,18 @@ def _at_texels(levels: list[np.ndarray], samples) -> list[np.ndarray]:
     return [lv[r, c] for lv, (r, c) in zip(levels, (smp.grid() for smp in samples))]
 
 
+def decoded_texels(levels: list[np.ndarray], encoding, samples) -> list[np.ndarray]:
+    """What a sampler returns at the sampled texels of a quantized chain, per level (T, C).
+
+    The same as ``encode_levels(levels, encoding).decoded`` at those texels: the
+    encoding's range is chosen from the whole chain, then only the sampled
+    texels are quantized and decoded (much cheaper for big maps).
+    """
+    scale, offset = encoding.choose_range(levels)
+    return [encoding.decode(encoding.quantize(v, scale, offset), scale, offset)
+            for v in _at_texels(levels, samples)]
+
+
 def build_truth(surface: Surface, samples, weights, exact_levels, s: float, points: int) -> Truth:
     """Ground truth, evaluation points and the floor at every sampled level."""
     tr = Truth(s, [], [], [], [], [], [])
@@ -364,11 +375,8 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
             enc_name = REPORT_ENCODINGS[enc_key][0]
             if enc_name not in coded_cache:
                 t0 = time.perf_counter()
-                texels = {}
-                for role, levels in roles.items():
-                    coded = encode_levels(levels, ENCODINGS[enc_name])
-                    texels[role] = _at_texels(coded.decoded, samples)
-                    del coded
+                texels = {role: decoded_texels(levels, ENCODINGS[enc_name], samples)
+                          for role, levels in roles.items()}
                 coded_cache[enc_name] = (texels, time.perf_counter() - t0)
                 timings["encode_s"] += coded_cache[enc_name][1]
             texels, enc_s = coded_cache[enc_name]
@@ -412,20 +420,22 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 20, encodin
     """Seconds per megapixel of the reference shader for ``tech``.
 
     Times decode-to-lobe plus :func:`leanbake.shading.log_ndf` at ``pixels``
-    (texel, half-vector) pairs drawn from the surface's level-1 texels.
+    (texel, half-vector) pairs drawn from level-1 texels of a 256 x 256 crop.
     """
     opt = BakeOptions()
-    surface = ev.surface
+    # the cost does not depend on the texture size: bake a crop of at most 256 x 256
+    crop = lambda a: a[:256, :256]
+    full = ev.surface
+    surface = Surface(full.name, crop(full.b),
+                      None if full.layers is None else (crop(full.layers[0]), crop(full.layers[1]),
+                                                        *full.layers[2:]))
     roles = tech.bake(surface, opt)
-    samples = ev.samples
-    L = 1 if len(samples) > 1 else 0
-    texels = {}
     rng = np.random.default_rng(seed)
-    r, c = samples[L].grid()
-    pick = rng.integers(0, len(r), pixels)
+    texels = {}
     for role, levels in roles.items():
-        coded = encode_levels(levels[:L + 1], ENCODINGS[encoding])
-        texels[role] = coded.decoded[L][r, c][pick]
+        lv = encode_levels(levels[:2], ENCODINGS[encoding]).decoded[-1]
+        flat = lv.reshape(-1, lv.shape[-1])
+        texels[role] = flat[rng.integers(0, len(flat), pixels)]
     hv = shading.normalize(np.concatenate([rng.normal(0, 0.2, (pixels, 2)), np.ones((pixels, 1))], axis=1))
     s = 1000.0
     t0 = time.perf_counter()

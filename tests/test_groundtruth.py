@@ -98,3 +98,16 @@ def test_evaluation_points_cover_ellipse_and_modes(rng):
         patch = b[8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(-1, 2)
         for m in modes[t]:
             assert np.min(np.abs(patch - m).sum(1)) == 0     # every mode point is a base slope
+
+
+def test_decoded_texels_equal_the_full_encoding(rng):
+    from leanbake.encoding import ENCODINGS, encode_levels
+    b = rng.normal(0, 0.5, (24, 40, 2))
+    levels = maths.mip_chain(maths.base_moments(b)[..., 3:7])
+    samples = groundtruth.select_texels(40, 24, max_texels=9)
+    for name in ("half", "float", "unorm16", "snorm16"):
+        full = encode_levels(levels, ENCODINGS[name]).decoded
+        got = evaluate.decoded_texels(levels, ENCODINGS[name], samples)
+        for smp, lv, g in zip(samples, full, got):
+            r, c = smp.grid()
+            np.testing.assert_array_equal(g, lv[r, c])
