@@ -60,7 +60,9 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs
             click.echo(f"leanbake: warning: {path}: " + bake_mod.shininess_message(
                 shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
         results.append(summary(outdir, doc))
-        progress.message(f"leanbake: {path} ({doc['source']['kind']}) -> "
+        clamped = doc["stats"]["clamped_texels"]
+        note = f"; {clamped} steep texels clamped to n.z = 0.01" if clamped else ""
+        progress.message(f"leanbake: {path} ({doc['source']['kind']}{note}) -> "
                          f"{', '.join(t['path'] for t in doc['textures'])}")
     progress.finish()
     if as_json:
