@@ -76,11 +76,7 @@ class _Lines:
         for no, raw in enumerate(text.splitlines(), 1):
             line = raw.split("#", 1)[0].strip() if '"' not in raw else raw.strip()
             if array is not None:
-                for ch in line:
-                    if ch == "{" and depth == 1:
-                        self.index.setdefault(array + (element,), no)
-                        element += 1
-                    depth += {"[": 1, "{": 1, "]": -1, "}": -1}.get(ch, 0)
+                depth, element = self._scan_array(array, line, no, depth, element)
                 if depth <= 0:
                     array = None
                 continue
@@ -99,14 +95,19 @@ class _Lines:
                 self.index.setdefault(path, no)
                 value = value.strip()
                 if value.startswith("["):
-                    array, depth, element = path, 0, 0
-                    for ch in value:
-                        if ch == "{" and depth == 1:
-                            self.index.setdefault(array + (element,), no)
-                            element += 1
-                        depth += {"[": 1, "{": 1, "]": -1, "}": -1}.get(ch, 0)
+                    array = path
+                    depth, element = self._scan_array(array, value, no, 0, 0)
                     if depth <= 0:
                         array = None
+
+    def _scan_array(self, array: tuple, text: str, no: int, depth: int, element: int) -> tuple[int, int]:
+        """Record the line of each inline table ``{...}`` of an array; returns (depth, element)."""
+        for ch in text:
+            if ch == "{" and depth == 1:
+                self.index.setdefault(array + (element,), no)
+                element += 1
+            depth += {"[": 1, "{": 1, "]": -1, "}": -1}.get(ch, 0)
+        return depth, element
 
     def find(self, path: tuple) -> int | None:
         for n in range(len(path), 0, -1):
