@@ -339,7 +339,10 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     progress.step(f"{name}: reading {source}")
     src = load_source(source, options, outdir)
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
-    roles = {role: lean_levels(src.slopes.b, options, channels) for role, channels in LEAN_LAYOUT.items()}
+    with ThreadPoolExecutor(max_workers=2) as pool:  # one role per core
+        chains = pool.map(lambda channels: lean_levels(src.slopes.b, options, channels),
+                          LEAN_LAYOUT.values())
+        roles = dict(zip(LEAN_LAYOUT, chains))
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
     shading = None if shininess is None else check_shininess(
         roles, b_max, options, shininess, allow_unsafe, str(source))

@@ -46,24 +46,27 @@ class Encoding:
 
     def choose_range(self, levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Per-channel (scale, offset), each shape (C,), for (h, w, C) float64 levels."""
-        channels = levels[0].shape[-1]
+        return self.range_for(*channel_extremes(levels))
+
+    def range_for(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-channel (scale, offset) for channel extremes ``lo``, ``hi`` (C,)."""
         if self.is_float:
-            return np.ones(channels), np.zeros(channels)
-        lo = np.min([lv.reshape(-1, channels).min(axis=0) for lv in levels], axis=0)
-        hi = np.max([lv.reshape(-1, channels).max(axis=0) for lv in levels], axis=0)
+            return np.ones(lo.shape), np.zeros(lo.shape)
         if self.name == "unorm16":
             scale, offset = hi - lo, lo
         else:
-            scale, offset = np.maximum(np.abs(lo), np.abs(hi)), np.zeros(channels)
+            scale, offset = np.maximum(np.abs(lo), np.abs(hi)), np.zeros(lo.shape)
         scale = np.where(scale > 0, scale, 1.0)
         return scale, offset
 
     def quantize(self, values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
         """Stored texels (dtype ``self.dtype``) for float64 ``values`` (..., C)."""
         if self.is_float:
-            if self.name == "half" and np.abs(values).max(initial=0.0) > HALF_MAX:
-                raise BadInput(f"a value of {np.abs(values).max():.6g} exceeds the half-float range")
-            return values.astype(self.dtype)
+            q = values.astype(self.dtype)
+            if self.name == "half" and np.isinf(q).any():  # finite input overflowed
+                raise BadInput(f"a value of {np.abs(values).max():.6g} exceeds the half-float range "
+                               f"(±{HALF_MAX:g})")
+            return q
         unit = values - offset
         unit *= self.levels / scale
         np.clip(unit, 0.0 if self.name == "unorm16" else -self.levels, self.levels, out=unit)
@@ -125,6 +128,17 @@ class EncodedTexture:
     error: np.ndarray
 
 
+def channel_extremes(levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest value of each channel over (h, w, C) levels, each (C,)."""
+    lo = np.min([_channel_min(lv) for lv in levels], axis=0)
+    hi = np.max([_channel_max(lv) for lv in levels], axis=0)
+    return lo, hi
+
+
+def _channel_min(a: np.ndarray) -> np.ndarray:
+    return a.min(axis=tuple(range(a.ndim - 1)))
+
+
 def _channel_max(a: np.ndarray) -> np.ndarray:
     """Largest value of each channel of an (..., C) array, shape (C,)."""
     return a.max(axis=tuple(range(a.ndim - 1))) if a.ndim > 1 else a
@@ -140,11 +154,11 @@ def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bo
     saves memory: ``decoded`` is then left empty (the actual errors are still
     measured).
     """
-    scale, offset = encoding.choose_range(levels)
+    lo, hi = channel_extremes(levels)
+    scale, offset = encoding.range_for(lo, hi)
+    max_abs = np.maximum(np.abs(lo), np.abs(hi))
     stored, decoded = [], []
-    channels = levels[0].shape[-1]
-    error = np.zeros(channels)
-    max_abs = np.zeros(channels)
+    error = np.zeros(levels[0].shape[-1])
     for lv in levels:
         q = np.empty(lv.shape, encoding.dtype)
         d_level = np.empty(lv.shape) if keep_decoded else None
@@ -154,7 +168,6 @@ def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bo
             d = encoding.decode(q[r0:r0 + ROWS_PER_CHUNK], scale, offset)
             if d_level is not None:
                 d_level[r0:r0 + ROWS_PER_CHUNK] = d
-            max_abs = np.maximum(max_abs, _channel_max(np.abs(block)))
             d -= block
             error = np.maximum(error, _channel_max(np.abs(d, out=d)))
         stored.append(q)
