@@ -197,7 +197,8 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         levels = role_levels[role]
         coded = encode_levels(levels, enc, keep_decoded=False)
         if container == "exr":
-            exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap)
+            exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap,
+                          attributes={"leanbake:semantics": ",".join(layout[role])})
         else:
             dds.write_dds(tmp, coded.stored, pixel_format["dxgi_format"])
         h, w = levels[0].shape[:2]

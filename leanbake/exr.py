@@ -35,12 +35,13 @@ def _spec(level: np.ndarray, channel_names: tuple[str, ...], pixel_type: str,
 
 
 def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...],
-              pixel_type: str = "half", wrap: str = "periodic") -> None:
+              pixel_type: str = "half", wrap: str = "periodic", attributes: dict | None = None) -> None:
     """Write a mip chain as one tiled, ZIP-compressed, MIPMAP_LEVELS EXR file.
 
     ``levels``: (h, w, C) arrays, largest first, each half the size (rounded
     down) of the one before.  ``pixel_type``: half | float.  ``wrap``: the
-    wrap mode recorded for texture samplers (periodic | clamp).
+    wrap mode recorded for texture samplers (periodic | clamp).  ``attributes``:
+    extra string attributes for the header (e.g. ``leanbake:semantics``).
     """
     dtype = PIXEL_TYPES[pixel_type][1]
     out = oiio.ImageOutput.create(path)
@@ -49,6 +50,8 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     try:
         for i, level in enumerate(levels):
             spec = _spec(level, channel_names, pixel_type, wrap)
+            for key, value in (attributes or {}).items():
+                spec.attribute(key, str(value))
             mode = "Create" if i == 0 else "AppendMIPLevel"
             if not out.open(path, spec, mode):
                 raise OutputError(f"{path}: cannot write EXR level {i}: {out.geterror()}")

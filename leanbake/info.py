@@ -26,7 +26,8 @@ def describe_file(path) -> dict:
     if head == EXR_MAGIC:
         img = exr.read_exr(path, read_pixels=False)
         return {"file": str(path), "container": "exr", "pixel_type": img.pixel_type,
-                "channels": list(img.channel_names), "tiled": img.tiled,
+                "channels": list(img.channel_names),
+                "semantics": img.attributes.get("leanbake:semantics", ""), "tiled": img.tiled,
                 "tile_size": list(img.tile_size), "compression": img.compression,
                 "level_mode": img.level_mode, "rounding": img.rounding,
                 "width": img.width, "height": img.height, "mip_count": len(img.levels),
