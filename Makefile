@@ -3,17 +3,14 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-TSTAMP := $(VENV)/.installed-test
 
 .PHONY: bake test bench check clean
 
+# One install step for every target (package + test and report extras), so
+# `make -j` never runs two pip installs into the same venv at once.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e .
-	touch $@
-
-$(TSTAMP): $(STAMP) pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test,report]'
 	touch $@
 
@@ -25,7 +22,7 @@ bake: $(STAMP)
 check: bake
 	$(PY) -m leanbake check build --scene sample_assets/scene.toml
 
-test: $(TSTAMP)
+test: $(STAMP)
 	$(PY) -m pytest
 
 bench: $(STAMP)
