@@ -111,7 +111,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
 
     In-process (numpy); prints each stage's seconds so it is clear where the time goes.
     """
-    from leanbake import bake as bake_mod, evaluate, report, shading
+    from leanbake import bake as bake_mod, evaluate, maths, report, shading
     from leanbake.bake import BakeOptions
     from leanbake.progress import Progress
 
@@ -134,7 +134,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
 
     center, sigma = timed("moments -> (B, Sigma)", lambda: shading.lean_lobe(B, M))
     h = timed("half-vector", lambda: shading.half_vector(l, v))
-    timed("eigen-decomposition of Sigma", lambda: shading.eigen2(sigma))
+    timed("eigen-decomposition of Sigma", lambda: maths.eigen2(sigma))
     timed("log D (log_ndf, incl. eigen)", lambda: shading.log_ndf(h, center, sigma, shininess))
     timed("specular D/(4 l.z v.z)", lambda: shading.specular(l, v, center, sigma, shininess))
     timed("specular + Schlick F + Smith G", lambda: shading.specular(l, v, center, sigma, shininess,

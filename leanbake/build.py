@@ -110,7 +110,7 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     return job.id
 
 
-def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, jobs: int, progress: Progress,
+def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress: Progress,
               pool: ProcessPoolExecutor | None) -> None:
     if pool is None:
         for job in batch:
@@ -207,7 +207,7 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         try:
             for wave in waves:
                 if wave:
-                    _run_wave(wave, outdir, p.scene.name, jobs, progress, pool)
+                    _run_wave(wave, outdir, p.scene.name, progress, pool)
         finally:
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)

@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import build as build_mod, manifest, maths
-from leanbake.encoding import ENCODINGS
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.fileio import sha256_file
 
@@ -69,10 +68,6 @@ class Report:
                 "problems": [p.record() for p in self.problems], "summary": self.summary()}
 
 
-def _sha_ok(path: Path, sha: str) -> bool:
-    return path.is_file() and sha256_file(path) == sha
-
-
 def _check_sources(mpath: Path, doc: dict, out: list[Problem]) -> None:
     sources = [doc["source"]] if "source" in doc else [ly["source"] for ly in doc.get("layers", [])]
     for src in sources:
@@ -107,10 +102,7 @@ def _check_texture(mpath: Path, tex: dict, out: list[Problem]) -> list[np.ndarra
             out.append(Problem(where, "levels", f"level {k} is {lv.shape[1]}x{lv.shape[0]}x{lv.shape[2]}, "
                                                 f"expected {size[0]}x{size[1]}x4"))
             return None
-    enc = ENCODINGS[tex["encoding"]]
-    scale = np.array([c["scale"] for c in tex["channels"]])
-    offset = np.array([c["offset"] for c in tex["channels"]])
-    decoded = [enc.decode(lv, scale, offset) for lv in stored]
+    decoded = manifest.decode_levels(tex, stored)
     bad = sum(int(np.count_nonzero(~np.isfinite(d))) for d in decoded)
     if bad:
         out.append(Problem(where, "invalid", f"{bad} texel values decode to NaN or Inf"))
@@ -124,13 +116,16 @@ def _check_psd(mpath: Path, doc: dict, container: str, by_role: dict, out: list[
     if bound is None:
         return
     tol = 2.0 * bound + 1e-12
-    names = {}
-    for role in ("lean1", "lean2"):
-        tex, levels = by_role[role]
-        for k, ch in enumerate(tex["channels"]):
-            names[ch["semantic"]] = (role, k)
-    for lv in range(min(len(by_role["lean1"][1]), len(by_role["lean2"][1]))):
-        arr = np.stack([by_role[names[c][0]][1][lv][..., names[c][1]] for c in maths.CHANNELS], axis=-1)
+    levels = manifest.semantic_levels([by_role["lean1"], by_role["lean2"]])
+    missing = [c for c in maths.CHANNELS if levels and c not in levels[0]]
+    if missing:
+        out.append(Problem(str(mpath), "unreadable", f"{container} textures do not hold {', '.join(missing)}"))
+        return
+    for lv, channels in enumerate(levels):
+        if len({channels[c].shape for c in maths.CHANNELS}) > 1:
+            out.append(Problem(str(mpath), "levels", f"{container} level {lv}: lean1 and lean2 differ in size"))
+            return
+        arr = np.stack([channels[c] for c in maths.CHANNELS], axis=-1)
         with np.errstate(invalid="ignore"):
             v = maths.psd_violation(maths.sigma(arr))
         worst = float(np.nanmax(v)) if v.size else 0.0

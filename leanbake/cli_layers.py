@@ -7,18 +7,21 @@ for the outputs and the defaults of every layer, plus per-layer overrides
 
 from __future__ import annotations
 
+import math
+
 import click
 
-from leanbake import layers as layers_mod
-from leanbake.cliutil import bake_options, emit_json, json_option, quiet_option, resolve_options, user_errors
+from leanbake import inputs, layers as layers_mod, maths
+from leanbake.cliutil import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
+                              user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
 #: Per-layer overrides: (option suffix, BakeOptions field, click type, help).
 LAYER_OVERRIDES = (
-    ("kind", "kind", click.Choice(["height", "normal", "auto"]), "input kind"),
+    ("kind", "kind", click.Choice(inputs.KINDS), "input kind"),
     ("height-scale", "height_scale", float, "texels per stored height unit"),
-    ("input-normal-y", "input_normal_y", click.Choice(["gl", "dx"]), "Y convention of a normal map"),
+    ("input-normal-y", "input_normal_y", click.Choice(maths.NORMAL_Y), "Y convention of a normal map"),
 )
 LAYER_LETTERS = ("a", "b")
 
@@ -57,10 +60,7 @@ def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, d
 
 
 def parse_weights(text: str, count: int | None = None) -> list[float]:
-    try:
-        weights = [float(w) for w in text.split(",")]
-    except ValueError:
-        raise BadInput(f"--weights {text!r}: expected numbers separated by commas, e.g. 0.7,0.3") from None
+    weights = parse_floats(text, "--weights")
     if count is not None and len(weights) != count:
         raise BadInput(f"--weights {text!r}: {len(weights)} weights for {count} layers")
     return weights
@@ -105,8 +105,8 @@ def mix(a, b, outdir, name, report, report_weights, shininess, quiet, as_json, *
     """
     lay, options, _extra = build_layers([a, b], kwargs)
     weights = tuple(parse_weights(report_weights, 2))
-    if not shininess > 0:
-        raise BadInput(f"--shininess {shininess}: must be positive")
+    if not (shininess > 0 and math.isfinite(shininess)):
+        raise BadInput(f"--shininess {shininess}: must be positive and finite")
     if outdir is None:
         if not report:
             raise click.UsageError("give -o OUTDIR (or --report to measure without writing)")

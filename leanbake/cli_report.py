@@ -8,7 +8,8 @@ from pathlib import Path
 import click
 
 from leanbake import bake as bake_mod
-from leanbake.cliutil import bake_options, emit_json, json_option, quiet_option, resolve_options, user_errors
+from leanbake.cliutil import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
+                              user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -23,15 +24,10 @@ def _shininess(values, extra: dict) -> list[float]:
     return vals
 
 
-def _floats(text: str, what: str, count: int | None = None) -> list[float]:
-    try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise BadInput(f"{what} = {text!r}: expected comma-separated numbers") from None
-    if count is not None and len(vals) != count:
-        raise BadInput(f"{what} = {text!r}: expected {count} values, got {len(vals)}")
-    if not all(math.isfinite(v) for v in vals):
-        raise BadInput(f"{what} = {text!r}: values must be finite")
+def _floats(text: str, what: str, count: int) -> list[float]:
+    vals = parse_floats(text, what, ",".join(["1"] * count))
+    if len(vals) != count:
+        raise BadInput(f"{what} {text!r}: expected {count} values, got {len(vals)}")
     return vals
 
 

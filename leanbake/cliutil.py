@@ -9,13 +9,25 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import signal
 import sys
 
 import click
 
-from leanbake import bake as bake_mod, presets
-from leanbake.errors import LeanbakeError
+from leanbake import bake as bake_mod, inputs, maths, presets
+from leanbake.errors import BadInput, LeanbakeError
+
+
+def parse_floats(text: str, what: str, example: str = "0.7,0.3") -> list[float]:
+    """Finite numbers separated by commas (empty items ignored), or BadInput naming ``what``."""
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise BadInput(f"{what} {text!r}: expected numbers separated by commas, e.g. {example}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise BadInput(f"{what} {text!r}: values must be finite")
+    return vals
 
 
 def emit_json(doc) -> None:
@@ -60,21 +72,21 @@ def bake_options(fn):
     """The options shared by every command that bakes (bake, mix, combine)."""
     opts = [
         click.option("--preset", help="Preset name (default, unreal, unity, godot) or a .toml path."),
-        click.option("--kind", type=click.Choice(["height", "normal", "auto"]),
+        click.option("--kind", type=click.Choice(inputs.KINDS),
                      help="Input kind [auto: 1 channel or grey RGB = height, else normal]."),
-        click.option("--normal-y", type=click.Choice(["gl", "dx"]),
+        click.option("--normal-y", type=click.Choice(maths.NORMAL_Y),
                      help="Tangent-space Y of inputs and outputs: gl = +Y up, dx = -Y [gl]."),
-        click.option("--input-normal-y", type=click.Choice(["gl", "dx"]),
+        click.option("--input-normal-y", type=click.Choice(maths.NORMAL_Y),
                      help="Y convention of input normal maps when it differs from --normal-y."),
         click.option("--height-scale", type=float, help="Texels per stored height unit [1]."),
-        click.option("--slope-filter", type=click.Choice(["central", "sobel"]),
+        click.option("--slope-filter", type=click.Choice(maths.SLOPE_FILTERS),
                      help="Height-map derivative [central]."),
-        click.option("--edge", type=click.Choice(["wrap", "clamp"]), help="Edge mode for slopes and mips [wrap]."),
-        click.option("--mip-filter", type=click.Choice(["box", "tent"]), help="Non-negative mip filter [box]."),
+        click.option("--edge", type=click.Choice(maths.EDGE_MODES), help="Edge mode for slopes and mips [wrap]."),
+        click.option("--mip-filter", type=click.Choice(maths.MIP_FILTERS), help="Non-negative mip filter [box]."),
         click.option("--bake-roughness", type=float, metavar="S",
                      help="Add 1/S to M.xx and M.yy (default: not baked)."),
-        click.option("--exr-type", type=click.Choice(["half", "float"]), help="EXR pixel type [half]."),
-        click.option("--dds-format", type=click.Choice(["unorm16", "snorm16", "float16"]),
+        click.option("--exr-type", type=click.Choice(bake_mod.EXR_TYPES), help="EXR pixel type [half]."),
+        click.option("--dds-format", type=click.Choice(tuple(bake_mod.DDS_FORMATS)),
                      help="DDS pixel format: DXGI 11, 13 or 10 [unorm16]."),
         click.option("--format", "formats", metavar="LIST", help="Containers to write: exr,dds [both]."),
         click.option("--max-clamped", type=float, metavar="FRACTION",

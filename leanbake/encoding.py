@@ -46,6 +46,9 @@ class Encoding:
 
     def choose_range(self, levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Per-channel (scale, offset), each shape (C,), for (h, w, C) float64 levels."""
+        if self.is_float:  # raw values: no extremes needed
+            c = levels[0].shape[-1]
+            return np.ones(c), np.zeros(c)
         return self.range_for(*channel_extremes(levels))
 
     def range_for(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -49,7 +49,7 @@ REPORT_ENCODINGS = {
     "dds-unorm16": ("unorm16", "DDS unorm16"),
     "dds-float16": ("half", "DDS float16"),
 }
-BYTES = {"half": 2, "float": 4, "unorm16": 2, "snorm16": 2}
+BYTES = {name: np.dtype(enc.dtype).itemsize for name, enc in ENCODINGS.items()}
 #: A level is "coarse" when each of its texels covers at least this many base texels (16 x 16).
 COARSE_FOOTPRINT = 256
 DEFAULT_POINTS = 48

@@ -88,7 +88,8 @@ def read_exr(path: str, read_pixels: bool = True) -> ExrImage:
     """Read every mip level of an EXR with OpenImageIO, in its stored pixel type."""
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise BadInput(f"{path}: cannot read EXR: {oiio.geterror().strip() or 'unknown error'}")
+        msg = oiio.geterror().strip().splitlines()
+        raise BadInput(f"{path}: cannot read EXR: {msg[-1] if msg else 'unknown error'}")
     try:
         spec0 = inp.spec()
         fmt = str(spec0.format)

@@ -53,13 +53,12 @@ def unit_points(k: int, radius: float = RADIUS) -> np.ndarray:
 
 def sqrt_cov(cov: np.ndarray) -> np.ndarray:
     """Symmetric square roots (..., 2, 2) of PSD covariances (..., 3)."""
-    lam1, lam2, phi = shading.eigen2(cov)
-    r1, r2 = np.sqrt(np.maximum(lam1, 0.0)), np.sqrt(np.maximum(lam2, 0.0))
-    c, s = np.cos(phi), np.sin(phi)
+    lam1, lam2, phi = maths.eigen2(cov)
+    root = maths.from_eigen2(np.sqrt(np.maximum(lam1, 0.0)), np.sqrt(np.maximum(lam2, 0.0)), phi)
     out = np.empty(cov.shape[:-1] + (2, 2))
-    out[..., 0, 0] = r1 * c * c + r2 * s * s
-    out[..., 0, 1] = out[..., 1, 0] = (r1 - r2) * c * s
-    out[..., 1, 1] = r1 * s * s + r2 * c * c
+    out[..., 0, 0] = root[..., 0]
+    out[..., 0, 1] = out[..., 1, 0] = root[..., 1]
+    out[..., 1, 1] = root[..., 2]
     return out
 
 
@@ -76,10 +75,7 @@ def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, k: int) -> np.nda
 def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, k: int) -> np.ndarray:
     """(T, k, 2) mode points: base slopes at the quantiles (j + 0.5)/k of each
     texel's cumulative footprint weight (row-major over the footprint)."""
-    ridx, rval = _support(weights[0])
-    cidx, cval = _support(weights[1])
-    r, c = np.meshgrid(np.arange(len(sample.rows)), np.arange(len(sample.cols)), indexing="ij")
-    r, c = r.ravel(), c.ravel()
+    ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     q = (np.arange(k) + 0.5) / k
     out = np.empty((len(r), k, 2))
     for t, (i, j) in enumerate(zip(r, c)):
@@ -179,6 +175,15 @@ def footprints(width: int, height: int, samples: list[LevelSample], *, mip_filte
     return list(zip(wr, wc))
 
 
+def _texel_support(sample: LevelSample, weights):
+    """Row and column supports (:func:`_support`) of a level's weights, and the row and
+    column index into them of every sampled texel, row-major: (ridx, rval, cidx, cval, r, c)."""
+    ridx, rval = _support(weights[0])
+    cidx, cval = _support(weights[1])
+    r, c = np.meshgrid(np.arange(len(sample.rows)), np.arange(len(sample.cols)), indexing="ij")
+    return ridx, rval, cidx, cval, r.ravel(), c.ravel()
+
+
 def _support(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Padded nonzero indices and weights of each row of (k, n) ``w``: (k, F) each."""
     nz = w > 0
@@ -235,10 +240,7 @@ def ground_truth(b0: np.ndarray, sample: LevelSample, weights: tuple[np.ndarray,
     weights from :func:`footprints`.  Texels are processed in batches so that
     no more than ``budget`` (texel, point, base texel) terms exist at once.
     """
-    ridx, rval = _support(weights[0])
-    cidx, cval = _support(weights[1])
-    r, c = np.meshgrid(np.arange(len(sample.rows)), np.arange(len(sample.cols)), indexing="ij")
-    r, c = r.ravel(), c.ravel()
+    ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     F = ridx.shape[1] * cidx.shape[1]
     K = x.shape[1]
     batch = max(1, budget // max(1, K * F))

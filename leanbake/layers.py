@@ -93,9 +93,12 @@ def approximate_cross(lean_f: np.ndarray, lean_g: np.ndarray) -> np.ndarray:
     return maths.cross_moments(lean_f[..., 3:5], lean_g[..., 3:5])
 
 
-def _sym_norm(s: np.ndarray) -> np.ndarray:
-    """Spectral norm of symmetric 2x2 matrices given as (..., 3) = (xx, xy, yy)."""
-    return np.abs(0.5 * (s[..., 0] + s[..., 2])) + np.hypot(0.5 * (s[..., 0] - s[..., 2]), s[..., 1])
+def check_metric(weights, shininess: float) -> None:
+    """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite."""
+    if not all(np.isfinite(w) for w in weights):
+        raise BadInput(f"weights {list(weights)} must be finite numbers")
+    if not (shininess > 0 and np.isfinite(shininess)):
+        raise BadInput(f"shininess {shininess}: must be a positive, finite Blinn-Phong exponent")
 
 
 def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
@@ -124,7 +127,7 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
         approx = maths.sigma(recombine(lf, lg, approximate_cross(lf, lg), t, u))
         s_exact = exact + np.array([inv_s, 0.0, inv_s])
         s_approx = approx + np.array([inv_s, 0.0, inv_s])
-        rel = _sym_norm(approx - exact) / _sym_norm(s_exact)
+        rel = maths.spectral_norm2(approx - exact) / maths.spectral_norm2(s_exact)
         det_e = s_exact[..., 0] * s_exact[..., 2] - s_exact[..., 1] ** 2
         det_a = s_approx[..., 0] * s_approx[..., 2] - s_approx[..., 1] ** 2
         pd = (det_a > 0) & (s_approx[..., 0] > 0)
@@ -152,10 +155,10 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
 def options_from_record(record: dict, where: str) -> BakeOptions:
     """The :class:`BakeOptions` a manifest's ``options`` record was made with."""
     values = {k: v for k, v in record.items() if k != "nz_min"}
-    values["formats"] = tuple(values.get("formats", bake_mod.CONTAINERS))
     try:
+        values["formats"] = tuple(values.get("formats", bake_mod.CONTAINERS))
         return BakeOptions(**values)
-    except TypeError as e:
+    except (TypeError, BadInput) as e:
         raise BadInput(f"{where}: options not understood by this leanbake: {e}") from None
 
 
@@ -310,6 +313,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
         raise BadInput(f"a mixture needs exactly two layers, got {len(layers)}")
     if options.bake_roughness is not None:
         raise BadInput("a mixture cannot carry baked roughness; add 1/s once at shading time")
+    check_metric(report_weights, shininess)
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
     # Decode first so bad input fails before anything is written.
@@ -410,6 +414,7 @@ def report(layers: list[Layer], options: BakeOptions = BakeOptions(), *,
     """:func:`approximation_error` of two layers, computed without writing anything."""
     if len(layers) != 2:
         raise BadInput(f"the approximation error is measured for two layers, got {len(layers)}")
+    check_metric(weights, shininess)
     loaded = [load_layer(layer, options.replace(bake_roughness=None), ".") for layer in layers]
     _check_sizes(loaded)
     bf, bg = (ll.source.slopes.b for ll in loaded)

@@ -81,6 +81,15 @@ def read_stored(path, container: str) -> list[np.ndarray]:
     return dds.read_dds(path).levels
 
 
+def decode_levels(texture: dict, stored: list[np.ndarray]) -> list[np.ndarray]:
+    """float64 values of a texture's stored levels: ``stored * scale + offset`` per channel,
+    with the encoding, scales and offsets of its manifest record ``texture``."""
+    enc = ENCODINGS[texture["encoding"]]
+    scale = np.array([c["scale"] for c in texture["channels"]])
+    offset = np.array([c["offset"] for c in texture["channels"]])
+    return [enc.decode(lv, scale, offset) for lv in stored]
+
+
 def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
     """Decode a manifest's texture to float64 values, one (h, w, 4) array per level.
 
@@ -88,21 +97,27 @@ def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
     encoding and each channel's scale and offset.
     """
     path = Path(manifest_path).parent / texture["path"]
-    enc = ENCODINGS[texture["encoding"]]
-    scale = np.array([c["scale"] for c in texture["channels"]])
-    offset = np.array([c["offset"] for c in texture["channels"]])
-    return [enc.decode(lv, scale, offset) for lv in read_stored(path, texture["container"])]
+    return decode_levels(texture, read_stored(path, texture["container"]))
+
+
+def semantic_levels(textures: list[tuple[dict, list[np.ndarray]]]) -> list[dict[str, np.ndarray]]:
+    """Decoded levels of several textures, merged per level as {semantic name: (h, w) float64}.
+
+    ``textures``: (manifest texture record, its decoded (h, w, 4) levels) pairs.
+    Only levels that every texture has are returned.
+    """
+    if not textures:
+        return []
+    count = min(len(levels) for _, levels in textures)
+    out: list[dict[str, np.ndarray]] = [{} for _ in range(count)]
+    for tex, levels in textures:
+        for i in range(count):
+            for k, ch in enumerate(tex["channels"]):
+                out[i][ch["semantic"]] = levels[i][..., k]
+    return out
 
 
 def decoded_channels(manifest_path, doc: dict, container: str) -> list[dict[str, np.ndarray]]:
     """Every level of a container's textures as {semantic name: (h, w) float64}."""
-    levels: list[dict[str, np.ndarray]] = []
-    for tex in doc["textures"]:
-        if tex["container"] != container:
-            continue
-        for i, lv in enumerate(decode_texture(manifest_path, tex)):
-            if len(levels) <= i:
-                levels.append({})
-            for k, ch in enumerate(tex["channels"]):
-                levels[i][ch["semantic"]] = lv[..., k]
-    return levels
+    return semantic_levels([(tex, decode_texture(manifest_path, tex))
+                            for tex in doc["textures"] if tex["container"] == container])

@@ -88,11 +88,6 @@ def slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = 
     return np.stack([bx, by], axis=-1)
 
 
-def slopes_from_normals(n: np.ndarray) -> np.ndarray:
-    """Slopes ``b = n.xy / n.z`` of (H, W, 3) unit normals; n.z must be > 0."""
-    return n[..., :2] / n[..., 2:3]
-
-
 def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, int]:
     """Scale every slope longer than ``max_slope`` back to that length.
 
@@ -279,11 +274,51 @@ def mip_chain(level0: np.ndarray, *, mip_filter: str = "box", edge: str = "wrap"
 # Covariance
 # --------------------------------------------------------------------------
 
+def covariance(B: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Sigma = M - B B^T as (..., 3) = (S.xx, S.xy, S.yy) from B (..., 2) and M (..., 3) = (M.xx, M.xy, M.yy)."""
+    bx, by = B[..., 0], B[..., 1]
+    return np.stack([M[..., 0] - bx * bx, M[..., 1] - bx * by, M[..., 2] - by * by], axis=-1)
+
+
 def sigma(moments: np.ndarray) -> np.ndarray:
     """Covariance (..., 3) = (S.xx, S.xy, S.yy) from a (..., 8) LEAN array."""
-    bx, by = moments[..., 3], moments[..., 4]
-    return np.stack([moments[..., 5] - bx * bx, moments[..., 6] - bx * by,
-                     moments[..., 7] - by * by], axis=-1)
+    return covariance(moments[..., 3:5], moments[..., 5:8])
+
+
+# --------------------------------------------------------------------------
+# Symmetric 2x2 matrices, given as (..., 3) = (xx, xy, yy)
+# --------------------------------------------------------------------------
+
+def _centre_radius(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t, r, dd, xy): eigenvalues are t +- r, with t the half trace and r = hypot(dd, xy)."""
+    s = np.asarray(s, dtype=np.float64)
+    t = 0.5 * (s[..., 0] + s[..., 2])
+    dd = 0.5 * (s[..., 0] - s[..., 2])
+    return t, np.hypot(dd, s[..., 1]), dd, s[..., 1]
+
+
+def eigen2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigen-decomposition of symmetric 2x2 matrices (..., 3) = (xx, xy, yy).
+
+    Returns ``(lam1, lam2, phi)``: eigenvalues with lam1 >= lam2, and the
+    angle (radians, from +x toward +y) of lam1's eigenvector.  Closed form,
+    no cancellation in the angle; ``lam2 = t - r`` is accurate to
+    ``~1e-16 * |lam1|`` absolute, ample once ``1/s`` is added.
+    """
+    t, r, dd, xy = _centre_radius(s)
+    return t + r, t - r, 0.5 * np.arctan2(xy, dd)
+
+
+def from_eigen2(lam1: np.ndarray, lam2: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """The symmetric 2x2 matrices (..., 3) with eigenvalues lam1, lam2 and lam1's eigenvector at ``phi``."""
+    c, s = np.cos(phi), np.sin(phi)
+    return np.stack([lam1 * c * c + lam2 * s * s, (lam1 - lam2) * c * s, lam1 * s * s + lam2 * c * c], axis=-1)
+
+
+def spectral_norm2(s: np.ndarray) -> np.ndarray:
+    """Spectral norm max(|lam1|, |lam2|) = |t| + r of symmetric 2x2 matrices (..., 3)."""
+    t, r, _, _ = _centre_radius(s)
+    return np.abs(t) + r
 
 
 def psd_violation(s: np.ndarray) -> np.ndarray:
@@ -293,7 +328,5 @@ def psd_violation(s: np.ndarray) -> np.ndarray:
     to the diagonal to make Sigma PSD (0 for a valid covariance).  Compare it
     against the stored-variance error bound.
     """
-    sxx, sxy, syy = s[..., 0], s[..., 1], s[..., 2]
-    half_trace = 0.5 * (sxx + syy)
-    radius = np.hypot(0.5 * (sxx - syy), sxy)
-    return np.maximum(0.0, radius - half_trace)
+    t, r, _, _ = _centre_radius(s)
+    return np.maximum(0.0, r - t)

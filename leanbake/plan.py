@@ -88,9 +88,6 @@ class Plan:
     left_out: list[LeftOut]
     analysis: dict            # approximation-error cache: key -> summary
 
-    def job(self, job_id: str) -> Job:
-        return next(j for j in self.jobs if j.id == job_id)
-
     def record(self) -> dict:
         return {"scene": self.scene.name, "targets": [t.name for t in self.scene.targets],
                 "outputs": [j.record() for j in self.jobs], "left_out": [x.record() for x in self.left_out]}

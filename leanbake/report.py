@@ -20,7 +20,8 @@ from leanbake.evaluate import REPORT_ENCODINGS
 METRICS = {
     "lobe": "relative L2 error ||D - G|| / ||G|| of the specular lobe D (1/sr, with the 1/h.z^4 "
             "Jacobian) against the ground truth G over a fixed set of K half-vectors per texel "
-            "(uniform by area over the 3-sigma ellipse of the footprint's exact slope distribution); "
+            "(two thirds uniform by area over the 3-sigma ellipse of the footprint's exact slope distribution, one "
+            "third at base-texel slopes of the footprint, picked by its filter weight); "
             "lobe_rmse = RMS over sampled texels of a level, lobe_worst = the largest",
     "mean": "first-moment error: Mahalanobis distance of the lobe centre from the footprint's exact mean "
             "slope, in units of the true lobe's standard deviation (true S = Sigma + I/s); RMS per level",
@@ -31,7 +32,7 @@ METRICS = {
     "floor": "lobe error of the exactly moment-matched single Gaussian (float64 LEAN): the error every "
              "single-lobe method shares against the multi-lobe ground truth",
     "bake_ms": "time to build the technique's float64 mip chains and quantize them (in memory, this machine)",
-    "shade_ms_per_mp": "reference numpy shader: decoded texels -> lobe -> log D, per 2^20 (texel, h) pairs",
+    "shade_ms_per_mp": "reference numpy shader: decoded texels -> lobe -> log D, per 10^6 (texel, h) pairs",
     "bytes_per_texel": "texture memory per base texel incl. the mip chain: textures x 4 channels x "
                        "bytes per channel x (chain texels / base texels)",
 }

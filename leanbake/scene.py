@@ -26,6 +26,7 @@ it can be found, the line.  The planner (:mod:`leanbake.plan`) turns a
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ from pathlib import Path, PurePosixPath
 
 import OpenImageIO as oiio
 
-from leanbake import bake as bake_mod, presets
+from leanbake import bake as bake_mod, inputs, maths, presets
 from leanbake.bake import BakeOptions
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
@@ -268,7 +269,7 @@ def _layer(ck: _Checker, where: tuple, value, index: int, base_dir: Path) -> Lay
     if not src.is_file():
         raise ck.error(where + ("source",), f"source {t['source']!r} does not exist ({src})")
     name = ck.name(where + ("name",), t.get("name", bake_mod.default_name(src)))
-    choices = {"kind": ("height", "normal", "auto"), "normal_y": ("gl", "dx"), "slope_filter": ("central", "sobel")}
+    choices = {"kind": inputs.KINDS, "normal_y": maths.NORMAL_Y, "slope_filter": maths.SLOPE_FILTERS}
     for key, allowed in choices.items():
         if key in t and t[key] not in allowed:
             raise ck.error(where + (key,), f"{t[key]!r}; expected one of {', '.join(allowed)}")
@@ -306,7 +307,8 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
     weights: tuple[float, ...] = ()
     if mode == "weights":
         w = t["weights"]
-        if len(w) != len(decls) or not all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in w):
+        if len(w) != len(decls) or not all(isinstance(x, _NUMBER) and not isinstance(x, bool)
+                                           and math.isfinite(x) for x in w):
             raise ck.error(where + ("weights",), f"expected {len(decls)} numbers, one per layer, got {w!r}")
         weights = tuple(float(x) for x in w)
     elif mode != "single" and len(decls) != 2:
@@ -315,7 +317,7 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
     why = check_output_path(output)
     if why:
         raise ck.error(where + ("output",), f"output {output!r} {why}")
-    for key, allowed in (("edge", ("wrap", "clamp")), ("mip_filter", ("box", "tent"))):
+    for key, allowed in (("edge", maths.EDGE_MODES), ("mip_filter", maths.MIP_FILTERS)):
         if key in t and t[key] not in allowed:
             raise ck.error(where + (key,), f"{t[key]!r}; expected one of {', '.join(allowed)}")
     sizes = [(d, _image_size(d.source)) for d in decls]
@@ -358,8 +360,8 @@ def load(path) -> Scene:
         raise ck.error(("scene", "targets"), f"a target is listed twice: {tnames}")
     tolerance = float(head.get("tolerance", DEFAULT_TOLERANCE))
     shininess = float(head.get("shininess", DEFAULT_SHININESS))
-    if not shininess > 0:
-        raise ck.error(("scene", "shininess"), f"{shininess}; must be positive")
+    if not (shininess > 0 and math.isfinite(shininess)):
+        raise ck.error(("scene", "shininess"), f"{shininess}; must be positive and finite")
     if not tolerance >= 0:
         raise ck.error(("scene", "tolerance"), f"{tolerance}; must be >= 0")
     if not doc["materials"]:

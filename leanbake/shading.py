@@ -44,6 +44,8 @@ import math
 
 import numpy as np
 
+from leanbake import maths
+
 LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -63,12 +65,6 @@ def half_vector(l: np.ndarray, v: np.ndarray) -> np.ndarray:
     return normalize(normalize(l) + normalize(v))
 
 
-def slope_of(h: np.ndarray) -> np.ndarray:
-    """Slope ``(h.x / h.z, h.y / h.z)`` (..., 2) of directions with h.z > 0."""
-    h = np.asarray(h, dtype=np.float64)
-    return h[..., :2] / h[..., 2:3]
-
-
 def direction_of(slope: np.ndarray) -> np.ndarray:
     """Unit direction ``normalize(b.x, b.y, 1)`` (..., 3) of slopes (..., 2)."""
     slope = np.asarray(slope, dtype=np.float64)
@@ -79,29 +75,10 @@ def direction_of(slope: np.ndarray) -> np.ndarray:
 # Covariances
 # --------------------------------------------------------------------------
 
-def eigen2(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eigen-decomposition of symmetric 2x2 matrices (..., 3) = (xx, xy, yy).
-
-    Returns ``(lam1, lam2, phi)``: eigenvalues with lam1 >= lam2, and the
-    angle (radians, from +x toward +y) of lam1's eigenvector.  Closed form,
-    no cancellation in the angle; ``lam2 = t - r`` is accurate to
-    ``~1e-16 * |lam1|`` absolute, ample once ``1/s`` is added.
-    """
-    cov = np.asarray(cov, dtype=np.float64)
-    a, b, c = cov[..., 0], cov[..., 1], cov[..., 2]
-    t = 0.5 * (a + c)
-    dd = 0.5 * (a - c)
-    r = np.hypot(dd, b)
-    return t + r, t - r, 0.5 * np.arctan2(b, dd)
-
-
 def psd_project(cov: np.ndarray) -> np.ndarray:
     """Nearest PSD matrix (Frobenius) of (..., 3) covariances: eigenvalues clamped at 0."""
-    lam1, lam2, phi = eigen2(cov)
-    lam1, lam2 = np.maximum(lam1, 0.0), np.maximum(lam2, 0.0)
-    c, s = np.cos(phi), np.sin(phi)
-    return np.stack([lam1 * c * c + lam2 * s * s, (lam1 - lam2) * c * s,
-                     lam1 * s * s + lam2 * c * c], axis=-1)
+    lam1, lam2, phi = maths.eigen2(cov)
+    return maths.from_eigen2(np.maximum(lam1, 0.0), np.maximum(lam2, 0.0), phi)
 
 
 def total_covariance(sigma: np.ndarray, s) -> np.ndarray:
@@ -127,7 +104,7 @@ def log_ndf(h: np.ndarray, center: np.ndarray, sigma: np.ndarray, s) -> np.ndarr
     """
     h = normalize(h)
     center = np.asarray(center, dtype=np.float64)
-    lam1, lam2, phi = eigen2(sigma)
+    lam1, lam2, phi = maths.eigen2(sigma)
     inv_s = 1.0 / np.asarray(s, dtype=np.float64)
     mu1 = np.maximum(lam1, 0.0) + inv_s
     mu2 = np.maximum(lam2, 0.0) + inv_s
@@ -242,8 +219,7 @@ def specular(l: np.ndarray, v: np.ndarray, center: np.ndarray, sigma: np.ndarray
 
 def lean_lobe(B: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """LEAN: centre B (..., 2), Sigma = M - B B^T from M (..., 3) = (M.xx, M.xy, M.yy)."""
-    bx, by = B[..., 0], B[..., 1]
-    return B, np.stack([M[..., 0] - bx * bx, M[..., 1] - bx * by, M[..., 2] - by * by], axis=-1)
+    return B, maths.covariance(B, M)
 
 
 def clean_lobe(B: np.ndarray, m2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

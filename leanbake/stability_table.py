@@ -12,9 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from leanbake import maths
-from leanbake.bake import LEAN_LAYOUT, BakeOptions, format_shininess, lean_levels, load_source, safe_shininess
+from leanbake.bake import (ENCODING_LABELS, LEAN_LAYOUT, BakeOptions, format_shininess, lean_levels, load_source,
+                           safe_shininess)
 
-LABELS = ["EXR half", "DDS float16", "DDS unorm16", "DDS snorm16", "EXR float"]
+LABELS = list(ENCODING_LABELS)
 SAMPLES = [("rock_height.png", 8), ("pebbles_normal.png", 1), ("water_a_height.png", 16),
            ("water_b_height.png", 5)]
 

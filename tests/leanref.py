@@ -229,6 +229,28 @@ def decode_manifest(manifest_path) -> dict[str, dict]:
     return out
 
 
+def decode_semantics(manifest_path, container: str) -> tuple[list[dict[str, np.ndarray]], dict[str, float]]:
+    """Every level of one container's textures as {semantic: (h, w) float64}, and each
+    semantic's max_error; decoded from the manifest alone, like :func:`decode_manifest`
+    but for any channel semantics (LEAN pairs and mixtures alike)."""
+    manifest_path = Path(manifest_path)
+    doc = json.loads(manifest_path.read_text())
+    levels: list[dict[str, np.ndarray]] = []
+    bounds: dict[str, float] = {}
+    for tex in doc["textures"]:
+        if tex["container"] != container:
+            continue
+        path = manifest_path.parent / tex["path"]
+        stored = read_exr_levels_oiio(path) if container == "exr" else read_dds_raw(path)[1]
+        levels += [{} for _ in range(len(stored) - len(levels))]
+        for ch in tex["channels"]:
+            bounds[ch["semantic"]] = ch["max_error"]
+            k = "RGBA".index(ch["name"])
+            for lv, s in zip(levels, stored):
+                lv[ch["semantic"]] = sampler_value(s[..., k], tex["encoding"]) * ch["scale"] + ch["offset"]
+    return levels, bounds
+
+
 def error_vector(err: dict[str, float]) -> np.ndarray:
     """The per-semantic bounds as an (8,) array in SEMANTICS order."""
     return np.array([err[s] for s in SEMANTICS])

@@ -22,7 +22,8 @@ def test_footprint_weights_reproduce_the_mip_chain(size, mip_filter, edge, rng):
         r, c = smp.grid()
         np.testing.assert_allclose(groundtruth.footprint_moments(b, wts), lv[r, c], atol=1e-12)
         assert np.all(wts[0] >= 0) and np.all(wts[1] >= 0)
-        np.testing.assert_allclose(wts[0].sum(1), 1) and np.testing.assert_allclose(wts[1].sum(1), 1)
+        np.testing.assert_allclose(wts[0].sum(1), 1)
+        np.testing.assert_allclose(wts[1].sum(1), 1)
 
 
 def test_box_footprint_is_exactly_the_covered_texels():

@@ -24,6 +24,7 @@ from conftest import height_png, normal_png, run_cli
 from leanbake import layers, manifest, maths
 from leanbake.bake import BakeOptions, bake, lean_levels
 from leanbake.errors import BadInput
+from leanref import decode_semantics, sigma as ref_sigma
 
 WEIGHTS = [(1.0, 1.0), (0.3, 0.7), (2.0, -1.5), (-0.5, 3.0), (0.0, 1.0)]
 
@@ -101,11 +102,10 @@ def write_double_tiff(path, h: np.ndarray):
 
 
 def read_set(mpath, container):
-    """Decoded levels ({semantic: (h, w)}) and per-semantic max_error, via the file readers."""
-    doc = manifest.load(mpath)
-    bounds = {ch["semantic"]: ch["max_error"] for tex in doc["textures"] if tex["container"] == container
-              for ch in tex["channels"]}
-    return manifest.decoded_channels(mpath, doc, container), bounds
+    """Decoded levels ({semantic: (h, w)}) and per-semantic max_error, read with the
+    reference readers (OpenImageIO / struct) and decoded from the manifest alone."""
+    manifest.load(mpath)  # and schema-valid
+    return decode_semantics(mpath, container)
 
 
 def stack(levels, names):
@@ -188,7 +188,7 @@ def test_combine_normal_layers_add_slopes(tmp_path, rng):
     opts = BakeOptions(formats=("exr",), exr_type="float")
     doc = layers.combine([layers.Layer(str(tmp_path / "n1.png"), opts), layers.Layer(str(tmp_path / "n2.png"), opts)],
                          [2.0, -1.0], tmp_path / "o", opts, name="nn")
-    lv = manifest.decoded_channels(tmp_path / "o" / "nn.lean.json", doc, "exr")
+    lv, _ = decode_semantics(tmp_path / "o" / "nn.lean.json", "exr")
     # what the decoder reads from each 8-bit file, independently: b = n.xy / n.z
     def dec(p):
         px = oiio.ImageBuf(str(p)).get_pixels(oiio.FLOAT).astype(np.float64) / 1.0
@@ -232,7 +232,7 @@ def test_approximation_wrong_for_layer_paired_with_itself():
     rep = layers.approximation_error(lf, lf, layers.mixture_levels(b, b, opts), (1, 1), s)
     assert rep["levels"][0]["sigma_rel"] == 0  # one texel: no correlation to miss
     for k in range(1, len(lf)):
-        sf = maths.sigma(lf[k])
+        sf = ref_sigma(lf[k])
         lam = 0.5 * (sf[..., 0] + sf[..., 2]) + np.hypot(0.5 * (sf[..., 0] - sf[..., 2]), sf[..., 1])
         expect = (2 * lam / (4 * lam + 1 / s)).max()
         assert rep["levels"][k]["sigma_rel"] == pytest.approx(expect, rel=1e-9)

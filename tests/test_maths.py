@@ -80,18 +80,30 @@ def test_base_moments_layout(rng):
 
 
 def test_clamp_slopes_limits_length_and_counts(rng):
+    limit = np.sqrt(1 - 0.01**2) / 0.01  # |b| of a unit normal with n.z = 0.01 (LEAN-NOTES)
+    assert maths.MAX_SLOPE == pytest.approx(limit, rel=1e-15)
     b = rng.standard_normal((10, 10, 2)) * 60
     out, count = maths.clamp_slopes(b)
     length = np.hypot(b[..., 0], b[..., 1])
-    assert count == int((length > maths.MAX_SLOPE).sum()) > 0
-    assert np.hypot(out[..., 0], out[..., 1]).max() <= maths.MAX_SLOPE * (1 + 1e-15)
-    keep = length <= maths.MAX_SLOPE
+    assert count == int((length > limit).sum()) > 0
+    assert np.hypot(out[..., 0], out[..., 1]).max() <= limit * (1 + 1e-15)
+    keep = length <= limit
     assert np.array_equal(out[keep], b[keep])
     # clamped slopes keep their direction, and correspond to n.z = NZ_MIN
     over = ~keep
     np.testing.assert_allclose(out[over] / np.hypot(*out[over].T)[:, None],
                                b[over] / length[over][:, None], atol=1e-12)
-    assert maths.normals_from_slopes(out)[over][:, 2] == pytest.approx(maths.NZ_MIN)
+    assert maths.normals_from_slopes(out)[over][:, 2] == pytest.approx(0.01)
+
+
+def test_symmetric_2x2_eigen_and_norm_match_numpy(rng):
+    s = rng.standard_normal((200, 3))
+    mats = np.stack([np.stack([s[:, 0], s[:, 1]], -1), np.stack([s[:, 1], s[:, 2]], -1)], -2)
+    ev = np.linalg.eigvalsh(mats)
+    lam1, lam2, phi = maths.eigen2(s)
+    np.testing.assert_allclose(np.stack([lam2, lam1], -1), ev, atol=1e-12)
+    np.testing.assert_allclose(maths.from_eigen2(lam1, lam2, phi), s, atol=1e-12)
+    np.testing.assert_allclose(maths.spectral_norm2(s), np.linalg.norm(mats, ord=2, axis=(-2, -1)), atol=1e-12)
 
 
 def test_psd_violation_is_minus_the_smallest_eigenvalue(rng):

@@ -124,6 +124,8 @@ BAD = [
     ("relative_motion = true", "", ["exactly one of"], None),
     ('targets = ["dds"]', 'targets = ["playstation"]', ["unknown target"], 3),
     ("[materials.rock]", "[materials.rock", ["invalid TOML"], None),
+    ("tolerance = 0.01", "tolerance = 0.01\nshininess = inf", ["scene.shininess", "finite"], 5),
+    ("weights = [1.0, -0.5]", "weights = [nan, -0.5]", ["expected 2 numbers"], 20),
 ]
 
 
