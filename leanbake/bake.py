@@ -158,15 +158,11 @@ def lean_levels(b: np.ndarray, options: BakeOptions,
     return levels
 
 
-def split_roles(levels: list[np.ndarray], layout: dict[str, tuple[str, ...]],
-                channel_names: tuple[str, ...]) -> dict[str, list[np.ndarray]]:
-    """Pick each role's 4 channels out of (h, w, C) levels named ``channel_names``."""
-    out = {}
-    for role, semantics in layout.items():
-        idx = [channel_names.index(s) for s in semantics]
-        # np.stack of channel views copies far faster than fancy indexing.
-        out[role] = [np.stack([lv[..., i] for i in idx], axis=-1) for lv in levels]
-    return out
+def lean_roles(b: np.ndarray, options: BakeOptions) -> dict[str, list[np.ndarray]]:
+    """The LEAN pair's float64 mip chains, role -> (h, w, 4) levels, one role per thread."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        chains = pool.map(lambda channels: lean_levels(b, options, channels), LEAN_LAYOUT.values())
+        return dict(zip(LEAN_LAYOUT, chains))
 
 
 @dataclass
@@ -178,14 +174,18 @@ class WrittenTextures:
 
 def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[str, list[np.ndarray]],
                    layout: dict[str, tuple[str, ...]], options: BakeOptions,
-                   progress: Progress) -> WrittenTextures:
+                   progress: Progress,
+                   precoded: dict[tuple[str, str], EncodedTexture] | None = None) -> WrittenTextures:
     """Quantize and stage every role in every chosen container.
 
     ``role_levels``: role -> float64 mip chain of (h, w, 4).  Files are
     ``NAME.ROLE.CONTAINER`` in ``outdir``; sha256 is taken of the staged bytes.
+    ``precoded``: (encoding name, role) -> textures already quantized (by the
+    shininess check), used instead of quantizing again.
     The textures are encoded on two threads (numpy and OpenImageIO release the
     GIL); records keep a fixed order, so the output stays deterministic.
     """
+    precoded = precoded or {}
     jobs = [(container, enc, pixel_format, role, out.stage(outdir / f"{name}.{role}.{container}"))
             for container, (enc, pixel_format) in options.encodings().items()
             for role in role_levels]
@@ -195,7 +195,7 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         container, enc, pixel_format, role, tmp = job
         progress.step(f"{name}: {role}.{container}")
         levels = role_levels[role]
-        coded = encode_levels(levels, enc, keep_decoded=False)
+        coded = precoded.get((enc.name, role)) or encode_levels(levels, enc, keep_decoded=False)
         if container == "exr":
             exr.write_exr(tmp, coded.stored, RGBA, enc.name, wrap=wrap,
                           attributes={"leanbake:semantics": ",".join(layout[role])})
@@ -210,7 +210,6 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
                           "offset": float(coded.offset[k]), "max_error": float(coded.bound[k])}
                          for k, sem in enumerate(layout[role])],
         }
-        coded.stored = []  # written; free the memory
         return record, coded
 
     written = WrittenTextures()
@@ -218,6 +217,7 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         for job, (record, coded) in zip(jobs, pool.map(run, jobs)):
             written.records.append(record)
             written.encoded.setdefault(job[0], {})[job[3]] = coded
+            coded.stored = []  # written; free the memory
     return written
 
 
@@ -253,17 +253,29 @@ def written_labels(options: BakeOptions) -> list[str]:
            ([f"DDS {options.dds_format}"] if "dds" in options.formats else [])
 
 
-def safe_shininess(roles: dict[str, list[np.ndarray]], b_max: float) -> dict[str, float | None]:
+def safe_shininess(roles: dict[str, list[np.ndarray]], b_max: float,
+                   keep: dict[tuple[str, str], EncodedTexture] | None = None,
+                   keep_encodings: tuple[str, ...] = ()) -> dict[str, float | None]:
     """``max_safe_shininess`` of a LEAN pair in every encoding, quantized in memory (no files).
 
     ``roles``: lean1/lean2 float64 mip chains; ``b_max``: the largest |B.x|, |B.y|.
     Returns ENCODING_LABELS label -> 1/eps_V (None: no quantization error at all).
+    The quantized textures of ``keep_encodings`` are put in ``keep`` as
+    (encoding, role) -> EncodedTexture, for :func:`write_textures` to reuse.
     """
+    jobs = [(enc, role) for enc in dict.fromkeys(ENCODING_LABELS.values()) for role in roles]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        done = dict(zip(jobs, pool.map(
+            lambda job: encode_levels(roles[job[1]], ENCODINGS[job[0]], keep_decoded=False), jobs)))
     per_encoding = {}
     for enc in dict.fromkeys(ENCODING_LABELS.values()):
-        coded = {role: encode_levels(levels, ENCODINGS[enc], keep_decoded=False)
-                 for role, levels in roles.items()}
+        coded = {role: done[(enc, role)] for role in roles}
         per_encoding[enc] = lean_precision(b_max, coded)["max_safe_shininess"]
+        if keep is not None and enc in keep_encodings:
+            keep.update({(enc, role): c for role, c in coded.items()})
+        else:
+            for c in coded.values():
+                c.stored = []  # only the limit was needed
     return {label: per_encoding[enc] for label, enc in ENCODING_LABELS.items()}
 
 
@@ -294,16 +306,19 @@ def shininess_message(shininess: float, table: dict[str, float | None], unsafe: 
 
 
 def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options: BakeOptions,
-                    shininess: float, allow_unsafe: bool, where: str) -> dict:
+                    shininess: float, allow_unsafe: bool, where: str,
+                    keep: dict[tuple[str, str], EncodedTexture] | None = None) -> dict:
     """The manifest's ``shininess`` record for a requested shading exponent.
 
     Fails (BadInput) when ``shininess`` exceeds the max safe shininess of any
     encoding that ``options`` writes, unless ``allow_unsafe``; the record's
-    ``unsafe`` list then names them (the caller warns).
+    ``unsafe`` list then names them (the caller warns).  ``keep`` receives the
+    quantized textures of the written encodings (see :func:`safe_shininess`).
     """
     if not (shininess > 0 and np.isfinite(shininess)):
         raise BadInput(f"shininess = {shininess}; must be a positive number")
-    table = safe_shininess(roles, b_max)
+    written = tuple(enc.name for enc, _ in options.encodings().values())
+    table = safe_shininess(roles, b_max, keep, written)
     unsafe = [label for label in written_labels(options)
               if table[label] is not None and table[label] < shininess]
     if unsafe and not allow_unsafe:
@@ -324,7 +339,8 @@ def manifest_path(outdir, name: str) -> Path:
 
 def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
          progress: Progress | None = None, build: dict | None = None,
-         shininess: float | None = None, allow_unsafe: bool = False) -> dict:
+         shininess: float | None = None, allow_unsafe: bool = False,
+         loaded: Source | None = None) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
     Nothing in ``outdir`` changes unless every output was written completely.
@@ -333,22 +349,22 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     is meant for; above the max safe shininess of a written encoding the bake
     fails before writing anything, unless ``allow_unsafe`` (see
     :func:`check_shininess`; the manifest's ``shininess`` entry records it).
+    ``loaded``: ``source`` already decoded by :func:`load_source` with these
+    options and ``outdir`` as base (saves decoding it again).
     """
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
     name = name or default_name(source)
     progress.step(f"{name}: reading {source}")
-    src = load_source(source, options, outdir)
+    src = loaded or load_source(source, options, outdir)
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
-    with ThreadPoolExecutor(max_workers=2) as pool:  # one role per core
-        chains = pool.map(lambda channels: lean_levels(src.slopes.b, options, channels),
-                          LEAN_LAYOUT.values())
-        roles = dict(zip(LEAN_LAYOUT, chains))
+    roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
+    precoded: dict[tuple[str, str], EncodedTexture] = {}
     shading = None if shininess is None else check_shininess(
-        roles, b_max, options, shininess, allow_unsafe, str(source))
+        roles, b_max, options, shininess, allow_unsafe, str(source), keep=precoded)
     with OutputSet() as out:
-        written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
+        written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress, precoded)
         doc = {
             "format": manifest.FORMAT, "format_version": manifest.FORMAT_VERSION, "kind": "lean",
             "tool": manifest.tool_record(), "name": name,

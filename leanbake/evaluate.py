@@ -129,8 +129,7 @@ def bake_clean(surface: Surface, opt: BakeOptions) -> Roles:
 
 
 def _lean_roles(b, opt, prefix: str = "") -> Roles:
-    roles = bake_mod.split_roles(bake_mod.lean_levels(b, opt), LEAN_LAYOUT, maths.CHANNELS)
-    return {prefix + k: v for k, v in roles.items()}
+    return {prefix + k: v for k, v in bake_mod.lean_roles(b, opt).items()}
 
 
 def bake_lean(surface: Surface, opt: BakeOptions) -> Roles:

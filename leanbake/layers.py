@@ -276,8 +276,13 @@ def layer_levels(loaded: LoadedLayer, options: BakeOptions) -> list[np.ndarray]:
 
 
 def bake_image_layers(layers: list[Layer], outdir: Path, progress: Progress,
-                      build: list[dict | None] | None = None) -> list[Layer]:
-    """Bake every image layer to its own LEAN pair; returns the layers as manifests."""
+                      build: list[dict | None] | None = None,
+                      loaded: list[LoadedLayer] | None = None) -> list[Layer]:
+    """Bake every image layer to its own LEAN pair; returns the layers as manifests.
+
+    ``loaded``: the layers already decoded by :func:`load_layer` (with
+    ``outdir`` as base), so their sources are not decoded again.
+    """
     names = {}
     result = []
     for i, layer in enumerate(layers):
@@ -291,7 +296,8 @@ def bake_image_layers(layers: list[Layer], outdir: Path, progress: Progress,
                            "(--name-a/--name-b)")
         if name not in names:
             bake_mod.bake(layer.path, outdir, layer.options, name=name, progress=progress,
-                          build=None if build is None else build[i])
+                          build=None if build is None else build[i],
+                          loaded=None if loaded is None else loaded[i].source)
             names[name] = key
         result.append(Layer(str(bake_mod.manifest_path(outdir, name)), layer.options, name))
     return result
@@ -319,7 +325,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     # Decode first so bad input fails before anything is written.
     loaded = [load_layer(layer, options, outdir) for layer in layers]
     _check_sizes(loaded)
-    linked = bake_image_layers(layers, outdir, progress, layer_build)
+    linked = bake_image_layers(layers, outdir, progress, layer_build, loaded)
     for i, layer in enumerate(linked):
         if not layers[i].is_manifest:
             loaded[i].manifest_path = Path(layer.path)
@@ -389,11 +395,10 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
         name = "_".join(bake_mod.default_name(ll.layer.path) for ll in loaded) + "_combined"
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
-    levels = bake_mod.lean_levels(b, options)
+    roles = bake_mod.lean_roles(b, options)
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     path = bake_mod.manifest_path(outdir, name)
     with OutputSet() as out:
-        roles = bake_mod.split_roles(levels, bake_mod.LEAN_LAYOUT, maths.CHANNELS)
         written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, options, progress)
         doc = _header("combined", name, options, build)
         doc.update({

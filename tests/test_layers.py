@@ -186,7 +186,7 @@ def test_combine_normal_layers_add_slopes(tmp_path, rng):
     normal_png(tmp_path / "n1.png", maths.normals_from_slopes(b1))
     normal_png(tmp_path / "n2.png", maths.normals_from_slopes(b2))
     opts = BakeOptions(formats=("exr",), exr_type="float")
-    doc = layers.combine([layers.Layer(str(tmp_path / "n1.png"), opts), layers.Layer(str(tmp_path / "n2.png"), opts)],
+    layers.combine([layers.Layer(str(tmp_path / "n1.png"), opts), layers.Layer(str(tmp_path / "n2.png"), opts)],
                          [2.0, -1.0], tmp_path / "o", opts, name="nn")
     lv, _ = decode_semantics(tmp_path / "o" / "nn.lean.json", "exr")
     # what the decoder reads from each 8-bit file, independently: b = n.xy / n.z
