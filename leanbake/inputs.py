@@ -100,8 +100,39 @@ def _library_messages(notes: list[str]):
                     sys.stderr.write(line + "\n")
 
 
+#: Peak memory of a bake per base texel, measured (4096^2: about 2.6 GB; with
+#: --shininess, which quantizes every encoding, about 3.5 GB).
+BAKE_BYTES_PER_TEXEL = 220
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (Linux MemAvailable), or None when unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(path: str, w: int, h: int) -> None:
+    """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory."""
+    need = w * h * BAKE_BYTES_PER_TEXEL
+    have = available_memory()
+    if have is not None and need > have:
+        raise BadInput(f"{path}: a {w}x{h} bake needs about {need / 2**30:.1f} GiB of memory; "
+                       f"{have / 2**30:.1f} GiB is available")
+
+
 def read_image(path: str) -> SourceImage:
-    """Read an image with OpenImageIO and check it is something we can bake."""
+    """Read an image with OpenImageIO and check it is something we can bake.
+
+    Fails with BadInput for a missing, unreadable, truncated, zero-size,
+    oversized (> 16384 per side, or more than fits in memory) image, an
+    unsupported channel count, or NaN/Inf pixels.
+    """
     notes: list[str] = []
     try:
         with _library_messages(notes):
@@ -128,6 +159,7 @@ def _read_image(path: str) -> SourceImage:
             raise BadInput(f"{path}: image has zero size ({w}x{h})")
         if w > MAX_SIDE or h > MAX_SIDE:
             raise BadInput(f"{path}: {w}x{h} is larger than {MAX_SIDE} per side, the DDS limit")
+        check_memory(path, w, h)
         if c not in (1, 2, 3, 4):
             raise BadInput(f"{path}: {c} channels; expected 1 (height), 2 (RG normal), "
                            "3 or 4 (RGB[A] normal or grey height)")

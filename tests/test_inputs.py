@@ -133,3 +133,20 @@ def test_kind_forced_and_impossible(tmp_path):
     rg = inputs.read_image(write_image(tmp_path / "rg.tif", np.zeros((2, 2, 2), np.uint8)))
     with pytest.raises(BadInput, match="rg.tif: a 2-channel image cannot be a height map"):
         inputs.detect_kind(rg, "height")
+
+
+def test_bake_that_cannot_fit_in_memory_fails_before_reading(tmp_path, monkeypatch):
+    """A map whose bake needs more memory than is available fails with one clear line
+    naming the size and both amounts, before any pixel is read."""
+    path = write_image(tmp_path / "big.png", np.zeros((64, 32), np.uint8))
+    need = 64 * 32 * inputs.BAKE_BYTES_PER_TEXEL
+    monkeypatch.setattr(inputs, "available_memory", lambda: need - 1)
+    with pytest.raises(BadInput, match=r"big\.png: a 32x64 bake needs about .* GiB of memory; .* available"):
+        inputs.read_image(path)
+    monkeypatch.setattr(inputs, "available_memory", lambda: need)
+    assert inputs.read_image(path).shape == (64, 32, 1)
+
+
+def test_available_memory_is_read_from_the_system():
+    have = inputs.available_memory()
+    assert have is None or 0 < have <= 2**50
