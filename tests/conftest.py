@@ -6,9 +6,18 @@ import subprocess
 import sys
 from pathlib import Path
 
+import os
+
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from hypothesis import settings
+
+# In CI the property tests draw the same examples every run (a red run is then
+# reproducible); locally they explore new ones each time.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 TYPES = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16, np.float16: oiio.HALF, np.float32: oiio.FLOAT}
 
