@@ -432,7 +432,7 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 20, encodin
     rng = np.random.default_rng(seed)
     texels = {}
     for role, levels in roles.items():
-        lv = encode_levels(levels[:2], ENCODINGS[encoding]).decoded[-1]
+        lv = encode_levels(levels, ENCODINGS[encoding]).decoded[1]
         flat = lv.reshape(-1, lv.shape[-1])
         texels[role] = flat[rng.integers(0, len(flat), pixels)]
     hv = shading.normalize(np.concatenate([rng.normal(0, 0.2, (pixels, 2)), np.ones((pixels, 1))], axis=1))

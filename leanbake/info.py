@@ -14,7 +14,11 @@ def describe_file(path) -> dict:
     """A JSON-serialisable description, chosen by the file's magic bytes."""
     path = Path(path)
     try:
-        head = path.read_bytes()[:4] if path.is_file() else None
+        if path.is_file():
+            with open(path, "rb") as f:
+                head = f.read(4)  # only the magic, not the whole file
+        else:
+            head = None
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
     if head is None:
