@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: bake test bench check clean
+.PHONY: bake test bench check stability clean
 
 # One install step for every target (package + test and report extras), so
 # `make -j` never runs two pip installs into the same venv at once.
@@ -26,7 +26,11 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 bench: $(STAMP)
-	$(PY) -m leanbake.bench
+	$(PY) tools/bench.py
+
+# The precision table of docs/numerics.md.
+stability: $(STAMP)
+	$(PY) tools/stability_table.py
 
 clean:
 	rm -rf build bench_out .pytest_cache .hypothesis

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake import bake as bm, maths
-from leanbake.bake import BakeOptions
+from leanbake.core import bake as bm
+from leanbake.core import maths
+from leanbake.core.bake import BakeOptions
 
 ASSETS = Path(__file__).resolve().parent.parent / "sample_assets"
 

@@ -9,7 +9,8 @@ import jsonschema
 import numpy as np
 
 from conftest import height_png, run_cli
-from leanbake import build as build_mod, manifest
+from leanbake.scene import build as build_mod
+from leanbake.formats import manifest
 from leanbake.fileio import sha256_file
 from test_scene import SCENE, write_scene
 

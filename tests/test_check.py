@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import height_png, run_cli
-from leanbake import dds, manifest
+from leanbake.formats import dds
+from leanbake.formats import manifest
 from leanbake.fileio import sha256_file
 from test_scene import SCENE, write_scene
 

@@ -1,4 +1,4 @@
-"""Tests for leanbake.dds, checked against the DDS / DDS_HEADER_DXT10 layout as documented
+"""Tests for leanbake.formats.dds, checked against the DDS / DDS_HEADER_DXT10 layout as documented
 (offsets and constants written out here, not taken from the module)."""
 
 import re
@@ -9,10 +9,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from leanbake import dds
+from leanbake.formats import dds
 from leanbake.errors import BadInput, LeanbakeError
 
-# Spec values, independent of leanbake.dds.
+# Spec values, independent of leanbake.formats.dds.
 SPEC = {  # DXGI number -> (dtype, channels)
     2: ("<f4", 4), 10: ("<f2", 4), 11: ("<u2", 4), 13: ("<i2", 4),
     34: ("<f2", 2), 35: ("<u2", 2), 37: ("<i2", 2),

@@ -9,8 +9,10 @@ import OpenEXR
 import pytest
 
 from conftest import height_png
-from leanbake import bake as bake_mod, dds, exr
-from leanbake.bake import BakeOptions
+from leanbake.core import bake as bake_mod
+from leanbake.formats import dds
+from leanbake.formats import exr
+from leanbake.core.bake import BakeOptions
 from leanref import level_sizes, read_dds_raw, read_exr0_openexr, read_exr_levels_oiio
 
 

@@ -7,7 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from leanbake import evaluate, groundtruth, maths, shading
+from leanbake.evaluation import evaluate
+from leanbake.evaluation import groundtruth
+from leanbake.core import maths
+from leanbake.evaluation import shading
 
 
 @pytest.mark.parametrize("size,mip_filter,edge", [((16, 16), "box", "wrap"), ((37, 22), "box", "clamp"),
@@ -102,7 +105,7 @@ def test_evaluation_points_cover_ellipse_and_modes(rng):
 
 
 def test_decoded_texels_equal_the_full_encoding(rng):
-    from leanbake.encoding import ENCODINGS, encode_levels
+    from leanbake.core.encoding import ENCODINGS, encode_levels
     b = rng.normal(0, 0.5, (24, 40, 2))
     levels = maths.mip_chain(maths.base_moments(b)[..., 3:7])
     samples = groundtruth.select_texels(40, 24, max_texels=9)

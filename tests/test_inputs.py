@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import write_image
-from leanbake import bake as bake_mod, inputs
-from leanbake.bake import BakeOptions
+from leanbake.core import bake as bake_mod
+from leanbake.core import inputs
+from leanbake.core.bake import BakeOptions
 from leanbake.errors import BadInput
 
 NZ_MIN = 0.01  # the documented n.z clamp

@@ -21,8 +21,10 @@ import OpenImageIO as oiio
 import pytest
 
 from conftest import height_png, normal_png, run_cli
-from leanbake import layers, manifest, maths
-from leanbake.bake import BakeOptions, bake, lean_levels
+from leanbake.layers import mixture as layers
+from leanbake.formats import manifest
+from leanbake.core import maths
+from leanbake.core.bake import BakeOptions, bake, lean_levels
 from leanbake.errors import BadInput
 from leanref import decode_semantics, sigma as ref_sigma
 

@@ -16,12 +16,13 @@ import pytest
 
 import leanbake
 from conftest import height_png
-from leanbake import bake as bake_mod, manifest
-from leanbake.bake import BakeOptions
+from leanbake.core import bake as bake_mod
+from leanbake.formats import manifest
+from leanbake.core.bake import BakeOptions
 from leanbake.errors import BadInput
 from leanref import ref_levels, ref_moments, ref_slopes
 
-SCHEMA = Path(leanbake.__file__).parent / "schemas" / "manifest.schema.json"
+SCHEMA = Path(leanbake.__file__).parent / "data" / "schemas" / "manifest.schema.json"
 
 
 def sha256(path) -> str:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from leanbake import maths
+from leanbake.core import maths
 from leanref import level_sizes, min_eigenvalue, ref_levels, ref_moments, ref_slopes, sigma
 
 sizes = st.tuples(st.integers(1, 40), st.integers(1, 40))

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from leanbake import presets
-from leanbake.bake import BakeOptions
+from leanbake.scene import presets
+from leanbake.core.bake import BakeOptions
 from leanbake.errors import BadInput
 
 

@@ -8,8 +8,10 @@ import numpy as np
 import OpenImageIO as oiio
 
 from conftest import height_png, run_cli
-from leanbake import evaluate, maths, preview
-from leanbake.bake import BakeOptions
+from leanbake.evaluation import evaluate
+from leanbake.core import maths
+from leanbake.evaluation import preview
+from leanbake.core.bake import BakeOptions
 
 
 def _waves(path):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import reportmaps as maps
-from leanbake import evaluate
-from leanbake.bake import BakeOptions
+from leanbake.evaluation import evaluate
+from leanbake.core.bake import BakeOptions
 
 S_VALUES = (1000.0, 10000.0)
 

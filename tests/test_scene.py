@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import height_png, run_cli
-from leanbake import plan as plan_mod, scene as scene_mod
+from leanbake.scene import plan as plan_mod
+from leanbake.scene import scenefile as scene_mod
 from leanbake.errors import BadInput
 
 

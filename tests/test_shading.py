@@ -8,7 +8,7 @@ import mpmath
 import numpy as np
 import pytest
 
-from leanbake import shading
+from leanbake.evaluation import shading
 
 mpmath.mp.dps = 60
 SHININESS = [1, 64, 1e3, 1e4, 2e4, 1e5, 1e6]
@@ -113,7 +113,7 @@ def test_grazing_half_vector_goes_to_zero():
 def test_near_grazing_normals(nz):
     # A texel whose normal is near grazing: after the bake's clamp n.z >= NZ_MIN,
     # so |B| <= MAX_SLOPE ~ 100 and M ~ 1e4.  The shader stays finite and matches mpmath.
-    from leanbake import maths
+    from leanbake.core import maths
     n = np.array([math.sqrt(1 - nz * nz), 0.0, nz])
     b, _ = maths.clamp_slopes((n[:2] / max(nz, 1e-300))[None, None, :] if nz > 0
                               else np.array([[[1e300, 0.0]]]))

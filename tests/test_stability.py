@@ -20,8 +20,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from conftest import height_png, run_cli, write_image
-from leanbake import bake as bake_mod
-from leanbake.bake import BakeOptions
+from leanbake.core import bake as bake_mod
+from leanbake.core.bake import BakeOptions
 from leanref import (OPTION_SETS, decode_manifest, min_eigenvalue, read_dds_raw, read_exr_levels_oiio,
                      ref_levels, ref_moments, ref_slopes, sigma, sigma_error_bound)
 

@@ -1,0 +1,105 @@
+"""The ``leanbake`` command line: a thin click layer over the library.
+
+Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
+traceback); 2 usage error (click's own); 130 interrupted.
+
+Commands live in ``cli`` (bake, info) and in ``cli_layers``, ``cli_scene``
+and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from leanbake import __version__
+from leanbake.core import bake as bake_mod
+from leanbake.cli import layers as cli_layers
+from leanbake.cli import report as cli_report
+from leanbake.cli import scene as cli_scene
+from leanbake.formats import info as info_mod
+from leanbake.cli.util import bake_options, emit_json, json_option, quiet_option, resolve_options, user_errors
+from leanbake.errors import LeanbakeError
+from leanbake.progress import Progress
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="leanbake")
+def main():
+    """Bake mipmapped 16-bit LEAN-mapping textures from height and normal maps."""
+
+
+@main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--name", help="Output base name (one input only) [the input's file name].")
+@bake_options
+@click.option("--shininess", type=float, metavar="S",
+              help="Shading exponent the map is for: fail if a written encoding cannot hold it "
+                   "(max safe shininess, see the manifest's precision) [the preset's, else none].")
+@click.option("--allow-unsafe", is_flag=True, help="With --shininess: warn instead of failing.")
+@quiet_option
+@json_option
+@user_errors
+def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs):
+    """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
+    options, extra = resolve_options(kwargs)
+    if shininess is None:
+        shininess = extra.get("shininess")
+    if name and len(inputs) > 1:
+        raise click.UsageError("--name needs a single input")
+    names = [name or bake_mod.default_name(p) for p in inputs]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
+                            "bake them into different directories or use --name")
+    progress = Progress(quiet=quiet, total=len(inputs))
+    results = []
+    for path, n in zip(inputs, names):
+        doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
+                            shininess=shininess, allow_unsafe=allow_unsafe)
+        progress.advance()
+        shading = doc.get("shininess")
+        if shading and shading["unsafe"]:  # a warning is shown even with --quiet
+            click.echo(f"leanbake: warning: {path}: " + bake_mod.shininess_message(
+                shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
+        results.append(summary(outdir, doc))
+        clamped = doc["stats"]["clamped_texels"]
+        note = f"; {clamped} steep texels clamped to n.z = 0.01" if clamped else ""
+        progress.message(f"leanbake: {path} ({doc['source']['kind']}{note}) -> "
+                         f"{', '.join(t['path'] for t in doc['textures'])}")
+    progress.finish()
+    if as_json:
+        emit_json({"ok": True, "results": results})
+
+
+def summary(outdir, doc: dict) -> dict:
+    """The --json record of one bake."""
+    return {
+        "name": doc["name"], "kind": doc["source"]["kind"],
+        "source": doc["source"]["path"],
+        "manifest": str(bake_mod.manifest_path(outdir, doc["name"])),
+        "textures": [str(Path(outdir) / t["path"]) for t in doc["textures"]],
+        "clamped_texels": doc["stats"]["clamped_texels"],
+        "precision": doc["precision"],
+        **({"shininess": doc["shininess"]} if "shininess" in doc else {}),
+    }
+
+
+@main.command()
+@click.argument("file", type=click.Path(dir_okay=False))
+@json_option
+@user_errors
+def info(file, as_json):
+    """Show the header, levels and channels of a leanbake EXR, DDS or manifest."""
+    doc = info_mod.describe_file(file)
+    if as_json:
+        emit_json(doc)
+    else:
+        click.echo(info_mod.format_text(doc))
+
+
+for _module in (cli_layers, cli_scene, cli_report):
+    for _command in _module.COMMANDS:
+        main.add_command(_command)

@@ -1,0 +1,163 @@
+"""`leanbake mix` and `leanbake combine`: bump layers (issue 3).
+
+Both take the shared bake options (``--format``, ``--normal-y``, ``--edge`` ...)
+for the outputs and the defaults of every layer, plus per-layer overrides
+``--kind-a``, ``--height-scale-a``, ``--input-normal-y-a`` (and ``-b``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import click
+
+from leanbake.core import inputs
+from leanbake.layers import mixture as layers_mod
+from leanbake.core import maths
+from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
+                              user_errors)
+from leanbake.errors import BadInput
+from leanbake.progress import Progress
+
+#: Per-layer overrides: (option suffix, BakeOptions field, click type, help).
+LAYER_OVERRIDES = (
+    ("kind", "kind", click.Choice(inputs.KINDS), "input kind"),
+    ("height-scale", "height_scale", float, "texels per stored height unit"),
+    ("input-normal-y", "input_normal_y", click.Choice(maths.NORMAL_Y), "Y convention of a normal map"),
+)
+LAYER_LETTERS = ("a", "b")
+
+
+def layer_options(fn):
+    """Add ``--NAME-a`` / ``--NAME-b`` for every per-layer override and ``--name-a/-b``."""
+    for letter in reversed(LAYER_LETTERS):
+        fn = click.option(f"--name-{letter}", f"layer_name_{letter}",
+                          help=f"Base name of layer {letter.upper()}'s LEAN pair [its file name].")(fn)
+        for suffix, field, typ, text in reversed(LAYER_OVERRIDES):
+            fn = click.option(f"--{suffix}-{letter}", f"layer_{field}_{letter}", type=typ,
+                              help=f"Layer {letter.upper()}: {text} (overrides --{suffix}).")(fn)
+    return fn
+
+
+def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, dict]:
+    """Layers for ``paths`` with per-layer overrides popped from ``kwargs``.
+
+    Returns (layers, shared options, preset extras).  Overrides for a third
+    or later layer do not exist; they use the shared options.
+    """
+    per_layer = []
+    for letter in LAYER_LETTERS:
+        over = {field: kwargs.pop(f"layer_{field}_{letter}") for _s, field, _t, _h in LAYER_OVERRIDES}
+        name = kwargs.pop(f"layer_name_{letter}")
+        per_layer.append(({k: v for k, v in over.items() if v is not None}, name))
+    options, extra = resolve_options(kwargs)
+    out = []
+    for i, path in enumerate(paths):
+        over, name = per_layer[i] if i < len(per_layer) else ({}, None)
+        if over and str(path).endswith(".lean.json"):
+            raise BadInput(f"{path}: a manifest layer keeps the options it was baked with; "
+                           f"drop the --*-{LAYER_LETTERS[i]} options")
+        out.append(layers_mod.Layer(str(path), options.replace(**over), name))
+    return out, options, extra
+
+
+def parse_weights(text: str, count: int | None = None) -> list[float]:
+    weights = parse_floats(text, "--weights")
+    if count is not None and len(weights) != count:
+        raise BadInput(f"--weights {text!r}: {len(weights)} weights for {count} layers")
+    return weights
+
+
+def format_report(rep: dict) -> str:
+    """The approximation-error table of :func:`leanbake.layers.mixture.approximation_error`."""
+    t, u = rep["weights"]
+    lines = [f"run-time approximation C ~ Bf Bg^T at weights t={t:g}, u={u:g}, shininess s={rep['shininess']:g}",
+             f"metric: {rep['metric']}",
+             f"{'level':>5} {'size':>11} {'sigma_rel':>10} {'peak_rel':>10} {'not PD':>7}"]
+    for lv in rep["levels"]:
+        size = f"{lv['width']}x{lv['height']}"
+        lines.append(f"{lv['level']:>5} {size:>11} {100 * lv['sigma_rel']:>9.3f}% "
+                     f"{100 * lv['peak_rel']:>9.3f}% {lv['not_pd_texels']:>7}")
+    lines.append(f"largest: sigma_rel {100 * rep['max_sigma_rel']:.3f}%, peak_rel {100 * rep['max_peak_rel']:.3f}%")
+    return "\n".join(lines)
+
+
+@click.command()
+@click.argument("a", type=click.Path(dir_okay=False))
+@click.argument("b", type=click.Path(dir_okay=False))
+@click.option("-o", "--outdir", type=click.Path(file_okay=False),
+              help="Output directory (optional with --report: then nothing is written).")
+@click.option("--name", help="Base name of the mixture [A_B_mix].")
+@click.option("--report", is_flag=True, help="Print the approximation error per mip level (stdout).")
+@click.option("--weights", "report_weights", default="1,1", show_default=True, metavar="T,U",
+              help="Layer weights at which --report measures the approximation error.")
+@click.option("--shininess", type=float, default=layers_mod.DEFAULT_SHININESS, show_default=True, metavar="S",
+              help="Reference shininess of the error metric (S = Sigma + I/s).")
+@layer_options
+@bake_options
+@quiet_option
+@json_option
+@user_errors
+def mix(a, b, outdir, name, report, report_weights, shininess, quiet, as_json, **kwargs):
+    """Bake the mixture texture NAME.mix (cross terms of layers A and B) into OUTDIR.
+
+    A and B are height or normal maps of one size, or .lean.json manifests of
+    earlier bakes.  Images are baked to their own LEAN pairs too, which the
+    mixture manifest NAME.mix.json links by path and sha256.
+    """
+    lay, options, _extra = build_layers([a, b], kwargs)
+    weights = tuple(parse_weights(report_weights, 2))
+    if not (shininess > 0 and math.isfinite(shininess)):
+        raise BadInput(f"--shininess {shininess}: must be positive and finite")
+    if outdir is None:
+        if not report:
+            raise click.UsageError("give -o OUTDIR (or --report to measure without writing)")
+        rep = layers_mod.report(lay, options, weights=weights, shininess=shininess)
+        result = {"ok": True, "approximation": rep}
+    else:
+        progress = Progress(quiet=quiet)
+        doc = layers_mod.mix(lay, outdir, options, name=name, shininess=shininess,
+                             report_weights=weights, progress=progress)
+        progress.finish()
+        rep = doc["approximation"]
+        mpath = layers_mod.mix_manifest_path(outdir, doc["name"])
+        result = {"ok": True, "manifest": str(mpath), "layers": [ly.get("manifest", {}).get("path")
+                                                                  for ly in doc["layers"]],
+                  "textures": [t["path"] for t in doc["textures"]], "approximation": rep}
+        progress.message(f"leanbake: mixture -> {mpath} ({', '.join(t['path'] for t in doc['textures'])})")
+    if as_json:
+        emit_json(result)
+    elif report:
+        click.echo(format_report(rep))
+
+
+@click.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--weights", required=True, metavar="T,U[,...]", help="One weight per layer, e.g. 0.7,0.3.")
+@click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--name", help="Base name of the combined LEAN pair [A_B_combined].")
+@layer_options
+@bake_options
+@quiet_option
+@json_option
+@user_errors
+def combine(inputs, weights, outdir, name, quiet, as_json, **kwargs):
+    """Bake one LEAN pair of the layered surface T*A + U*B (+ ...) into OUTDIR.
+
+    For height maps this is the height field T*f + U*g; for normal maps the
+    slopes add, b = T*bf + U*bg.  The manifest records sources and weights.
+    """
+    if len(inputs) < 2:
+        raise click.UsageError("combine needs at least two inputs")
+    lay, options, _extra = build_layers(inputs, kwargs)
+    w = parse_weights(weights, len(inputs))
+    progress = Progress(quiet=quiet)
+    doc = layers_mod.combine(lay, w, outdir, options, name=name, progress=progress)
+    progress.finish()
+    progress.message(f"leanbake: combined -> {', '.join(t['path'] for t in doc['textures'])}")
+    if as_json:
+        emit_json({"ok": True, "name": doc["name"], "textures": [t["path"] for t in doc["textures"]],
+                   "weights": w, "precision": doc["precision"]})
+
+
+COMMANDS: list = [mix, combine]

@@ -1,0 +1,143 @@
+"""`leanbake report` and `leanbake preview`: error against run time (issue 4)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import click
+
+from leanbake.core import bake as bake_mod
+from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
+                              user_errors)
+from leanbake.errors import BadInput
+from leanbake.progress import Progress
+
+DEFAULT_SHININESS = (1000.0, 10000.0)
+
+
+def _shininess(values, extra: dict) -> list[float]:
+    vals = list(values) or ([float(extra["shininess"])] if "shininess" in extra else list(DEFAULT_SHININESS))
+    for s in vals:
+        if not (s > 0 and math.isfinite(s)):
+            raise BadInput(f"--shininess {s:g}: must be a positive, finite Blinn-Phong exponent")
+    return vals
+
+
+def _floats(text: str, what: str, count: int) -> list[float]:
+    vals = parse_floats(text, what, ",".join(["1"] * count))
+    if len(vals) != count:
+        raise BadInput(f"{what} {text!r}: expected {count} values, got {len(vals)}")
+    return vals
+
+
+def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer_weights: str):
+    """Surfaces for the report: one per input, plus one per ``--layer A B`` pair."""
+    from leanbake.evaluation import evaluate
+
+    scales = _floats(height_scales, "--height-scales", len(inputs)) if height_scales else None
+    surfaces, by_key = [], {}
+    for i, path in enumerate(inputs):
+        opt = options.replace(height_scale=scales[i]) if scales else options
+        src = bake_mod.load_source(path, opt, ".")
+        name = bake_mod.default_name(path)
+        surfaces.append(evaluate.Surface(name, src.slopes.b))
+        for key in (path, str(Path(path).resolve()), name):
+            by_key.setdefault(key, surfaces[-1])
+    t, u = _floats(layer_weights, "--layer-weights", 2)
+    for a, b in layer_pairs:
+        found = []
+        for p in (a, b):
+            s = by_key.get(p) or by_key.get(str(Path(p).resolve()))
+            if s is None:
+                raise BadInput(f"--layer {a} {b}: {p} is not one of the INPUTs")
+            found.append(s)
+        surfaces.append(evaluate.layered(f"{found[0].name}+{found[1].name}", found[0].b, found[1].b, t, u))
+    return surfaces
+
+
+@click.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--shininess", "-s", type=float, multiple=True,
+              help="Blinn-Phong exponent(s) to evaluate; repeat for several [preset's, else 1000 and 10000].")
+@click.option("-o", "--outdir", type=click.Path(file_okay=False),
+              help="Write report.json, report.csv, report.md, error_vs_time.png, error_vs_level.png here.")
+@click.option("--height-scales", metavar="LIST", help="One height scale per INPUT (overrides --height-scale).")
+@click.option("--layer", "layer_pairs", nargs=2, multiple=True, metavar="A B",
+              help="Also evaluate the layered surface t*A + u*B (A, B among the INPUTs); repeatable.")
+@click.option("--layer-weights", default="1,1", show_default=True, metavar="T,U", help="Layer weights t, u.")
+@click.option("--points", type=click.IntRange(4, 4096), default=48, show_default=True,
+              help="Half-vectors per texel.")
+@click.option("--max-texels", type=click.IntRange(1, 1 << 20), default=256, show_default=True,
+              help="Texels sampled per mip level (deterministic subsample).")
+@click.option("--footprint-budget", type=click.IntRange(1, 1 << 26), default=1 << 18, show_default=True,
+              help="Base texels covered per level at most (ground-truth work).")
+@click.option("--shade-pixels", type=click.IntRange(1024, 1 << 24), default=1 << 20, show_default=True,
+              help="(texel, half-vector) pairs timed for the shading cost.")
+@bake_options
+@quiet_option
+@json_option
+@user_errors
+def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights, points, max_texels,
+           footprint_budget, shade_pixels, quiet, as_json, **kwargs):
+    """Error of every technique and encoding against a supersampled ground truth.
+
+    Techniques: plain normal map, Toksvig, vMF roughness, CLEAN, LEAN (and for
+    --layer pairs: per-frame generation, mixture exact, mixture approximate).
+    Encodings: EXR half, EXR float, DDS unorm16, DDS float16.  The Markdown
+    table goes to stdout (the JSON document with --json).  The container and
+    pixel-format options of `bake` are ignored: every encoding is evaluated.
+    """
+    from leanbake.evaluation import report as report_mod
+
+    options, extra = resolve_options(kwargs)
+    svals = _shininess(shininess, extra)
+    surfaces = load_surfaces(inputs, options, height_scales, layer_pairs, layer_weights)
+    progress = Progress(quiet=quiet, total=len(surfaces))
+    doc = report_mod.run(surfaces, svals, options, points=points, max_texels=max_texels,
+                         footprint_budget=footprint_budget, shade_pixels=shade_pixels, progress=progress)
+    progress.finish()
+    if outdir:
+        written = report_mod.write_outputs(doc, outdir)
+        progress.message("leanbake: wrote " + ", ".join(written))
+    if as_json:
+        emit_json({"ok": True, **doc})
+    else:
+        click.echo(report_mod.markdown(doc), nl=False)
+
+
+@click.command()
+@click.argument("input_path", metavar="INPUT", type=click.Path(dir_okay=False))
+@click.option("--shininess", "-s", type=float, help="Blinn-Phong exponent [preset's, else 1000].")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output PNG.")
+@click.option("--width", type=click.IntRange(16, 4096), default=320, show_default=True, help="Panel width.")
+@click.option("--height", type=click.IntRange(16, 4096), default=200, show_default=True, help="Panel height.")
+@click.option("--supersample", type=click.IntRange(1, 64), default=8, show_default=True,
+              help="Ground truth: n x n sub-samples per pixel.")
+@bake_options
+@quiet_option
+@json_option
+@user_errors
+def preview(input_path, shininess, output, width, height, supersample, quiet, as_json, **kwargs):
+    """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
+    from leanbake.evaluation import evaluate
+    from leanbake.evaluation import preview as preview_mod
+
+    options, extra = resolve_options(kwargs)
+    s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
+                   else {"shininess": 1000.0})[0]
+    progress = Progress(quiet=quiet)
+    progress.step(f"reading {input_path}")
+    src = bake_mod.load_source(input_path, options, ".")
+    surface = evaluate.Surface(bake_mod.default_name(input_path), src.slopes.b)
+    progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}")
+    result = preview_mod.preview(surface, s, options, output, width=width, height=height,
+                                 supersample=supersample)
+    progress.finish()
+    errs = ", ".join(f"{k} {v:.3f}" for k, v in result["rmse_vs_truth"].items())
+    progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")
+    if as_json:
+        emit_json({"ok": True, **result})
+
+
+COMMANDS: list = [report, preview]

@@ -1,0 +1,87 @@
+"""`leanbake plan`, `build` and `check`: scenes and asset checks (issue 3).
+
+Exit codes: 0 success (check: no problems); 1 bad input, failed build or
+(check) at least one problem found; 2 usage error; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from leanbake.scene import build as build_mod
+from leanbake.scene import check as check_mod
+from leanbake.scene import plan as plan_mod
+from leanbake.cli.util import emit_json, json_option, quiet_option, user_errors
+from leanbake.progress import Progress
+
+
+@click.command()
+@click.argument("scene", type=click.Path(dir_okay=False))
+@click.option("-o", "--outdir", type=click.Path(file_okay=False),
+              help="Also show which outputs in OUTDIR are up to date (and reuse its cached measurements).")
+@json_option
+@user_errors
+def plan(scene, outdir, as_json):
+    """Print the bake plan of SCENE: every output and every left-out output, with reasons."""
+    p = build_mod.make_plan(scene, outdir)
+    status = None
+    if outdir is not None:
+        from pathlib import Path
+        status = {j.id: build_mod.job_status(j, Path(outdir)) for j in p.jobs}
+    if as_json:
+        doc = {"ok": True, **p.record()}
+        if status:
+            for o in doc["outputs"]:
+                o["status"] = status[o["id"]]
+        emit_json(doc)
+    else:
+        click.echo(plan_mod.format_table(p, status))
+
+
+@click.command()
+@click.argument("scene", type=click.Path(dir_okay=False))
+@click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), help="Parallel worker processes [number of cores].")
+@click.option("--prune", is_flag=True, help="Remove outputs the plan no longer contains.")
+@quiet_option
+@json_option
+@user_errors
+def build(scene, outdir, jobs, prune, quiet, as_json):
+    """Build SCENE into OUTDIR incrementally: only outputs whose sources, options or tool changed."""
+    progress = Progress(quiet=quiet)
+    res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress)
+    if not res["built"]:
+        progress.message(f"leanbake: nothing to do: all {len(res['up_to_date'])} outputs of scene "
+                         f"{res['scene']} in {outdir} are up to date ({res['seconds']:.2f}s)")
+    else:
+        progress.message(f"leanbake: built {len(res['built'])} outputs, {len(res['up_to_date'])} up to date, "
+                         f"in {res['seconds']:.2f}s with {res['jobs']} jobs")
+    for f in res["prunable"]:
+        progress.message(f"leanbake: not in the plan: {f} (remove with --prune)")
+    for f in res["pruned"]:
+        progress.message(f"leanbake: pruned {f}")
+    if as_json:
+        emit_json(res)
+
+
+@click.command()
+@click.argument("target", type=click.Path())
+@click.option("--scene", type=click.Path(dir_okay=False), help="Also check OUTDIR against this scene's plan.")
+@json_option
+@user_errors
+def check(target, scene, as_json):
+    """Check OUTDIR_OR_MANIFEST: hashes, readability, staleness, levels, NaN/Inf, PSD, mixtures, plan."""
+    report = check_mod.check(target, scene)
+    if as_json:
+        emit_json(report.record())
+    else:
+        for p in report.problems:
+            click.echo(p.line())
+        click.echo(report.summary())
+    if not report.ok:
+        sys.exit(1)
+
+
+COMMANDS: list = [plan, build, check]

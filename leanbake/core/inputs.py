@@ -1,0 +1,277 @@
+"""Input decoding: height or tangent-space normal maps in, bump slopes out.
+
+Images are read with OpenImageIO in their native type and converted to float64:
+unsigned-integer data becomes [0, 1] (``c / (2^bits - 1)``), float data is
+taken as it is.  No colour transform is ever applied (no sRGB decode).
+
+* **Heights** (1 channel, or RGB with equal channels): ``h`` in stored units,
+  times ``height_scale`` gives texels; slopes ``b = -grad h`` (see
+  :func:`leanbake.core.maths.slopes_from_height`).
+* **Normals** (2, 3 or 4 channels): unorm data decodes as ``2c - 1``, float
+  data as it is.  Two channels (RG, BC5-style) get ``z = sqrt(1 - x^2 - y^2)``.
+  Every normal is renormalized; n.z is clamped to at least
+  :data:`leanbake.core.maths.NZ_MIN`.  The map is read in the ``normal_y``
+  convention (or ``input_normal_y``, flipping y), and the outputs are in ``normal_y``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import OpenImageIO as oiio
+
+from leanbake.core import maths
+from leanbake.errors import BadInput
+
+MAX_SIDE = 16384  # the DDS (DirectXTex) limit per side
+KINDS = ("height", "normal", "auto")
+INTEGER_TYPES = {"uint8": 8, "uint16": 16, "uint32": 32, "uint": 32}
+
+
+@dataclass
+class SourceImage:
+    """A decoded input image.
+
+    ``pixels``: (H, W, C) float64, unorm types scaled to [0, 1].
+    ``pixel_type``: the file's stored type (uint8, uint16, half, float...).
+    """
+    path: str
+    pixels: np.ndarray
+    pixel_type: str
+    channel_names: tuple[str, ...]
+
+    @property
+    def unorm(self) -> bool:
+        return self.pixel_type in INTEGER_TYPES
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.pixels.shape
+
+
+@dataclass
+class Slopes:
+    """Level-0 slopes of a source: ``b`` is (H, W, 2) float64, dimensionless.
+
+    ``clamped``: texels whose slope was limited to ``MAX_SLOPE`` (n.z < NZ_MIN).
+    ``invalid``: normal texels with n.z <= 0 or zero length (also clamped).
+    """
+    b: np.ndarray
+    kind: str
+    clamped: int
+    invalid: int
+
+    @property
+    def texels(self) -> int:
+        return self.b.shape[0] * self.b.shape[1]
+
+
+@contextlib.contextmanager
+def _library_messages(notes: list[str]):
+    """Catch what C libraries print on file descriptor 2 while reading.
+
+    libpng's default error handler prints "libpng error: ..." itself; those
+    lines are collected into ``notes`` (to go into our one-line error) instead
+    of appearing as stray stderr lines.  Any other output is passed on.
+    """
+    try:
+        saved = os.dup(2)
+    except OSError:
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        sys.stderr.flush()
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            for line in tmp.read().decode("utf-8", "replace").splitlines():
+                if line.startswith("libpng"):
+                    notes.append(line.partition(":")[2].strip())
+                elif line.strip():
+                    sys.stderr.write(line + "\n")
+
+
+#: Peak memory of a bake per base texel, measured (4096^2: about 2.6 GB; with
+#: --shininess, which quantizes every encoding, about 3.5 GB).
+BAKE_BYTES_PER_TEXEL = 220
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (Linux MemAvailable), or None when unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(path: str, w: int, h: int) -> None:
+    """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory."""
+    need = w * h * BAKE_BYTES_PER_TEXEL
+    have = available_memory()
+    if have is not None and need > have:
+        raise BadInput(f"{path}: a {w}x{h} bake needs about {need / 2**30:.1f} GiB of memory; "
+                       f"{have / 2**30:.1f} GiB is available")
+
+
+def read_image(path: str) -> SourceImage:
+    """Read an image with OpenImageIO and check it is something we can bake.
+
+    Fails with BadInput for a missing, unreadable, truncated, zero-size,
+    oversized (> 16384 per side, or more than fits in memory) image, an
+    unsupported channel count, or NaN/Inf pixels.
+    """
+    notes: list[str] = []
+    try:
+        with _library_messages(notes):
+            return _read_image(str(path))
+    except BadInput as e:
+        if notes and notes[-1] not in str(e):
+            raise BadInput(f"{e} ({notes[-1]})") from None
+        raise
+
+
+def _read_image(path: str) -> SourceImage:
+    if not os.path.exists(path):
+        raise BadInput(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise BadInput(f"{path}: is a directory, not an image")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        msg = oiio.geterror().strip().splitlines()
+        raise BadInput(f"{path}: cannot read image: {msg[-1] if msg else 'unknown format'}")
+    try:
+        spec = inp.spec()
+        w, h, c = spec.width, spec.height, spec.nchannels
+        if w <= 0 or h <= 0:
+            raise BadInput(f"{path}: image has zero size ({w}x{h})")
+        if w > MAX_SIDE or h > MAX_SIDE:
+            raise BadInput(f"{path}: {w}x{h} is larger than {MAX_SIDE} per side, the DDS limit")
+        check_memory(path, w, h)
+        if c not in (1, 2, 3, 4):
+            raise BadInput(f"{path}: {c} channels; expected 1 (height), 2 (RG normal), "
+                           "3 or 4 (RGB[A] normal or grey height)")
+        pixel_type = str(spec.format)
+        # Unsigned integers are read natively and scaled in float64 (exact
+        # c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
+        native = pixel_type in INTEGER_TYPES
+        data = inp.read_image(0, 0, 0, c, oiio.UNKNOWN if native else
+                              oiio.FLOAT if pixel_type != "double" else oiio.DOUBLE)
+        if data is None:
+            msg = inp.geterror().strip().splitlines()
+            raise BadInput(f"{path}: cannot read pixels: {msg[-1] if msg else 'truncated or corrupt'}")
+        err = inp.geterror().strip()
+        if err:
+            raise BadInput(f"{path}: cannot read pixels: {err.splitlines()[-1]}")
+        raw = np.asarray(data)
+        pixels = raw.astype(np.float64).reshape(h, w, c)
+        if raw.dtype.kind == "u":
+            pixels /= np.iinfo(raw.dtype).max
+    finally:
+        inp.close()
+    if not np.all(np.isfinite(pixels)):
+        bad = int(np.count_nonzero(~np.isfinite(pixels)))
+        raise BadInput(f"{path}: {bad} pixel values are NaN or Inf")
+    return SourceImage(path, pixels, pixel_type, tuple(spec.channelnames))
+
+
+def detect_kind(img: SourceImage, requested: str = "auto") -> str:
+    """``height`` or ``normal``: the requested kind, or the one ``auto`` implies.
+
+    auto: 1 channel, or 3-4 channels with R == G == B everywhere, is a height
+    map; any other 2-, 3- or 4-channel image is a normal map.
+    """
+    if requested not in KINDS:
+        raise BadInput(f"unknown kind {requested!r}; expected one of {', '.join(KINDS)}")
+    c = img.shape[2]
+    if requested == "height":
+        if c == 2:
+            raise BadInput(f"{img.path}: a 2-channel image cannot be a height map")
+        return "height"
+    if requested == "normal":
+        if c == 1:
+            raise BadInput(f"{img.path}: a 1-channel image cannot be a normal map")
+        return "normal"
+    if c == 1:
+        return "height"
+    if c >= 3:
+        p = img.pixels
+        if np.array_equal(p[..., 0], p[..., 1]) and np.array_equal(p[..., 0], p[..., 2]):
+            return "height"
+    return "normal"
+
+
+def decode_normals(img: SourceImage) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (H, W, 3) of a normal map, and a mask of invalid texels.
+
+    Invalid: zero length or n.z <= 0 after renormalization.
+    """
+    p = img.pixels[..., :3] if img.shape[2] >= 3 else img.pixels[..., :2]
+    v = 2.0 * p - 1.0 if img.unorm else p.copy()
+    if v.shape[2] == 2:
+        z = np.sqrt(np.clip(1.0 - v[..., 0] ** 2 - v[..., 1] ** 2, 0.0, None))
+        v = np.concatenate([v, z[..., None]], axis=-1)
+    length = np.linalg.norm(v, axis=-1)
+    zero = length == 0
+    n = v / np.where(zero, 1.0, length)[..., None]
+    n[zero] = (0.0, 0.0, -1.0)
+    return n, n[..., 2] <= 0
+
+
+def normal_map_slopes(n: np.ndarray, invalid: np.ndarray) -> tuple[np.ndarray, int]:
+    """Slopes of unit normals with n.z clamped to NZ_MIN; returns (b, clamped count).
+
+    Invalid normals (n.z <= 0) keep their xy direction at the largest slope.
+    """
+    b = n[..., :2] / np.maximum(n[..., 2:3], maths.NZ_MIN)
+    if np.any(invalid):
+        xy = n[invalid, :2]
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        b[invalid] = xy / np.where(r > 0, r, 1.0)[:, None] * maths.MAX_SLOPE
+    b, clamped = maths.clamp_slopes(b)
+    steep = int(np.count_nonzero(n[..., 2] < maths.NZ_MIN))
+    return b, max(clamped, steep)
+
+
+def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
+                  normal_y: str = "gl", edge: str = "wrap",
+                  slope_filter: str = "central", input_normal_y: str | None = None) -> Slopes:
+    """Level-0 slopes of a decoded image of the given kind, in the ``normal_y`` frame.
+
+    A normal map is read in ``input_normal_y`` (default: ``normal_y``); when the
+    two differ its y is flipped.  Height-map slopes are computed in ``normal_y``.
+    """
+    if kind == "height":
+        b = maths.slopes_from_height(img.pixels[..., 0], height_scale, edge=edge,
+                                     slope_filter=slope_filter, normal_y=normal_y)
+        b, clamped = maths.clamp_slopes(b)
+        return Slopes(b, kind, clamped, 0)
+    n, invalid = decode_normals(img)
+    b, clamped = normal_map_slopes(n, invalid)
+    if (input_normal_y or normal_y) != normal_y:
+        b[..., 1] = -b[..., 1]
+    return Slopes(b, kind, clamped, int(np.count_nonzero(invalid)))
+
+
+def check_clamping(path: str, s: Slopes, max_clamped: float) -> None:
+    """Fail when too many texels are invalid or had to be clamped."""
+    if s.invalid > 0.5 * s.texels:
+        raise BadInput(f"{path}: n.z <= 0 at {s.invalid} of {s.texels} texels; "
+                       "this is not a tangent-space normal map")
+    if s.clamped > max_clamped * s.texels:
+        raise BadInput(
+            f"{path}: {s.clamped} of {s.texels} texels ({100 * s.clamped / s.texels:.2f}%) are "
+            f"steeper than n.z = {maths.NZ_MIN} and were clamped, above the "
+            f"{100 * max_clamped:g}% allowed by --max-clamped")

@@ -1,0 +1,220 @@
+"""``leanbake preview``: a receding plane shaded four ways, side by side.
+
+Scene (world = tangent space: the plane is z = 0, its normal +z; texture
+column = +x, texture "up" (decreasing row, the gl convention) = +y):
+
+* a pinhole camera at height :data:`CAMERA_HEIGHT` looking along +y, tilted
+  down by :data:`PITCH_DEG`, vertical field of view :data:`FOV_DEG`;
+* the texture tiles the plane (wrap) at :data:`TEXELS_PER_UNIT`, so the near
+  rows are magnified and the distant ones strongly minified;
+* one directional light placed at the mirror direction of the view ray at
+  :data:`HIGHLIGHT_ROW` (a fraction of the image height from the top), so
+  the highlight of a flat mirror would sit on the distant, minified region.
+
+Each pixel's level of detail is ``log2`` of the longer screen-space
+derivative of the texel coordinates (as a GPU computes it), and the textures
+are sampled trilinearly (bilinear in the two nearest levels, then a lerp),
+with wrap.  Techniques (from :mod:`leanbake.evaluation.evaluate`, textures quantized as
+EXR half): plain normal map, Toksvig and LEAN, each shaded with
+:func:`leanbake.evaluation.shading.specular` times ``l.z``.  The ground truth
+supersamples each pixel on an n x n grid: at each sub-sample the base-level
+slope (bilinear in level 0) with its own Beckmann lobe of variance 1/s.
+
+The plane itself is drawn in a faint grey (display value :data:`GROUND_GREY`)
+for context.  All panels share one exposure (the ground truth's 99.5th percentile maps to
+white) and a 1/2.2 display gamma.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import OpenImageIO as oiio
+
+from leanbake.evaluation import evaluate
+from leanbake.evaluation import shading
+from leanbake.core.encoding import ENCODINGS, encode_levels
+from leanbake.errors import BadInput, OutputError
+
+CAMERA_HEIGHT = 1.0
+PITCH_DEG = 20.0
+FOV_DEG = 50.0
+TEXELS_PER_UNIT = 48.0
+HIGHLIGHT_ROW = 0.22
+PANELS = (("plain", "plain normal map"), ("toksvig", "Toksvig"), ("lean", "LEAN"),
+          ("truth", "ground truth (supersampled)"))
+LABEL_HEIGHT = 22
+GROUND_GREY = 0.08
+
+
+def camera_rays(width: int, height: int, jitter: tuple[float, float] = (0.5, 0.5)) -> np.ndarray:
+    """(height, width, 3) unit ray directions through pixel positions (+jitter in [0, 1))."""
+    pitch = math.radians(PITCH_DEG)
+    fwd = np.array([0.0, math.cos(pitch), -math.sin(pitch)])
+    up = np.array([0.0, math.sin(pitch), math.cos(pitch)])
+    right = np.array([1.0, 0.0, 0.0])
+    tan = math.tan(math.radians(FOV_DEG) / 2)
+    j, i = np.meshgrid(np.arange(width) + jitter[0], np.arange(height) + jitter[1])
+    x = (2 * j / width - 1) * tan * width / height
+    y = (1 - 2 * i / height) * tan
+    return shading.normalize(fwd + x[..., None] * right + y[..., None] * up)
+
+
+def plane_hit(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Texel coordinates (col, row) (float, unwrapped) where rays hit z = 0; NaN above the horizon."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(rays[..., 2] < -1e-6, CAMERA_HEIGHT / -rays[..., 2], np.nan)
+    px, py = rays[..., 0] * t, rays[..., 1] * t
+    return px * TEXELS_PER_UNIT, -py * TEXELS_PER_UNIT
+
+
+def level_of_detail(col: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """log2 of the longer screen-space derivative of the texel coordinates (>= 0)."""
+    dcx, dcy = np.gradient(col, axis=1), np.gradient(col, axis=0)
+    drx, dry = np.gradient(row, axis=1), np.gradient(row, axis=0)
+    rho = np.maximum(np.hypot(dcx, drx), np.hypot(dcy, dry))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.maximum(np.log2(rho), 0.0)
+
+
+def bilinear(level: np.ndarray, col: np.ndarray, row: np.ndarray, base: tuple[int, int]) -> np.ndarray:
+    """Bilinear, wrapping fetch from (h, w, C) ``level`` at base-texel coordinates (P,)."""
+    h, w = level.shape[:2]
+    x = col * (w / base[0]) - 0.5
+    y = row * (h / base[1]) - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, y0 = x0.astype(np.int64) % w, y0.astype(np.int64) % h
+    x1, y1 = (x0 + 1) % w, (y0 + 1) % h
+    return ((1 - fy) * ((1 - fx) * level[y0, x0] + fx * level[y0, x1])
+            + fy * ((1 - fx) * level[y1, x0] + fx * level[y1, x1]))
+
+
+def trilinear(levels: list[np.ndarray], col, row, lod) -> np.ndarray:
+    """Trilinear fetch (P, C) at base-texel coordinates and per-pixel ``lod`` (P,)."""
+    base = (levels[0].shape[1], levels[0].shape[0])
+    lod = np.clip(lod, 0, len(levels) - 1)
+    k = np.minimum(np.floor(lod).astype(int), len(levels) - 1)
+    f = (lod - k)[:, None]
+    out = np.zeros((len(col), levels[0].shape[2]))
+    for L in np.unique(k):
+        m = k == L
+        a = bilinear(levels[L], col[m], row[m], base)
+        b = bilinear(levels[min(L + 1, len(levels) - 1)], col[m], row[m], base)
+        out[m] = (1 - f[m]) * a + f[m] * b
+    return out
+
+
+def light_direction(width: int, height: int) -> np.ndarray:
+    """The mirror direction of the view ray at the centre column, HIGHLIGHT_ROW from the top."""
+    d = camera_rays(width, height)[int(HIGHLIGHT_ROW * height), width // 2]
+    return shading.normalize(np.array([d[0], d[1], -d[2]]))
+
+
+def radiance(l, v, center, sigma, s) -> np.ndarray:
+    """Reflected radiance per unit irradiance: BRDF * l.z (F = 1, G = 1)."""
+    return shading.specular(l, v, center, sigma, s) * np.maximum(l[..., 2], 0.0)
+
+
+def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
+           supersample: int = 8) -> dict[str, np.ndarray]:
+    """Linear radiance images (height, width) per panel key of :data:`PANELS`."""
+    rays = camera_rays(width, height)
+    col, row = plane_hit(rays)
+    ground = np.isfinite(col)
+    lod = level_of_detail(np.where(ground, col, 0.0), np.where(ground, row, 0.0))
+    l = light_direction(width, height)
+    v = -rays[ground]
+    out = {}
+    opt = options.replace(bake_roughness=None)
+    for key, _ in PANELS[:3]:
+        tech = evaluate.BY_NAME[key]
+        texels = {}
+        for role, levels in tech.bake(surface, opt).items():
+            decoded = encode_levels(levels, ENCODINGS["half"]).decoded
+            texels[role] = trilinear(decoded, col[ground], row[ground], lod[ground])
+        center, sigma = evaluate.technique_lobe(tech, texels, s, surface)
+        img = np.zeros((height, width))
+        img[ground] = radiance(l, v, center, sigma, s)
+        out[key] = img
+    acc = np.zeros((height, width))
+    n = max(1, supersample)
+    for a in range(n):
+        for b in range(n):
+            r = camera_rays(width, height, ((a + 0.5) / n, (b + 0.5) / n))
+            c2, r2 = plane_hit(r)
+            g = np.isfinite(c2)
+            slope = bilinear(surface.b, c2[g], r2[g], surface.size)
+            acc[g] += radiance(l, -r[g], slope, np.zeros(3), s)
+    out["truth"] = acc / (n * n)
+    out["ground"] = ground
+    return out
+
+
+def _label(text: str, width: int) -> np.ndarray:
+    """(LABEL_HEIGHT, width) grey-level image of ``text`` rendered with matplotlib (Agg)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    dpi = 100
+    fig = Figure(figsize=(width / dpi, LABEL_HEIGHT / dpi), dpi=dpi, facecolor="black")
+    canvas = FigureCanvasAgg(fig)
+    fig.text(0.5, 0.5, text, color="white", ha="center", va="center", fontsize=10)
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())[:LABEL_HEIGHT, :width, :3]
+    return rgba.mean(axis=-1) / 255.0
+
+
+def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
+    """Panels side by side with labels above, tone-mapped: (H, W, 3) float in [0, 1]."""
+    truth = images["truth"]
+    white = float(np.percentile(truth[truth > 0], 99.5)) if np.any(truth > 0) else 1.0
+    cols = []
+    for key, text in PANELS:
+        img = np.clip(images[key] / white, 0, 1) ** (1 / 2.2)
+        if "ground" in images:       # a faint plane, the same in every panel, for context
+            img = np.maximum(img, np.where(images["ground"], GROUND_GREY, 0.0))
+        rgb = np.repeat(img[..., None], 3, axis=-1)
+        if labels:
+            lab = np.repeat(_label(text, img.shape[1])[..., None], 3, axis=-1)
+            rgb = np.concatenate([lab, rgb], axis=0)
+        cols.append(rgb)
+        cols.append(np.full((rgb.shape[0], 2, 3), 0.35))
+    return np.concatenate(cols[:-1], axis=1)
+
+
+def write_png(path, rgb: np.ndarray) -> None:
+    """Write (H, W, 3) values in [0, 1] as an 8-bit PNG with OpenImageIO."""
+    path = str(path)
+    data = np.ascontiguousarray(np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
+    h, w = data.shape[:2]
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise OutputError(f"{path}: cannot create an image writer: {oiio.geterror().strip()}")
+    spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
+    spec.attribute("oiio:ColorSpace", "sRGB")
+    if not out.open(path, spec) or not out.write_image(data):
+        err = out.geterror().strip()
+        out.close()
+        raise OutputError(f"{path}: cannot write: {err}")
+    out.close()
+
+
+def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
+            supersample: int = 8) -> dict:
+    """Render, compose and write the preview; returns a summary with panel errors.
+
+    ``rmse_vs_truth``: per technique, the RMS radiance difference from the
+    ground truth panel divided by the truth's RMS (linear, before tone mapping).
+    """
+    if not str(path).lower().endswith(".png"):
+        raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
+    images = render(surface, s, options, width, height, supersample)
+    write_png(path, compose(images))
+    truth = images["truth"]
+    norm = float(np.sqrt(np.mean(truth ** 2))) or 1.0
+    errs = {k: float(np.sqrt(np.mean((images[k] - truth) ** 2)) / norm) for k, _ in PANELS[:3]}
+    return {"path": str(path), "shininess": s, "panel_width": width, "panel_height": height,
+            "rmse_vs_truth": errs}

@@ -1,0 +1,125 @@
+"""The manifest: a JSON file next to every bake that says how to decode it.
+
+Schema: ``leanbake/schemas/manifest.schema.json`` (JSON Schema 2020-12).
+Paths inside a manifest are relative to the manifest's own directory.  With
+the manifest alone another program can find, verify (sha256) and decode every
+output: each channel is ``value = stored * scale + offset``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+
+from leanbake import __version__
+from leanbake.formats import dds
+from leanbake.formats import exr
+from leanbake.core.encoding import ENCODINGS
+from leanbake.errors import BadInput
+
+FORMAT = "leanbake-manifest"
+FORMAT_VERSION = 1
+SUFFIX = ".lean.json"
+
+
+@lru_cache(maxsize=1)
+def schema() -> dict:
+    """The manifest JSON Schema shipped in the package."""
+    return json.loads(resources.files("leanbake.data.schemas").joinpath("manifest.schema.json").read_text())
+
+
+def validate(doc: dict, where: str = "manifest") -> None:
+    """Raise BadInput naming the first schema violation of ``doc``."""
+    validator = jsonschema.Draft202012Validator(schema())
+    errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
+    if errors:
+        e = errors[0]
+        loc = "/".join(str(p) for p in e.absolute_path) or "(top level)"
+        raise BadInput(f"{where}: invalid manifest at {loc}: {e.message}")
+
+
+def tool_record() -> dict:
+    return {"name": "leanbake", "version": __version__}
+
+
+def relpath(target, base_dir) -> str:
+    """``target`` relative to ``base_dir``, with '/' separators."""
+    return Path(os.path.relpath(os.path.abspath(target), os.path.abspath(base_dir))).as_posix()
+
+
+def dumps(doc: dict) -> str:
+    """Canonical text of a manifest (stable key order as built, 2-space indent)."""
+    return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+
+
+def load(path) -> dict:
+    """Read and validate a manifest."""
+    path = str(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise BadInput(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise BadInput(f"{path}: cannot read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise BadInput(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    if not isinstance(doc, dict):
+        raise BadInput(f"{path}: not a leanbake manifest")
+    validate(doc, path)
+    return doc
+
+
+def read_stored(path, container: str) -> list[np.ndarray]:
+    """The stored texels of every level of a texture file, (h, w, 4) each."""
+    if container == "exr":
+        return exr.read_exr(path).levels
+    return dds.read_dds(path).levels
+
+
+def decode_levels(texture: dict, stored: list[np.ndarray]) -> list[np.ndarray]:
+    """float64 values of a texture's stored levels: ``stored * scale + offset`` per channel,
+    with the encoding, scales and offsets of its manifest record ``texture``."""
+    enc = ENCODINGS[texture["encoding"]]
+    scale = np.array([c["scale"] for c in texture["channels"]])
+    offset = np.array([c["offset"] for c in texture["channels"]])
+    return [enc.decode(lv, scale, offset) for lv in stored]
+
+
+def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
+    """Decode a manifest's texture to float64 values, one (h, w, 4) array per level.
+
+    Uses only the manifest: the file named by ``texture["path"]``, its
+    encoding and each channel's scale and offset.
+    """
+    path = Path(manifest_path).parent / texture["path"]
+    return decode_levels(texture, read_stored(path, texture["container"]))
+
+
+def semantic_levels(textures: list[tuple[dict, list[np.ndarray]]]) -> list[dict[str, np.ndarray]]:
+    """Decoded levels of several textures, merged per level as {semantic name: (h, w) float64}.
+
+    ``textures``: (manifest texture record, its decoded (h, w, 4) levels) pairs.
+    Only levels that every texture has are returned.
+    """
+    if not textures:
+        return []
+    count = min(len(levels) for _, levels in textures)
+    out: list[dict[str, np.ndarray]] = [{} for _ in range(count)]
+    for tex, levels in textures:
+        for i in range(count):
+            for k, ch in enumerate(tex["channels"]):
+                out[i][ch["semantic"]] = levels[i][..., k]
+    return out
+
+
+def decoded_channels(manifest_path, doc: dict, container: str) -> list[dict[str, np.ndarray]]:
+    """Every level of a container's textures as {semantic name: (h, w) float64}."""
+    return semantic_levels([(tex, decode_texture(manifest_path, tex))
+                            for tex in doc["textures"] if tex["container"] == container])

@@ -1,0 +1,429 @@
+"""Bump layers: mixture textures, generation-time combining, the run-time recombination.
+
+Two height (or normal) layers f and g with weights t and u have slopes
+``b = t bf + u bg`` (see ``LEAN-NOTES.md``, "Layers").  Their LEAN moments at
+every mip level, for *any* t and u, are
+
+* ``B    = t Bf + u Bg``
+* ``M.xx = t^2 Mf.xx + u^2 Mg.xx + 2 t u C.xx``
+* ``M.yy = t^2 Mf.yy + u^2 Mg.yy + 2 t u C.yy``
+* ``M.xy = t^2 Mf.xy + u^2 Mg.xy + t u (C.xy + C.yx)``
+
+with the cross terms ``C`` = :data:`leanbake.core.maths.MIX_CHANNELS` =
+(E[bf.x bg.x], E[bf.y bg.y], E[bf.x bg.y], E[bg.x bf.y]), the *mixture
+texture*.  It is linear in the footprint, so it is mipmapped exactly like B and
+M.  The run-time *approximation* replaces C with the cross products of the
+layers' means, ``cross_moments(Bf, Bg)``; :func:`approximation_error`
+measures what that costs.
+
+Library entry points: :func:`mix` (``NAME.mix.{exr,dds}`` + ``NAME.mix.json``,
+plus the two layer LEAN pairs when given images) and :func:`combine` (one LEAN
+pair of ``sum_i w_i f_i``, kind ``combined``).  A layer is an image path with
+its own :class:`~leanbake.core.bake.BakeOptions` (kind, height scale, Y convention)
+or the ``.lean.json`` manifest of an earlier bake.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from leanbake.core import bake as bake_mod
+from leanbake.formats import manifest
+from leanbake.core import maths
+from leanbake.core.bake import BakeOptions
+from leanbake.errors import BadInput
+from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.progress import Progress
+
+MIX_LAYOUT = {"mix": maths.MIX_CHANNELS}
+MIX_SUFFIX = ".mix.json"
+#: Options that every layer of a mixture or combination must share with the output.
+SHARED_OPTIONS = ("normal_y", "edge", "mip_filter")
+#: Reference shininess s of the approximation-error metric (see :func:`approximation_error`).
+DEFAULT_SHININESS = 1000.0
+
+#: Run-time recombination, for the manifest and for shader authors.  Symbols:
+#: Bf, Mf from layer f's LEAN pair, Bg, Mg from layer g's, C from the mixture.
+RECOMBINE = {
+    "weights": "t (layer f = layers[0]), u (layer g = layers[1]); any real values, chosen at run time",
+    "inputs": "Bf, Mf: layer f's LEAN pair; Bg, Mg: layer g's; C: this mixture; all decoded as "
+              "stored * scale + offset and sampled with the same UV and filter",
+    "B.x": "t*Bf.x + u*Bg.x",
+    "B.y": "t*Bf.y + u*Bg.y",
+    "M.xx": "t*t*Mf.xx + u*u*Mg.xx + 2*t*u*C.xx",
+    "M.yy": "t*t*Mf.yy + u*u*Mg.yy + 2*t*u*C.yy",
+    "M.xy": "t*t*Mf.xy + u*u*Mg.xy + t*u*(C.xy + C.yx)",
+    "Sigma": "[[M.xx - B.x*B.x, M.xy - B.x*B.y], [M.xy - B.x*B.y, M.yy - B.y*B.y]]; shade with Sigma + I/s",
+    "N": "not recoverable from the layers; use normalize(B.x, B.y, 1) as the mean normal",
+    "approximation": "without this texture: C.xx ~ Bf.x*Bg.x, C.yy ~ Bf.y*Bg.y, C.xy ~ Bf.x*Bg.y, "
+                     "C.yx ~ Bg.x*Bf.y (exact only for layers uncorrelated within each footprint)",
+    "valid_while": "the two layers keep this UV relation (no scrolling, scaling or rotating one against "
+                   "the other); otherwise the mixture is stale",
+    "roughness": "add 1/s once, at shading time (the layers carry no baked roughness)",
+    "error_bound": "|M error| <= t^2 eps_V(f) + u^2 eps_V(g) + 2|t u| eps_C, |B error| <= |t| eps_B(f) + "
+                   "|u| eps_B(g); eps_C = precision[container].variance_error_bound of this mixture",
+}
+
+
+# --------------------------------------------------------------------------
+# The maths on float64 arrays
+# --------------------------------------------------------------------------
+
+def recombine(lean_f: np.ndarray, lean_g: np.ndarray, cross: np.ndarray, t: float, u: float) -> np.ndarray:
+    """LEAN array (..., 8) of the layered surface ``t f + u g`` from its parts.
+
+    ``lean_f``, ``lean_g``: (..., 8) in :data:`~leanbake.core.maths.CHANNELS` order;
+    ``cross``: (..., 4) in :data:`~leanbake.core.maths.MIX_CHANNELS` order (exact
+    mixture, or ``cross_moments(Bf, Bg)`` for the approximation).  B and M are
+    exact; the N channels hold ``normalize(B.x, B.y, 1)`` (the true mean normal
+    of the sum is not recoverable from the layers).
+    """
+    b = t * lean_f[..., 3:5] + u * lean_g[..., 3:5]
+    cxx, cyy, cxy, cyx = (cross[..., k] for k in range(4))
+    tt, uu, tu = t * t, u * u, t * u
+    m = np.stack([tt * lean_f[..., 5] + uu * lean_g[..., 5] + 2.0 * tu * cxx,
+                  tt * lean_f[..., 6] + uu * lean_g[..., 6] + tu * (cxy + cyx),
+                  tt * lean_f[..., 7] + uu * lean_g[..., 7] + 2.0 * tu * cyy], axis=-1)
+    return np.concatenate([maths.normals_from_slopes(b), b, m], axis=-1)
+
+
+def approximate_cross(lean_f: np.ndarray, lean_g: np.ndarray) -> np.ndarray:
+    """The uncorrelated approximation of the cross terms, (..., 4): C ~ Bf Bg^T."""
+    return maths.cross_moments(lean_f[..., 3:5], lean_g[..., 3:5])
+
+
+def check_metric(weights, shininess: float) -> None:
+    """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite."""
+    if not all(np.isfinite(w) for w in weights):
+        raise BadInput(f"weights {list(weights)} must be finite numbers")
+    if not (shininess > 0 and np.isfinite(shininess)):
+        raise BadInput(f"shininess {shininess}: must be a positive, finite Blinn-Phong exponent")
+
+
+def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
+                        levels_c: list[np.ndarray], weights: tuple[float, float] = (1.0, 1.0),
+                        shininess: float = DEFAULT_SHININESS) -> dict:
+    """What the run-time approximation C ~ Bf Bg^T costs, per mip level.
+
+    Metric (stated in the result): at each texel compare the shading
+    covariance ``S = Sigma + I/s`` of the exact recombination with ``S'`` of the
+    approximation, both at ``weights`` (t, u), with reference shininess ``s``:
+
+    * ``sigma_rel = ||S' - S||_2 / ||S||_2`` (spectral norms; dimensionless);
+    * ``peak_rel = |sqrt(det S / det S') - 1|``, the relative error of the
+      Beckmann lobe peak 1 / (2 pi sqrt(det S)), over texels where S' is
+      positive definite; ``not_pd_texels`` counts the others.
+
+    Each level reports the largest value over its texels; ``max_sigma_rel`` is
+    the largest over all levels.  Inputs are float64 mip chains: (h, w, 8) LEAN
+    levels of f and g and (h, w, 4) exact mixture levels.
+    """
+    t, u = weights
+    inv_s = 1.0 / shininess
+    per_level = []
+    for k, (lf, lg, lc) in enumerate(zip(levels_f, levels_g, levels_c)):
+        exact = maths.sigma(recombine(lf, lg, lc, t, u))
+        approx = maths.sigma(recombine(lf, lg, approximate_cross(lf, lg), t, u))
+        s_exact = exact + np.array([inv_s, 0.0, inv_s])
+        s_approx = approx + np.array([inv_s, 0.0, inv_s])
+        rel = maths.spectral_norm2(approx - exact) / maths.spectral_norm2(s_exact)
+        det_e = s_exact[..., 0] * s_exact[..., 2] - s_exact[..., 1] ** 2
+        det_a = s_approx[..., 0] * s_approx[..., 2] - s_approx[..., 1] ** 2
+        pd = (det_a > 0) & (s_approx[..., 0] > 0)
+        peak = np.abs(np.sqrt(det_e[pd] / det_a[pd]) - 1.0)
+        h, w = lf.shape[:2]
+        per_level.append({"level": k, "width": w, "height": h,
+                          "sigma_rel": float(rel.max()),
+                          "peak_rel": float(peak.max()) if peak.size else 0.0,
+                          "not_pd_texels": int(np.count_nonzero(~pd))})
+    return {
+        "metric": "sigma_rel = max over texels of ||S_approx - S_exact||_2 / ||S_exact||_2 with "
+                  "S = Sigma + I/s (spectral norm); peak_rel = max |sqrt(det S_exact / det S_approx) - 1|, "
+                  "the relative error of the lobe peak",
+        "weights": [float(t), float(u)], "shininess": float(shininess),
+        "max_sigma_rel": max(lv["sigma_rel"] for lv in per_level),
+        "max_peak_rel": max(lv["peak_rel"] for lv in per_level),
+        "levels": per_level,
+    }
+
+
+# --------------------------------------------------------------------------
+# Layers: images or manifests
+# --------------------------------------------------------------------------
+
+def options_from_record(record: dict, where: str) -> BakeOptions:
+    """The :class:`BakeOptions` a manifest's ``options`` record was made with."""
+    values = {k: v for k, v in record.items() if k != "nz_min"}
+    try:
+        values["formats"] = tuple(values.get("formats", bake_mod.CONTAINERS))
+        return BakeOptions(**values)
+    except (TypeError, BadInput) as e:
+        raise BadInput(f"{where}: options not understood by this leanbake: {e}") from None
+
+
+@dataclass
+class Layer:
+    """One layer as given: an image ``path`` with its ``options``, or a ``.lean.json`` manifest.
+
+    ``name``: the base name of its LEAN pair when it is baked (images only).
+    """
+    path: str
+    options: BakeOptions
+    name: str | None = None
+
+    @property
+    def is_manifest(self) -> bool:
+        return str(self.path).endswith(manifest.SUFFIX)
+
+
+@dataclass
+class LoadedLayer:
+    """A layer decoded to level-0 slopes, with the records a manifest needs."""
+    layer: Layer
+    options: BakeOptions
+    source: bake_mod.Source
+    manifest_path: Path | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.source.size
+
+
+def _check_shared(where: str, layer_options: BakeOptions, options: BakeOptions) -> None:
+    for key in SHARED_OPTIONS:
+        if getattr(layer_options, key) != getattr(options, key):
+            raise BadInput(f"{where}: baked with {key} = {getattr(layer_options, key)}, but the layers are "
+                           f"combined with {key} = {getattr(options, key)}; use the same --{key.replace('_', '-')}")
+    if layer_options.bake_roughness is not None:
+        raise BadInput(f"{where}: has roughness baked in (1/{layer_options.bake_roughness:g}); layered "
+                       "moments would carry it (t^2+u^2) times. Bake layers without --bake-roughness "
+                       "and add 1/s once at shading time")
+
+
+def load_layer(layer: Layer, options: BakeOptions, base_dir) -> LoadedLayer:
+    """Decode a layer; ``options`` holds the settings every layer must share.
+
+    A manifest layer is re-read from its recorded source with its recorded
+    options, and fails as stale when the source's sha256 changed.
+    """
+    if not layer.is_manifest:
+        _check_shared(layer.path, layer.options, options)
+        return LoadedLayer(layer, layer.options, bake_mod.load_source(layer.path, layer.options, base_dir))
+    doc = manifest.load(layer.path)
+    if doc["kind"] != "lean" or "source" not in doc:
+        raise BadInput(f"{layer.path}: a {doc['kind']} manifest cannot be a layer; give a LEAN bake of one source")
+    opts = options_from_record(doc["options"], layer.path)
+    _check_shared(layer.path, opts, options)
+    src_path = Path(layer.path).parent / doc["source"]["path"]
+    if not src_path.is_file():
+        raise BadInput(f"{layer.path}: its source {src_path} no longer exists")
+    src = bake_mod.load_source(src_path, opts, base_dir)
+    if src.record["sha256"] != doc["source"]["sha256"]:
+        raise BadInput(f"{layer.path}: stale: source {src_path} changed since this bake; bake it again")
+    return LoadedLayer(layer, opts, src, Path(layer.path))
+
+
+def _check_sizes(loaded: list[LoadedLayer]) -> None:
+    sizes = {ll.size for ll in loaded}
+    if len(sizes) > 1:
+        desc = ", ".join(f"{ll.layer.path} is {ll.size[0]}x{ll.size[1]}" for ll in loaded)
+        raise BadInput(f"layers of different sizes: {desc}; layers must share one UV grid")
+
+
+def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None) -> dict:
+    rec = {"source": ll.source.record, "options": ll.options.record()}
+    if ll.layer.name:
+        rec["name"] = ll.layer.name
+    if weight is not None:
+        rec["weight"] = float(weight)
+    if ll.manifest_path is not None:
+        rec["manifest"] = {"path": manifest.relpath(ll.manifest_path, outdir),
+                           "sha256": sha256_file(ll.manifest_path)}
+    return rec
+
+
+# --------------------------------------------------------------------------
+# Writers
+# --------------------------------------------------------------------------
+
+def _finish(out: OutputSet, doc: dict, path: Path) -> dict:
+    manifest.validate(doc, str(path))
+    out.write_text(path, manifest.dumps(doc))
+    return doc
+
+
+def _header(kind: str, name: str, options: BakeOptions, build: dict | None) -> dict:
+    doc = {"format": manifest.FORMAT, "format_version": manifest.FORMAT_VERSION, "kind": kind,
+           "tool": manifest.tool_record(), "name": name}
+    if build is not None:
+        doc["build"] = build
+    return doc
+
+
+def mix_manifest_path(outdir, name: str) -> Path:
+    return Path(outdir) / f"{name}{MIX_SUFFIX}"
+
+
+def mixture_levels(bf: np.ndarray, bg: np.ndarray, options: BakeOptions) -> list[np.ndarray]:
+    """Float64 mip chain (h, w, 4) of the cross terms of level-0 slopes ``bf``, ``bg`` (H, W, 2)."""
+    return maths.mip_chain(maths.cross_moments(bf, bg), mip_filter=options.mip_filter, edge=options.edge)
+
+
+def layer_levels(loaded: LoadedLayer, options: BakeOptions) -> list[np.ndarray]:
+    """The layer's float64 LEAN chain without baked roughness (which layers never carry)."""
+    return bake_mod.lean_levels(loaded.source.slopes.b, options.replace(bake_roughness=None))
+
+
+def bake_image_layers(layers: list[Layer], outdir: Path, progress: Progress,
+                      build: list[dict | None] | None = None,
+                      loaded: list[LoadedLayer] | None = None) -> list[Layer]:
+    """Bake every image layer to its own LEAN pair; returns the layers as manifests.
+
+    ``loaded``: the layers already decoded by :func:`load_layer` (with
+    ``outdir`` as base), so their sources are not decoded again.
+    """
+    names = {}
+    result = []
+    for i, layer in enumerate(layers):
+        if layer.is_manifest:
+            result.append(layer)
+            continue
+        name = layer.name or bake_mod.default_name(layer.path)
+        key = (str(Path(layer.path).resolve()), layer.options)
+        if name in names and names[name] != key:
+            raise BadInput(f"two different layers would both be baked as {name}; give them names "
+                           "(--name-a/--name-b)")
+        if name not in names:
+            bake_mod.bake(layer.path, outdir, layer.options, name=name, progress=progress,
+                          build=None if build is None else build[i],
+                          loaded=None if loaded is None else loaded[i].source)
+            names[name] = key
+        result.append(Layer(str(bake_mod.manifest_path(outdir, name)), layer.options, name))
+    return result
+
+
+def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
+        shininess: float = DEFAULT_SHININESS, report_weights: tuple[float, float] = (1.0, 1.0),
+        progress: Progress | None = None, build: dict | None = None,
+        layer_build: list[dict | None] | None = None) -> dict:
+    """Bake the mixture texture of two layers into ``outdir``; returns its manifest.
+
+    Image layers are first baked to their own LEAN pairs (``NAME.lean*``) so the
+    mixture can link them (path + sha256 of their manifests).  ``options``:
+    the containers, encodings and the :data:`SHARED_OPTIONS` of the mixture.
+    The manifest also records the recombination formulas and the
+    :func:`approximation_error` at ``report_weights`` and ``shininess``.
+    """
+    if len(layers) != 2:
+        raise BadInput(f"a mixture needs exactly two layers, got {len(layers)}")
+    if options.bake_roughness is not None:
+        raise BadInput("a mixture cannot carry baked roughness; add 1/s once at shading time")
+    check_metric(report_weights, shininess)
+    progress = progress or Progress(quiet=True)
+    outdir = ensure_dir(outdir)
+    # Decode first so bad input fails before anything is written.
+    loaded = [load_layer(layer, options, outdir) for layer in layers]
+    _check_sizes(loaded)
+    linked = bake_image_layers(layers, outdir, progress, layer_build, loaded)
+    for i, layer in enumerate(linked):
+        if not layers[i].is_manifest:
+            loaded[i].manifest_path = Path(layer.path)
+            loaded[i].layer = layer
+    if name is None:
+        name = "_".join(bake_mod.default_name(ll.layer.path) for ll in loaded) + "_mix"
+    progress.step(f"{name}: cross terms {loaded[0].size[0]}x{loaded[0].size[1]}")
+    bf, bg = (ll.source.slopes.b for ll in loaded)
+    levels_c = mixture_levels(bf, bg, options)
+    approx = approximation_error(layer_levels(loaded[0], options), layer_levels(loaded[1], options),
+                                 levels_c, report_weights, shininess)
+    path = mix_manifest_path(outdir, name)
+    with OutputSet() as out:
+        written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, options, progress)
+        doc = _header("mixture", name, options, build)
+        doc.update({
+            "layers": [_layer_record(ll, outdir) for ll in loaded],
+            "options": options.record(), "conventions": options.conventions(),
+            "stats": {"texels": loaded[0].source.slopes.texels},
+            "textures": written.records,
+            "precision": {c: _mix_precision(coded["mix"]) for c, coded in written.encoded.items()},
+            "recombine": RECOMBINE,
+            "approximation": approx,
+        })
+        _finish(out, doc, path)
+    progress.step(f"{name}: done")
+    return doc
+
+
+def _mix_precision(coded) -> dict:
+    """eps_C: the largest error of any stored cross term (actual and bound)."""
+    actual, bound = float(coded.error.max()), float(coded.bound.max())
+    return {"variance_error": actual, "variance_error_bound": bound,
+            "max_safe_shininess": (1.0 / (2.0 * actual)) if actual > 0 else None,
+            "description": "cross-term error eps_C; at t = u = 1 it adds up to 2 eps_C to the "
+                           "recombined M (see recombine.error_bound)"}
+
+
+def combined_slopes(loaded: list[LoadedLayer], weights: list[float]) -> tuple[np.ndarray, int]:
+    """Level-0 slopes (H, W, 2) of ``sum_i w_i f_i`` and the number of texels clamped.
+
+    Slopes are linear in the heights, so for height layers this equals the
+    slopes of the combined height field ``sum_i w_i * height_scale_i * f_i``.
+    """
+    b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))
+    return maths.clamp_slopes(b)
+
+
+def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOptions = BakeOptions(), *,
+            name: str | None = None, progress: Progress | None = None, build: dict | None = None) -> dict:
+    """Bake one LEAN pair of the layered surface ``sum_i w_i f_i`` (kind ``combined``).
+
+    ``layers``: two or more images or LEAN manifests of one size; ``weights``:
+    one real number per layer.  Writes ``NAME.lean1/.lean2`` and ``NAME.lean.json``.
+    """
+    if len(layers) < 2:
+        raise BadInput(f"combining needs at least two layers, got {len(layers)}")
+    if len(weights) != len(layers):
+        raise BadInput(f"{len(weights)} weights for {len(layers)} layers; give one weight per layer")
+    if not all(np.isfinite(w) for w in weights):
+        raise BadInput(f"weights {weights} must be finite numbers")
+    progress = progress or Progress(quiet=True)
+    outdir = ensure_dir(outdir)
+    loaded = [load_layer(layer, options.replace(bake_roughness=None), outdir) for layer in layers]
+    _check_sizes(loaded)
+    if name is None:
+        name = "_".join(bake_mod.default_name(ll.layer.path) for ll in loaded) + "_combined"
+    progress.step(f"{name}: combining {len(loaded)} layers")
+    b, clamped = combined_slopes(loaded, weights)
+    roles = bake_mod.lean_roles(b, options)
+    b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
+    path = bake_mod.manifest_path(outdir, name)
+    with OutputSet() as out:
+        written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, options, progress)
+        doc = _header("combined", name, options, build)
+        doc.update({
+            "layers": [_layer_record(ll, outdir, w) for ll, w in zip(loaded, weights)],
+            "options": options.record(), "conventions": options.conventions(),
+            "stats": {"texels": int(b.shape[0] * b.shape[1]), "clamped_texels": clamped,
+                      "invalid_texels": sum(ll.source.slopes.invalid for ll in loaded)},
+            "textures": written.records,
+            "precision": {c: bake_mod.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+        })
+        _finish(out, doc, path)
+    progress.step(f"{name}: done")
+    return doc
+
+
+def report(layers: list[Layer], options: BakeOptions = BakeOptions(), *,
+           weights: tuple[float, float] = (1.0, 1.0), shininess: float = DEFAULT_SHININESS) -> dict:
+    """:func:`approximation_error` of two layers, computed without writing anything."""
+    if len(layers) != 2:
+        raise BadInput(f"the approximation error is measured for two layers, got {len(layers)}")
+    check_metric(weights, shininess)
+    loaded = [load_layer(layer, options.replace(bake_roughness=None), ".") for layer in layers]
+    _check_sizes(loaded)
+    bf, bg = (ll.source.slopes.b for ll in loaded)
+    return approximation_error(layer_levels(loaded[0], options), layer_levels(loaded[1], options),
+                               mixture_levels(bf, bg, options), weights, shininess)

@@ -1,0 +1,1 @@
+"""Scenes: scene files, presets, the planner, the incremental build and the asset check."""

@@ -1,0 +1,237 @@
+"""`leanbake build`: carry out a scene's plan, incrementally and in parallel.
+
+* **Incremental.** A job is up to date when its manifest exists, records the
+  job's build key (see :mod:`leanbake.scene.plan`) and every texture it lists is
+  present with the recorded sha256; a mixture also needs its layer manifests
+  to still have the sha256 it links.  Timestamps are never consulted.
+* **Parallel.** Jobs run in worker processes (``jobs``, default: the number
+  of cores); layer and single bakes first, mixtures (which link their layers'
+  manifests) after them.  One progress display on stderr counts jobs.
+* **Scene manifest.** ``OUTDIR/leanbake-scene.json`` indexes every output
+  (schema ``leanbake/schemas/scene.schema.json``), and caches the
+  approximation errors the planner measured.
+* **Pruning.** Outputs of leanbake manifests in OUTDIR that the plan no
+  longer contains are listed; ``prune=True`` removes them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from functools import lru_cache
+from importlib import resources
+from multiprocessing import get_context
+from pathlib import Path, PurePosixPath as PurePath
+
+import jsonschema
+
+from leanbake.core import bake as bake_mod
+from leanbake.layers import mixture as layers_mod
+from leanbake.formats import manifest
+from leanbake.scene import plan as plan_mod
+from leanbake.scene import scenefile as scene_mod
+from leanbake.errors import BadInput
+from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.progress import Progress
+
+SCENE_MANIFEST = "leanbake-scene.json"
+SCENE_FORMAT = "leanbake-scene"
+MANIFEST_SUFFIXES = (manifest.SUFFIX, layers_mod.MIX_SUFFIX)
+
+
+@lru_cache(maxsize=1)
+def scene_schema() -> dict:
+    return json.loads(resources.files("leanbake.data.schemas").joinpath("scene.schema.json").read_text())
+
+
+def load_scene_manifest(outdir) -> dict | None:
+    """The scene manifest in ``outdir``, or None when there is none (or it is not valid)."""
+    path = Path(outdir) / SCENE_MANIFEST
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        jsonschema.validate(doc, scene_schema())
+        return doc
+    except (OSError, ValueError, jsonschema.ValidationError):
+        return None
+
+
+def find_manifests(outdir) -> list[str]:
+    """Every leanbake output manifest under ``outdir``, relative posix paths, sorted."""
+    outdir = Path(outdir)
+    found = []
+    for root, _dirs, files in os.walk(outdir):
+        for f in files:
+            if f.endswith(MANIFEST_SUFFIXES) and not f.startswith("."):
+                found.append((Path(root) / f).relative_to(outdir).as_posix())
+    return sorted(found)
+
+
+def job_status(job: plan_mod.Job, outdir: Path) -> str:
+    """'up to date' or why the job must run ('missing', 'changed', ...)."""
+    mpath = outdir / job.manifest
+    if not mpath.is_file():
+        return "missing"
+    try:
+        doc = manifest.load(mpath)
+    except BadInput:
+        return "unreadable manifest"
+    if doc.get("build", {}).get("key") != job.key:
+        return "sources, options or tool changed"
+    for tex in doc["textures"]:
+        p = mpath.parent / tex["path"]
+        if not p.is_file() or sha256_file(p) != tex["sha256"]:
+            return f"{tex['path']} missing or modified"
+    if {t["container"] for t in doc["textures"]} != set(job.options.formats):
+        return "containers changed"
+    for ly in doc.get("layers", []):
+        link = ly.get("manifest")
+        if link:
+            p = mpath.parent / link["path"]
+            if not p.is_file() or sha256_file(p) != link["sha256"]:
+                return f"layer {link['path']} changed"
+    return "up to date"
+
+
+def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
+    """Bake one planned job (in a worker process); returns its id."""
+    outdir = Path(outdir)
+    target = outdir / job.name
+    build = {"key": job.key, "scene": scene_name, "material": job.material, "target": job.target}
+    quiet = Progress(quiet=True)
+    if job.kind == "lean":
+        bake_mod.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
+                      progress=quiet, build=build)
+    elif job.kind == "combined":
+        lay = [layers_mod.Layer(s, o, n) for s, o, n in zip(job.sources, job.layer_options, job.layer_names)]
+        layers_mod.combine(lay, job.weights, target.parent, job.options, name=target.name,
+                           progress=quiet, build=build)
+    else:
+        lay = [layers_mod.Layer(str(outdir / d), job.options) for d in job.layer_manifests]
+        layers_mod.mix(lay, target.parent, job.options, name=target.name, shininess=job.shininess,
+                       progress=quiet, build=build)
+    return job.id
+
+
+def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress: Progress,
+              pool: ProcessPoolExecutor | None) -> None:
+    if pool is None:
+        for job in batch:
+            progress.step(f"building {job.id}")
+            run_job(job, str(outdir), scene_name)
+            progress.advance(f"built {job.id}")
+        return
+    futures = {pool.submit(run_job, job, str(outdir), scene_name): job for job in batch}
+    for job in batch:
+        progress.step(f"building {job.id}")
+    pending = set(futures)
+    while pending:
+        done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+        for fut in done:
+            exc = fut.exception()
+            if exc is not None:
+                for other in pending:
+                    other.cancel()
+                raise exc
+            progress.advance(f"built {futures[fut].id}")
+
+
+def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
+    """Files of leanbake outputs in ``outdir`` that the plan no longer contains."""
+    planned = {f for j in p.jobs for f in j.files()}
+    manifests = set(find_manifests(outdir))
+    if old:
+        manifests |= {o["manifest"] for o in old["outputs"] if (outdir / o["manifest"]).is_file()}
+    files = set()
+    for m in manifests - planned:
+        files.add(m)
+        try:
+            doc = manifest.load(outdir / m)
+        except BadInput:
+            continue
+        base = PurePath(m).parent
+        files |= {(base / t["path"]).as_posix() for t in doc["textures"] if (outdir / base / t["path"]).is_file()}
+    if old:
+        files |= {f for o in old["outputs"] for f in o["files"] if (outdir / f).is_file()}
+    return sorted(files - planned)
+
+
+def scene_manifest(p: plan_mod.Plan, outdir: Path) -> dict:
+    """The index of every output, for engine import."""
+    outputs = []
+    for j in p.jobs:
+        mpath = outdir / j.manifest
+        doc = manifest.load(mpath)
+        outputs.append({**j.record(), "sha256": sha256_file(mpath),
+                        "textures": [{"path": (PurePath(j.manifest).parent / t["path"]).as_posix(),
+                                      "role": t["role"], "container": t["container"], "sha256": t["sha256"]}
+                                     for t in doc["textures"]]})
+    return {"format": SCENE_FORMAT, "format_version": 1, "tool": manifest.tool_record(),
+            "scene": {"name": p.scene.name, "path": manifest.relpath(p.scene.path, outdir),
+                      "sha256": p.scene.sha256},
+            "targets": [{"name": t.name, "spec": t.spec, "formats": list(t.options.formats),
+                         "normal_y": t.options.normal_y} for t in p.scene.targets],
+            "outputs": outputs, "left_out": [x.record() for x in p.left_out], "analysis": p.analysis}
+
+
+def make_plan(scene_path, outdir=None) -> plan_mod.Plan:
+    """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest."""
+    sc = scene_mod.load(scene_path)
+    old = load_scene_manifest(outdir) if outdir is not None else None
+    return plan_mod.plan(sc, (old or {}).get("analysis"))
+
+
+def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
+          progress: Progress | None = None) -> dict:
+    """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds)."""
+    start = time.monotonic()
+    progress = progress or Progress(quiet=True)
+    outdir = ensure_dir(outdir)
+    old = load_scene_manifest(outdir)
+    p = plan_mod.plan(scene_mod.load(scene_path), (old or {}).get("analysis"))
+    stale_ids = set()
+    status = {}
+    for j in p.jobs:  # in plan order, so a mixture sees its layers' verdicts
+        s = job_status(j, outdir)
+        if s == "up to date" and any(d in stale_ids for d in j.depends):
+            s = "layer rebuilt"
+        status[j.id] = s
+        if s != "up to date":
+            stale_ids.add(j.id)
+    todo = [j for j in p.jobs if j.id in stale_ids]
+    extra = prunable(p, outdir, old)
+    jobs = max(1, jobs or os.cpu_count() or 1)
+    if todo:
+        progress.total = len(todo)
+        waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]
+        workers = min(jobs, max(len(w) for w in waves))
+        pool = (ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+                if workers > 1 else None)
+        try:
+            for wave in waves:
+                if wave:
+                    _run_wave(wave, outdir, p.scene.name, progress, pool)
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+    pruned = []
+    if prune:
+        for f in extra:
+            try:
+                (outdir / f).unlink()
+                pruned.append(f)
+            except FileNotFoundError:
+                pass
+    doc = scene_manifest(p, outdir)
+    if todo or pruned or old != doc:
+        jsonschema.validate(doc, scene_schema())
+        with OutputSet() as out:
+            out.write_text(outdir / SCENE_MANIFEST, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    progress.finish()
+    return {"ok": True, "scene": p.scene.name, "outdir": str(outdir),
+            "built": [{"id": j.id, "why": status[j.id]} for j in todo],
+            "up_to_date": [j.id for j in p.jobs if j.id not in stale_ids],
+            "prunable": [] if prune else extra, "pruned": pruned,
+            "left_out": [x.record() for x in p.left_out],
+            "seconds": round(time.monotonic() - start, 3), "jobs": jobs}

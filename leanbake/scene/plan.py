@@ -1,0 +1,224 @@
+"""The bake plan of a scene: every output it produces and every one it leaves out, with reasons.
+
+For each target (``OUTDIR/TARGET/``) and material with output path ``O``:
+
+======================= ==========================================================
+material                outputs
+======================= ==========================================================
+one layer               ``O.lean1/.lean2`` + ``O.lean.json``
+``weights = [t, u]``    ``O.lean*`` of kind combined; no per-layer maps, no mixture
+``runtime_weights``     ``O_LAYER.lean*`` per layer, and ``O.mix`` + ``O.mix.json``
+                        unless the approximation error is below the tolerance
+``relative_motion``     ``O_LAYER.lean*`` per layer; no mixture (it would be stale)
+======================= ==========================================================
+
+Each job carries a build key: the sha256 of the tool version, the job kind,
+every option and every source's sha256 (and, for a mixture, its layers' keys),
+so :mod:`leanbake.scene.build` can tell from the manifests alone what is up to date.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath
+
+from leanbake import __version__
+from leanbake.layers import mixture as layers_mod
+from leanbake.formats import manifest
+from leanbake.core.bake import BakeOptions
+from leanbake.errors import BadInput
+from leanbake.fileio import sha256_file
+from leanbake.scene.scenefile import Material, Scene, Target, error_at
+
+CONTAINER_NAMES = {"exr": "EXR", "dds": "DDS"}
+
+
+@dataclass
+class Job:
+    """One bake: ``kind`` lean | combined | mixture, written as ``target/name`` (posix, relative)."""
+    id: str
+    target: str
+    material: str
+    kind: str
+    name: str                   # base path relative to OUTDIR, e.g. "godot/water_swell"
+    options: BakeOptions        # the shared options of the outputs
+    sources: list[str]          # absolute source paths (lean, combined) in layer order
+    layer_options: list[BakeOptions]
+    layer_names: list[str]
+    weights: list[float] = field(default_factory=list)
+    depends: list[str] = field(default_factory=list)  # ids of the layer jobs of a mixture
+    layer_manifests: list[str] = field(default_factory=list)  # their manifests, relative to OUTDIR
+    shininess: float = layers_mod.DEFAULT_SHININESS
+    key: str = ""
+    reason: str = ""
+
+    @property
+    def manifest(self) -> str:
+        suffix = layers_mod.MIX_SUFFIX if self.kind == "mixture" else manifest.SUFFIX
+        return self.name + suffix
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        return ("mix",) if self.kind == "mixture" else ("lean1", "lean2")
+
+    def files(self) -> list[str]:
+        """Every file this job writes, relative to OUTDIR, manifest last."""
+        return [f"{self.name}.{r}.{c}" for c in self.options.formats for r in self.roles] + [self.manifest]
+
+    def record(self) -> dict:
+        return {"id": self.id, "target": self.target, "material": self.material, "kind": self.kind,
+                "manifest": self.manifest, "files": self.files(), "key": self.key, "reason": self.reason}
+
+
+@dataclass
+class LeftOut:
+    target: str
+    material: str
+    output: str
+    reason: str
+
+    def record(self) -> dict:
+        return {"target": self.target, "material": self.material, "output": self.output, "reason": self.reason}
+
+
+@dataclass
+class Plan:
+    scene: Scene
+    jobs: list[Job]
+    left_out: list[LeftOut]
+    analysis: dict            # approximation-error cache: key -> summary
+
+    def record(self) -> dict:
+        return {"scene": self.scene.name, "targets": [t.name for t in self.scene.targets],
+                "outputs": [j.record() for j in self.jobs], "left_out": [x.record() for x in self.left_out]}
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, allow_nan=False).encode()).hexdigest()
+
+
+def _key(job: Job, source_sha: dict[str, str], dep_keys: list[str]) -> str:
+    return _digest({"tool": __version__, "kind": job.kind, "name": job.name, "options": job.options.record(),
+                    "layers": [{"sha256": source_sha[s], "options": o.record(), "name": n}
+                               for s, o, n in zip(job.sources, job.layer_options, job.layer_names)],
+                    "weights": job.weights, "depends": dep_keys, "shininess": job.shininess})
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.3g}%"
+
+
+def plan(scene: Scene, cache: dict | None = None) -> Plan:
+    """Plan ``scene``; ``cache`` holds approximation errors from an earlier build (key -> summary)."""
+    cache = dict(cache or {})
+    jobs: list[Job] = []
+    left: list[LeftOut] = []
+    sha = {str(d.source): sha256_file(d.source) for m in scene.materials for d in m.layers}
+    owners: dict[str, str] = {}
+
+    def add(job: Job, dep_keys: list[str] = ()) -> Job:
+        for f in job.files():
+            if f in owners:
+                mat = next(m for m in scene.materials if m.name == job.material)
+                raise error_at(scene, ("materials", mat.name),
+                               f"writes {f}, which material {owners[f]!r} writes too; give one of them "
+                               "another output = \"...\"")
+            owners[f] = job.material
+        job.key = _key(job, sha, list(dep_keys))
+        jobs.append(job)
+        return job
+
+    for target in scene.targets:
+        for mat in scene.materials:
+            _plan_material(scene, target, mat, add, left, sha, cache)
+        for container in ("exr", "dds"):
+            if container not in target.options.formats:
+                used = " and ".join(CONTAINER_NAMES[c] for c in target.options.formats)
+                left.append(LeftOut(target.name, "*", f"{CONTAINER_NAMES[container]} textures",
+                                    f"{CONTAINER_NAMES[container]} left out: target {target.name} uses {used}"))
+    return Plan(scene, jobs, left, cache)
+
+
+def _plan_material(scene: Scene, target: Target, mat: Material, add, left: list, sha: dict, cache: dict) -> None:
+    base = mat.options(target.options)
+    out = str(PurePosixPath(target.name) / mat.output)
+    jid = f"{target.name}/{mat.output}"
+
+    def lean_job(job_id, name, decls, kind, reason, weights=()):
+        return add(Job(job_id, target.name, mat.name, kind, name, base, [str(d.source) for d in decls],
+                       [d.options(base) for d in decls], [d.name for d in decls], list(weights),
+                       shininess=scene.shininess, reason=reason))
+
+    if mat.mode == "single":
+        lean_job(jid, out, mat.layers, "lean", "single layer")
+        return
+    if mat.mode == "weights":
+        w = ", ".join(f"{x:g}" for x in mat.weights)
+        lean_job(jid, out, mat.layers, "combined", f"weights fixed at [{w}]: pre-combined", mat.weights)
+        for d in mat.layers:
+            left.append(LeftOut(target.name, mat.name, f"{out}_{d.name}.lean*",
+                                "per-layer LEAN maps left out: weights fixed, pre-combined"))
+        left.append(LeftOut(target.name, mat.name, f"{out}.mix", "mixture left out: weights fixed, pre-combined"))
+        return
+    why = ("layers move relative to each other" if mat.mode == "relative_motion"
+           else "weights chosen at run time")
+    layer_jobs = [lean_job(f"{jid}_{d.name}", f"{out}_{d.name}", [d], "lean", f"layer of {mat.name}: {why}")
+                  for d in mat.layers]
+    left.append(LeftOut(target.name, mat.name, f"{out}.lean*", f"combined LEAN left out: {why}"))
+    if mat.mode == "relative_motion":
+        left.append(LeftOut(target.name, mat.name, f"{out}.mix",
+                            "mixture left out: layers move relative to each other"))
+        return
+    err = approximation_error(scene, mat, base, sha, cache)
+    if err < mat.tolerance:
+        left.append(LeftOut(target.name, mat.name, f"{out}.mix",
+                            f"mixture left out: approximation error {_pct(err)} below the "
+                            f"{_pct(mat.tolerance)} tolerance"))
+        return
+    add(Job(f"{jid}.mix", target.name, mat.name, "mixture", out, base.replace(bake_roughness=None), [], [], [],
+            depends=[j.id for j in layer_jobs], layer_manifests=[j.manifest for j in layer_jobs],
+            shininess=scene.shininess,
+            reason=f"approximation error {_pct(err)} above the {_pct(mat.tolerance)} tolerance"),
+        [j.key for j in layer_jobs])
+
+
+def approximation_error(scene: Scene, mat: Material, options: BakeOptions, sha: dict, cache: dict) -> float:
+    """Largest sigma_rel (see :func:`leanbake.layers.mixture.approximation_error`) of a material's layer pair.
+
+    Measured at weights (1, 1) and the scene's shininess; cached by a key of
+    the sources' sha256 and every option that changes it.
+    """
+    key = _digest({"tool": __version__, "sources": [sha[str(d.source)] for d in mat.layers],
+                   "options": [d.options(options).record() for d in mat.layers],
+                   "shininess": scene.shininess})
+    if key not in cache:
+        lay = [layers_mod.Layer(str(d.source), d.options(options), d.name) for d in mat.layers]
+        try:
+            rep = layers_mod.report(lay, options, shininess=scene.shininess)
+        except BadInput as e:
+            raise error_at(scene, ("materials", mat.name, "layers"), str(e)) from None
+        cache[key] = {"max_sigma_rel": rep["max_sigma_rel"], "max_peak_rel": rep["max_peak_rel"],
+                      "material": mat.name}
+    return cache[key]["max_sigma_rel"]
+
+
+def _in_target(path: str) -> str:
+    """A path relative to OUTDIR shown relative to its target's directory."""
+    parts = PurePosixPath(path).parts
+    return PurePosixPath(*parts[1:]).as_posix() if len(parts) > 1 else path
+
+
+def format_table(p: Plan, status: dict[str, str] | None = None) -> str:
+    """The plan as a text table; ``status``: job id -> 'up to date' / 'build' (optional)."""
+    rows = [("TARGET", "MATERIAL", "OUTPUT", "KIND", "STATUS", "REASON")]
+    for j in p.jobs:
+        files = ", ".join(_in_target(f) for f in j.files()[:-1])
+        rows.append((j.target, j.material, files, j.kind, (status or {}).get(j.id, "planned"), j.reason))
+    for x in p.left_out:
+        rows.append((x.target, x.material, _in_target(x.output), "-", "left out", x.reason))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r[:5], widths)) + "  " + r[5] for r in rows]
+    lines.append(f"{len(p.jobs)} outputs planned, {len(p.left_out)} left out")
+    return "\n".join(line.rstrip() for line in lines)

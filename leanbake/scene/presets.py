@@ -1,0 +1,71 @@
+"""Presets: TOML files of bake options, shipped in ``presets/``.
+
+A preset's ``[bake]`` table holds :class:`leanbake.core.bake.BakeOptions` fields.
+Selection is by name (``default``, ``unreal``, ``unity``, ``godot``) or by a
+path to a ``.toml`` file.  Explicit command-line flags override the preset.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import fields
+from importlib import resources
+from pathlib import Path
+
+from leanbake.core.bake import BakeOptions
+from leanbake.errors import BadInput
+
+OPTION_NAMES = {f.name for f in fields(BakeOptions)}
+#: Preset keys that are not bake options but are understood elsewhere.
+EXTRA_KEYS = {"shininess"}
+
+
+def available() -> list[str]:
+    """Names of the presets shipped with leanbake."""
+    return sorted(p.name[:-5] for p in resources.files("leanbake.data.presets").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def _read(name_or_path: str) -> tuple[str, str]:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        try:
+            return str(path), path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise BadInput(f"{path}: cannot read preset: {e.strerror or e}") from None
+    res = resources.files("leanbake.data.presets").joinpath(f"{name_or_path}.toml")
+    if not res.is_file():
+        raise BadInput(f"unknown preset {name_or_path!r}; available: {', '.join(available())}")
+    return f"preset {name_or_path}", res.read_text(encoding="utf-8")
+
+
+def load(name_or_path: str) -> dict:
+    """The ``[bake]`` table of a preset, checked for unknown keys.
+
+    Returns a dict of option name -> value (lists become tuples).
+    """
+    where, text = _read(name_or_path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise BadInput(f"{where}: invalid TOML: {e}") from None
+    table = doc.get("bake", {})
+    unknown = set(table) - OPTION_NAMES - EXTRA_KEYS
+    if unknown:
+        raise BadInput(f"{where}: unknown key(s) in [bake]: {', '.join(sorted(unknown))}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+
+
+def resolve(preset: str | None, overrides: dict) -> tuple[BakeOptions, dict]:
+    """Options from the defaults, then the preset, then explicit ``overrides``.
+
+    ``overrides`` holds only the flags the user gave (no None values).
+    Returns the options and the preset's extra keys (e.g. shininess).
+    """
+    values = load(preset) if preset else {}
+    values.update(overrides)
+    extra = {k: values.pop(k) for k in list(values) if k in EXTRA_KEYS}
+    try:
+        return BakeOptions(**values), extra
+    except TypeError as e:
+        raise BadInput(f"bad preset value: {e}") from None

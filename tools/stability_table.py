@@ -1,0 +1,58 @@
+"""Measure what each encoding can hold: max safe shininess per encoding and map.
+
+Run ``make stability`` (or ``python tools/stability_table.py`` from the repository root).  It prints
+the Markdown table of README "Numerical stability": for each sample asset (at
+its suggested height scale) and for synthetic periodic waves scaled to
+max |B| = 0.1, 0.25, 0.5 and 1, the largest s whose 1/s exceeds the measured
+stored-variance error eps_V = max(eps_M, 2 max|B| eps_B) of each encoding.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from leanbake.core import maths
+from leanbake.core.bake import (ENCODING_LABELS, LEAN_LAYOUT, BakeOptions, format_shininess, lean_levels, load_source,
+                           safe_shininess)
+
+LABELS = list(ENCODING_LABELS)
+SAMPLES_DIR = Path(__file__).resolve().parent.parent / "sample_assets"
+SAMPLES = [("rock_height.png", 8), ("pebbles_normal.png", 1), ("water_a_height.png", 16),
+           ("water_b_height.png", 5)]
+
+
+def limits(b: np.ndarray, options: BakeOptions = BakeOptions()) -> dict:
+    """Max safe shininess per encoding label for level-0 slopes ``b`` (H, W, 2)."""
+    roles = {r: lean_levels(b, options, ch) for r, ch in LEAN_LAYOUT.items()}
+    return safe_shininess(roles, float(np.abs(b).max()))
+
+
+def synthetic_slopes(size: int = 256, seed: int = 4) -> np.ndarray:
+    """Slopes of a periodic sum of 12 random waves (isotropic), (size, size, 2)."""
+    rng = np.random.default_rng(seed)
+    r, c = np.mgrid[0:size, 0:size] * (2 * np.pi / size)
+    h = sum(rng.uniform(0.5, 1) * np.sin(kx * c + ky * r + rng.uniform(0, 6.3))
+            for kx, ky in rng.integers(-12, 13, (12, 2)))
+    return maths.slopes_from_height(h)
+
+
+def main() -> None:
+    print("| map | max abs B | " + " | ".join(LABELS) + " |")
+    print("|---|---|" + "---|" * len(LABELS))
+
+    def row(name: str, b: np.ndarray) -> None:
+        t = limits(b)
+        print(f"| {name} | {np.abs(b).max():.3g} | " + " | ".join(format_shininess(t[k]) for k in LABELS) + " |")
+
+    for path, scale in SAMPLES:
+        src = load_source(str(SAMPLES_DIR / path), BakeOptions(height_scale=scale), ".")
+        row(f"`{path}`" + (f" (scale {scale})" if "height" in path else ""), src.slopes.b)
+    b0 = synthetic_slopes()
+    for target in (0.1, 0.25, 0.5, 1.0):
+        row(f"synthetic waves, max abs B = {target}", b0 * (target / np.abs(b0).max()))
+
+
+if __name__ == "__main__":
+    main()
