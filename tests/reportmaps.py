@@ -13,7 +13,7 @@ import numpy as np
 
 from leanbake.core import bake as bm
 from leanbake.core import maths
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 
 ASSETS = Path(__file__).resolve().parent.parent / "sample_assets"
 

@@ -16,7 +16,7 @@ import pytest
 
 from conftest import height_png, write_image
 from leanbake.core import bake as bake_mod
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanref import (IDX, OPTION_SETS, SEMANTICS, decode_manifest, error_vector, level_sizes,
                      min_eigenvalue, ref_levels, ref_moments, ref_slopes, sigma, sigma_error_bound)
 

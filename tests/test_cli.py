@@ -21,7 +21,7 @@ from conftest import height_png, normal_png, run_cli, write_image
 from leanbake.core import bake as bake_mod
 from leanbake.formats import dds
 from leanbake.formats import exr
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanbake.errors import OutputError
 from leanref import decode_manifest
 

@@ -12,7 +12,7 @@ from conftest import height_png
 from leanbake.core import bake as bake_mod
 from leanbake.formats import dds
 from leanbake.formats import exr
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanref import level_sizes, read_dds_raw, read_exr0_openexr, read_exr_levels_oiio
 
 

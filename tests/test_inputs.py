@@ -10,7 +10,7 @@ import pytest
 from conftest import write_image
 from leanbake.core import bake as bake_mod
 from leanbake.core import inputs
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 
 NZ_MIN = 0.01  # the documented n.z clamp

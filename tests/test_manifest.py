@@ -18,7 +18,7 @@ import leanbake
 from conftest import height_png
 from leanbake.core import bake as bake_mod
 from leanbake.formats import manifest
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 from leanref import ref_levels, ref_moments, ref_slopes
 

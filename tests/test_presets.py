@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from leanbake.scene import presets
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 
 

@@ -11,7 +11,7 @@ from conftest import height_png, run_cli
 from leanbake.evaluation import evaluate
 from leanbake.core import maths
 from leanbake.evaluation import preview
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 
 
 def _waves(path):

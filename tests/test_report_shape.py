@@ -14,7 +14,7 @@ import pytest
 
 import reportmaps as maps
 from leanbake.evaluation import evaluate
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
 
 S_VALUES = (1000.0, 10000.0)
 

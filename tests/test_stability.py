@@ -20,8 +20,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from conftest import height_png, run_cli, write_image
-from leanbake.core import bake as bake_mod
-from leanbake.core.bake import BakeOptions
+from leanbake.core import bake as bake_mod, precision
+from leanbake.options import BakeOptions
 from leanref import (OPTION_SETS, decode_manifest, min_eigenvalue, read_dds_raw, read_exr_levels_oiio,
                      ref_levels, ref_moments, ref_slopes, sigma, sigma_error_bound)
 
@@ -79,7 +79,7 @@ def test_half_limit_at_unit_slope(tmp_path):
 @pytest.mark.parametrize("s,text", [(690.3, "690"), (27999.0, "27,000"), (1.0e8, "10⁸"), (4.69e6, "4.6·10⁶"),
                                     (1.5e5, "150,000"), (3.7, "3.7"), (None, "any s")])
 def test_format_shininess_rounds_down(s, text):
-    assert bake_mod.format_shininess(s) == text
+    assert precision.format_shininess(s) == text
 
 
 @pytest.fixture
@@ -107,7 +107,7 @@ def test_unsafe_shininess_fails_and_names_encodings(steep):
     assert len(lines) == 1 and "Traceback" not in p.stderr
     line = lines[0]
     assert line.startswith(f"leanbake: error: {src}: shininess")
-    assert f"EXR half holds s ≤ {bake_mod.format_shininess(half)} for this map" in line
+    assert f"EXR half holds s ≤ {precision.format_shininess(half)} for this map" in line
     for label in ("DDS unorm16 holds s ≤ ", "DDS snorm16 holds s ≤ ", "EXR float holds s ≤ "):
         assert label in line
     assert "DDS unorm16, EXR float would hold it" in line or "EXR float would hold it" in line

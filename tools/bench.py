@@ -116,7 +116,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
     from leanbake.core import maths
     from leanbake.evaluation import report
     from leanbake.evaluation import shading
-    from leanbake.core.bake import BakeOptions
+    from leanbake.options import BakeOptions
     from leanbake.progress import Progress
 
     n = 1 << 20

@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from leanbake.core import maths
-from leanbake.core.bake import (ENCODING_LABELS, LEAN_LAYOUT, BakeOptions, format_shininess, lean_levels, load_source,
-                           safe_shininess)
+from leanbake.core.bake import LEAN_LAYOUT, lean_levels, load_source
+from leanbake.core.precision import format_shininess, safe_shininess
+from leanbake.formats.registry import ENCODING_LABELS
+from leanbake.options import BakeOptions
 
 LABELS = list(ENCODING_LABELS)
 SAMPLES_DIR = Path(__file__).resolve().parent.parent / "sample_assets"

@@ -14,7 +14,7 @@ from pathlib import Path
 import click
 
 from leanbake import __version__
-from leanbake.core import bake as bake_mod
+from leanbake.core import bake as bake_mod, precision
 from leanbake.cli import layers as cli_layers
 from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
@@ -62,7 +62,7 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs
         progress.advance()
         shading = doc.get("shininess")
         if shading and shading["unsafe"]:  # a warning is shown even with --quiet
-            click.echo(f"leanbake: warning: {path}: " + bake_mod.shininess_message(
+            click.echo(f"leanbake: warning: {path}: " + precision.shininess_message(
                 shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
         results.append(summary(outdir, doc))
         clamped = doc["stats"]["clamped_texels"]

@@ -7,24 +7,17 @@ for the outputs and the defaults of every layer, plus per-layer overrides
 
 from __future__ import annotations
 
-import math
 
 import click
 
-from leanbake.core import inputs
 from leanbake.layers import mixture as layers_mod
-from leanbake.core import maths
-from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
+from leanbake.core import precision
+from leanbake.options import LAYER_FIELDS, OPTION_FIELDS
+from leanbake.cli.util import (click_type, option_flag, option_help, bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
                               user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
-#: Per-layer overrides: (option suffix, BakeOptions field, click type, help).
-LAYER_OVERRIDES = (
-    ("kind", "kind", click.Choice(inputs.KINDS), "input kind"),
-    ("height-scale", "height_scale", float, "texels per stored height unit"),
-    ("input-normal-y", "input_normal_y", click.Choice(maths.NORMAL_Y), "Y convention of a normal map"),
-)
 LAYER_LETTERS = ("a", "b")
 
 
@@ -33,9 +26,10 @@ def layer_options(fn):
     for letter in reversed(LAYER_LETTERS):
         fn = click.option(f"--name-{letter}", f"layer_name_{letter}",
                           help=f"Base name of layer {letter.upper()}'s LEAN pair [its file name].")(fn)
-        for suffix, field, typ, text in reversed(LAYER_OVERRIDES):
-            fn = click.option(f"--{suffix}-{letter}", f"layer_{field}_{letter}", type=typ,
-                              help=f"Layer {letter.upper()}: {text} (overrides --{suffix}).")(fn)
+        for field in reversed(LAYER_FIELDS):
+            flag = option_flag(field)
+            fn = click.option(f"{flag}-{letter}", f"layer_{field}_{letter}", type=click_type(OPTION_FIELDS[field]),
+                              help=f"Layer {letter.upper()}: {option_help(field)} (overrides {flag}).")(fn)
     return fn
 
 
@@ -47,7 +41,7 @@ def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, d
     """
     per_layer = []
     for letter in LAYER_LETTERS:
-        over = {field: kwargs.pop(f"layer_{field}_{letter}") for _s, field, _t, _h in LAYER_OVERRIDES}
+        over = {field: kwargs.pop(f"layer_{field}_{letter}") for field in LAYER_FIELDS}
         name = kwargs.pop(f"layer_name_{letter}")
         per_layer.append(({k: v for k, v in over.items() if v is not None}, name))
     options, extra = resolve_options(kwargs)
@@ -91,7 +85,7 @@ def format_report(rep: dict) -> str:
 @click.option("--report", is_flag=True, help="Print the approximation error per mip level (stdout).")
 @click.option("--weights", "report_weights", default="1,1", show_default=True, metavar="T,U",
               help="Layer weights at which --report measures the approximation error.")
-@click.option("--shininess", type=float, default=layers_mod.DEFAULT_SHININESS, show_default=True, metavar="S",
+@click.option("--shininess", type=float, default=precision.DEFAULT_SHININESS, show_default=True, metavar="S",
               help="Reference shininess of the error metric (S = Sigma + I/s).")
 @layer_options
 @bake_options
@@ -107,8 +101,7 @@ def mix(a, b, outdir, name, report, report_weights, shininess, quiet, as_json, *
     """
     lay, options, _extra = build_layers([a, b], kwargs)
     weights = tuple(parse_weights(report_weights, 2))
-    if not (shininess > 0 and math.isfinite(shininess)):
-        raise BadInput(f"--shininess {shininess}: must be positive and finite")
+    precision.check_shininess_value(shininess, "--shininess")
     if outdir is None:
         if not report:
             raise click.UsageError("give -o OUTDIR (or --report to measure without writing)")

@@ -2,26 +2,23 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import click
 
-from leanbake.core import bake as bake_mod
+from leanbake.core import bake as bake_mod, precision
 from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
                               user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
-DEFAULT_SHININESS = (1000.0, 10000.0)
+#: The exponents a report evaluates when none are given: the default and a sharp one.
+REPORT_SHININESS = (precision.DEFAULT_SHININESS, 10 * precision.DEFAULT_SHININESS)
 
 
 def _shininess(values, extra: dict) -> list[float]:
-    vals = list(values) or ([float(extra["shininess"])] if "shininess" in extra else list(DEFAULT_SHININESS))
-    for s in vals:
-        if not (s > 0 and math.isfinite(s)):
-            raise BadInput(f"--shininess {s:g}: must be a positive, finite Blinn-Phong exponent")
-    return vals
+    vals = list(values) or ([extra["shininess"]] if "shininess" in extra else list(REPORT_SHININESS))
+    return [precision.check_shininess_value(s, "--shininess") for s in vals]
 
 
 def _floats(text: str, what: str, count: int) -> list[float]:
@@ -125,7 +122,7 @@ def preview(input_path, shininess, output, width, height, supersample, quiet, as
 
     options, extra = resolve_options(kwargs)
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
-                   else {"shininess": 1000.0})[0]
+                   else {"shininess": precision.DEFAULT_SHININESS})[0]
     progress = Progress(quiet=quiet)
     progress.step(f"reading {input_path}")
     src = bake_mod.load_source(input_path, options, ".")

@@ -10,7 +10,7 @@ import sys
 
 import click
 
-from leanbake.scene import build as build_mod
+from leanbake.scene import build as build_mod, scene_manifest
 from leanbake.scene import check as check_mod
 from leanbake.scene import plan as plan_mod
 from leanbake.cli.util import emit_json, json_option, quiet_option, user_errors
@@ -25,11 +25,11 @@ from leanbake.progress import Progress
 @user_errors
 def plan(scene, outdir, as_json):
     """Print the bake plan of SCENE: every output and every left-out output, with reasons."""
-    p = build_mod.make_plan(scene, outdir)
+    p = plan_mod.make_plan(scene, outdir)
     status = None
     if outdir is not None:
         from pathlib import Path
-        status = {j.id: build_mod.job_status(j, Path(outdir)) for j in p.jobs}
+        status = {j.id: scene_manifest.job_status(j, Path(outdir)) for j in p.jobs}
     if as_json:
         doc = {"ok": True, **p.record()}
         if status:

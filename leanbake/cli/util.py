@@ -15,11 +15,9 @@ import sys
 
 import click
 
-from leanbake.core import bake as bake_mod
-from leanbake.core import inputs
-from leanbake.core import maths
 from leanbake.scene import presets
 from leanbake.errors import BadInput, LeanbakeError
+from leanbake.options import OPTION_FIELDS, BakeOptions
 
 
 def parse_floats(text: str, what: str, example: str = "0.7,0.3") -> list[float]:
@@ -71,42 +69,45 @@ quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress on 
 json_option = click.option("--json", "as_json", is_flag=True, help="Machine-readable result on stdout.")
 
 
+def option_flag(name: str) -> str:
+    """The command-line flag of a bake option: ``--height-scale``, ``--format``."""
+    return OPTION_FIELDS[name].metadata["flag"] or "--" + name.replace("_", "-")
+
+
+def click_type(f):
+    meta = f.metadata
+    if meta["choices"] is not None and f.name != "formats":
+        return click.Choice(meta["choices"])
+    return float if isinstance(f.default, float) or f.name == "bake_roughness" else str
+
+
+def option_help(name: str) -> str:
+    """A bake option's help text with its default in brackets."""
+    f = OPTION_FIELDS[name]
+    default = f.default
+    shown = ",".join(default) if isinstance(default, tuple) else ("none" if default is None else f"{default:g}"
+                                                                  if isinstance(default, float) else default)
+    return f"{f.metadata['help']} [{shown}]"
+
+
 def bake_options(fn):
-    """The options shared by every command that bakes (bake, mix, combine)."""
-    opts = [
-        click.option("--preset", help="Preset name (default, unreal, unity, godot) or a .toml path."),
-        click.option("--kind", type=click.Choice(inputs.KINDS),
-                     help="Input kind [auto: 1 channel or grey RGB = height, else normal]."),
-        click.option("--normal-y", type=click.Choice(maths.NORMAL_Y),
-                     help="Tangent-space Y of inputs and outputs: gl = +Y up, dx = -Y [gl]."),
-        click.option("--input-normal-y", type=click.Choice(maths.NORMAL_Y),
-                     help="Y convention of input normal maps when it differs from --normal-y."),
-        click.option("--height-scale", type=float, help="Texels per stored height unit [1]."),
-        click.option("--slope-filter", type=click.Choice(maths.SLOPE_FILTERS),
-                     help="Height-map derivative [central]."),
-        click.option("--edge", type=click.Choice(maths.EDGE_MODES), help="Edge mode for slopes and mips [wrap]."),
-        click.option("--mip-filter", type=click.Choice(maths.MIP_FILTERS), help="Non-negative mip filter [box]."),
-        click.option("--bake-roughness", type=float, metavar="S",
-                     help="Add 1/S to M.xx and M.yy (default: not baked)."),
-        click.option("--exr-type", type=click.Choice(bake_mod.EXR_TYPES), help="EXR pixel type [half]."),
-        click.option("--dds-format", type=click.Choice(tuple(bake_mod.DDS_FORMATS)),
-                     help="DDS pixel format: DXGI 11, 13 or 10 [unorm16]."),
-        click.option("--format", "formats", metavar="LIST", help="Containers to write: exr,dds [both]."),
-        click.option("--max-clamped", type=float, metavar="FRACTION",
-                     help="Fail when more texels than this are clamped to n.z = 0.01 [0.01]."),
-    ]
-    for opt in reversed(opts):
-        fn = opt(fn)
-    return fn
+    """The options shared by every command that bakes (bake, mix, combine, report, preview).
+
+    One flag per :class:`~leanbake.options.BakeOptions` field, with the
+    field's help, choices and default; plus ``--preset``.
+    """
+    for name, f in reversed(OPTION_FIELDS.items()):
+        fn = click.option(option_flag(name), name, type=click_type(f), metavar=f.metadata["metavar"],
+                          help=option_help(name))(fn)
+    return click.option("--preset", help=f"Preset name ({', '.join(presets.available())}) "
+                                         "or a .toml path [default].")(fn)
 
 
-def resolve_options(kwargs: dict) -> tuple[bake_mod.BakeOptions, dict]:
+def resolve_options(kwargs: dict) -> tuple[BakeOptions, dict]:
     """Pop the bake options out of a command's kwargs: defaults < preset < flags."""
-    names = ["kind", "normal_y", "input_normal_y", "height_scale", "slope_filter", "edge", "mip_filter",
-             "bake_roughness", "exr_type", "dds_format", "formats", "max_clamped"]
     preset = kwargs.pop("preset", None)
     given = {}
-    for n in names:
+    for n in OPTION_FIELDS:
         v = kwargs.pop(n, None)
         if v is not None:
             given[n] = v

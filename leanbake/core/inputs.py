@@ -27,8 +27,9 @@ import OpenImageIO as oiio
 
 from leanbake.core import maths
 from leanbake.errors import BadInput
+from leanbake.formats import registry
 
-MAX_SIDE = 16384  # the DDS (DirectXTex) limit per side
+MAX_SIDE = registry.MAX_SIDE  # the smallest container limit per side (DDS, DirectXTex)
 KINDS = ("height", "normal", "auto")
 INTEGER_TYPES = {"uint8": 8, "uint16": 16, "uint32": 32, "uint": 32}
 
@@ -158,7 +159,7 @@ def _read_image(path: str) -> SourceImage:
         if w <= 0 or h <= 0:
             raise BadInput(f"{path}: image has zero size ({w}x{h})")
         if w > MAX_SIDE or h > MAX_SIDE:
-            raise BadInput(f"{path}: {w}x{h} is larger than {MAX_SIDE} per side, the DDS limit")
+            raise BadInput(f"{path}: {w}x{h} is larger than {MAX_SIDE} per side, the limit of the DDS container")
         check_memory(path, w, h)
         if c not in (1, 2, 3, 4):
             raise BadInput(f"{path}: {c} channels; expected 1 (height), 2 (RG normal), "

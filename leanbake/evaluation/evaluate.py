@@ -39,20 +39,16 @@ import numpy as np
 from leanbake.core import bake as bake_mod
 from leanbake.evaluation import groundtruth
 from leanbake.layers import mixture as layers
-from leanbake.core import maths
+from leanbake.core import maths, precision
 from leanbake.evaluation import shading
-from leanbake.core.bake import LEAN_LAYOUT, BakeOptions
+from leanbake.core.bake import LEAN_LAYOUT
+from leanbake.options import BakeOptions
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput
+from leanbake.formats import registry
 
-#: Report encodings: name -> (encoding name, label).  EXR half and DDS float16
-#: are the same numbers (IEEE half) in two containers.
-REPORT_ENCODINGS = {
-    "exr-half": ("half", "EXR half"),
-    "exr-float": ("float", "EXR float"),
-    "dds-unorm16": ("unorm16", "DDS unorm16"),
-    "dds-float16": ("half", "DDS float16"),
-}
+#: The pixel formats a report evaluates unless told otherwise (registry keys).
+REPORT_FORMATS = ("exr-half", "exr-float", "dds-unorm16", "dds-float16")
 BYTES = {name: np.dtype(enc.dtype).itemsize for name, enc in ENCODINGS.items()}
 #: A level is "coarse" when each of its texels covers at least this many base texels (16 x 16).
 COARSE_FOOTPRINT = 256
@@ -351,7 +347,7 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
     """
     say = progress.step if progress else (lambda _t: None)
     opt = options.replace(bake_roughness=None)
-    encodings = encodings or list(REPORT_ENCODINGS)
+    encodings = encodings or list(REPORT_FORMATS)
     w, h = surface.size
     samples = groundtruth.select_texels(w, h, max_texels=max_texels, footprint_budget=footprint_budget)
     t0 = time.perf_counter()
@@ -375,7 +371,7 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
         timings["bake_s"] += bake_s
         coded_cache: dict[str, tuple[Texels, float]] = {}
         for enc_key in encodings:
-            enc_name = REPORT_ENCODINGS[enc_key][0]
+            enc_name = registry.by_key(enc_key).encoding
             if enc_name not in coded_cache:
                 t0 = time.perf_counter()
                 texels = {role: decoded_texels(levels, ENCODINGS[enc_name], samples)
@@ -440,7 +436,7 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 20, encodin
         flat = lv.reshape(-1, lv.shape[-1])
         texels[role] = flat[rng.integers(0, len(flat), pixels)]
     hv = shading.normalize(np.concatenate([rng.normal(0, 0.2, (pixels, 2)), np.ones((pixels, 1))], axis=1))
-    s = 1000.0
+    s = precision.DEFAULT_SHININESS
     t0 = time.perf_counter()
     center, sigma = technique_lobe(tech, texels, s, surface)
     shading.log_ndf(hv, center, sigma, s)

@@ -16,7 +16,8 @@ import numpy as np
 
 from leanbake import __version__
 from leanbake.evaluation import evaluate
-from leanbake.evaluation.evaluate import REPORT_ENCODINGS
+from leanbake.evaluation.evaluate import REPORT_FORMATS
+from leanbake.formats import registry
 
 METRICS = {
     "lobe": "relative L2 error ||D - G|| / ||G|| of the specular lobe D (1/sr, with the 1/h.z^4 "
@@ -44,7 +45,7 @@ def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
         footprint_budget: int = 1 << 18, shade_pixels: int = 1 << 20,
         encodings: list[str] | None = None, progress=None) -> dict:
     """Evaluate every surface at every shininess; returns the report document."""
-    encodings = encodings or list(REPORT_ENCODINGS)
+    encodings = encodings or list(REPORT_FORMATS)
     evaluations, shade = [], {}
     for surface in surfaces:
         ev = evaluate.evaluate_surface(surface, shininess, options, encodings=encodings, points=points,
@@ -108,7 +109,7 @@ def markdown(doc: dict) -> str:
             rows = [r for r in srf["results"] if r["shininess"] == s]
             title = f"### {srf['name']} ({srf['width']}x{srf['height']}), s = {s:g}"
             lines += [title, "",
-                      "| technique | " + " | ".join(f"lobe coarse {REPORT_ENCODINGS[e][1]}" for e in encs)
+                      "| technique | " + " | ".join(f"lobe coarse {registry.by_key(e).label}" for e in encs)
                       + " | lobe overall | worst texel (level: x,y) | mean err | cov err "
                       "| bake ms | shade ms/MP | bytes/texel |",
                       "|---|" + "---:|" * len(encs) + "---:|---|---:|---:|---:|---:|---:|"]
@@ -126,7 +127,7 @@ def markdown(doc: dict) -> str:
             lines += ["", f"Single-Gaussian floor (exact moments): coarse {_f(fl['lobe_coarse'])}, "
                       f"overall {_f(fl['lobe_overall'])}; per level "
                       + ", ".join(_f(v) for v in fl["lobe_levels"]) + ".",
-                      f"Per-level lobe error ({REPORT_ENCODINGS[first][1]}), levels 0..{len(srf['levels']) - 1}:", ""]
+                      f"Per-level lobe error ({registry.by_key(first).label}), levels 0..{len(srf['levels']) - 1}:", ""]
             for tech in dict.fromkeys(r["technique"] for r in rows):
                 r0 = next(r for r in rows if r["technique"] == tech and r["encoding"] == first)
                 lines.append(f"- {r0['label']}: " + ", ".join(_f(v) for v in r0["lobe_levels"]))
@@ -177,7 +178,7 @@ def write_plots(doc: dict, outdir) -> list[str]:
     rows = math.ceil(len(panels) / cols)
     techs = list(dict.fromkeys(r["technique"] for srf in doc["surfaces"] for r in srf["results"]))
     colors = {t: plt.cm.tab10(i % 10) for i, t in enumerate(techs)}
-    markers = dict(zip(REPORT_ENCODINGS, "osD^"))
+    markers = dict(zip(REPORT_FORMATS, "osD^"))
     paths = []
 
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.2 * rows), squeeze=False)
@@ -196,7 +197,7 @@ def write_plots(doc: dict, outdir) -> list[str]:
     for ax in axes.flat[len(panels):]:
         ax.axis("off")
     handles = [plt.Line2D([], [], color=colors[t], marker="o", ls="", label=t) for t in techs]
-    handles += [plt.Line2D([], [], color="k", marker=m, ls="", label=REPORT_ENCODINGS[e][1])
+    handles += [plt.Line2D([], [], color="k", marker=m, ls="", label=registry.by_key(e).label)
                 for e, m in markers.items() if e in doc["settings"]["encodings"]]
     fig.legend(handles=handles, loc="lower center", ncol=min(6, len(handles)), fontsize=8)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
@@ -216,7 +217,7 @@ def write_plots(doc: dict, outdir) -> list[str]:
         ax.plot(range(len(fl["lobe_levels"])), np.maximum(fl["lobe_levels"], 1e-6), "k--", lw=1,
                 label="single-Gaussian floor")
         ax.set_yscale("log")
-        ax.set_title(f"{srf['name']}, s = {s:g} ({REPORT_ENCODINGS[first][1]})", fontsize=9)
+        ax.set_title(f"{srf['name']}, s = {s:g} ({registry.by_key(first).label})", fontsize=9)
         ax.set_xlabel("mip level")
         ax.set_ylabel("lobe rel. L2 error (RMS over texels)")
         ax.grid(True, which="both", alpha=0.3)

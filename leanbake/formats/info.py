@@ -4,43 +4,33 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from leanbake.formats import dds
-from leanbake.formats import exr
-from leanbake.formats import manifest
+from leanbake.formats import manifest, registry
 from leanbake.errors import BadInput
 
-EXR_MAGIC = b"\x76\x2f\x31\x01"
 
 
 def describe_file(path) -> dict:
-    """A JSON-serialisable description, chosen by the file's magic bytes."""
+    """A JSON-serialisable description of a texture or manifest, chosen by the file's magic bytes.
+
+    Reads headers only (see each container's ``describe`` in the registry);
+    ``container`` is the registry's name (``exr``, ``dds``) or ``manifest``.
+    """
     path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
     try:
-        if path.is_file():
-            with open(path, "rb") as f:
-                head = f.read(4)  # only the magic, not the whole file
-        else:
-            head = None
+        found = registry.sniff(path)
+        with open(path, "rb") as f:
+            head = f.read(1)
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
-    if head is None:
-        raise BadInput(f"{path}: no such file")
-    if head == b"DDS ":
-        # "container" is "dds" like the manifest's (dds.describe says "DDS (DX10)").
-        return {"file": str(path), **dds.describe(dds.read_dds(path)), "container": "dds"}
-    if head == EXR_MAGIC:
-        img = exr.read_exr(path, read_pixels=False)
-        return {"file": str(path), "container": "exr", "pixel_type": img.pixel_type,
-                "channels": list(img.channel_names),
-                "semantics": img.attributes.get("leanbake:semantics", ""), "tiled": img.tiled,
-                "tile_size": list(img.tile_size), "compression": img.compression,
-                "level_mode": img.level_mode, "rounding": img.rounding,
-                "width": img.width, "height": img.height, "mip_count": len(img.levels),
-                "level_sizes": [[lv.shape[1], lv.shape[0]] for lv in img.levels]}
-    if head[:1] in (b"{", b" ", b"\n"):
+    if found is not None:
+        return {"file": str(path), **found.describe(path), "container": found.name}
+    if head in (b"{", b" ", b"\n"):
         doc = manifest.load(path)
         return {"file": str(path), "container": "manifest", "manifest": doc}
-    raise BadInput(f"{path}: not a DDS, EXR or leanbake manifest")
+    names = ", ".join(sorted(c.title for c in registry.CONTAINERS.values()))
+    raise BadInput(f"{path}: not a {names} or leanbake manifest")
 
 
 def format_text(d: dict) -> str:
@@ -55,7 +45,7 @@ def format_text(d: dict) -> str:
         lines.append(f"  conventions  normal_y={c['normal_y']} edge={c['edge']} mip_filter={c['mip_filter']} "
                      f"slope_filter={c['slope_filter']} height_scale={c['height_scale']}")
         for t in m["textures"]:
-            fmt = t["pixel_format"].get("exr_type") or t["pixel_format"].get("dxgi_name")
+            fmt = " ".join(v for v in t["pixel_format"].values() if isinstance(v, str))
             lines.append(f"  {t['path']}: {t['container']} {fmt} {t['width']}x{t['height']} "
                          f"{t['levels']} levels")
             for ch in t["channels"]:

@@ -1,6 +1,6 @@
 """The manifest: a JSON file next to every bake that says how to decode it.
 
-Schema: ``leanbake/schemas/manifest.schema.json`` (JSON Schema 2020-12).
+Schema: ``leanbake/data/schemas/manifest.schema.json`` (JSON Schema 2020-12).
 Paths inside a manifest are relative to the manifest's own directory.  With
 the manifest alone another program can find, verify (sha256) and decode every
 output: each channel is ``value = stored * scale + offset``.
@@ -18,14 +18,17 @@ import jsonschema
 import numpy as np
 
 from leanbake import __version__
-from leanbake.formats import dds
-from leanbake.formats import exr
+from leanbake.formats import registry
 from leanbake.core.encoding import ENCODINGS
 from leanbake.errors import BadInput
 
 FORMAT = "leanbake-manifest"
 FORMAT_VERSION = 1
 SUFFIX = ".lean.json"
+#: The file name suffix of a mixture manifest.
+MIX_SUFFIX = ".mix.json"
+#: Every manifest suffix.
+SUFFIXES = (SUFFIX, MIX_SUFFIX)
 
 
 @lru_cache(maxsize=1)
@@ -46,6 +49,26 @@ def validate(doc: dict, where: str = "manifest") -> None:
 
 def tool_record() -> dict:
     return {"name": "leanbake", "version": __version__}
+
+
+def header(kind: str, name: str, build: dict | None = None) -> dict:
+    """The first entries of every manifest: format, version, ``kind``, tool, ``name``, ``build``.
+
+    ``kind``: lean | combined | mixture.  ``build``: a scene build's record
+    (its key, scene, material, target), or None outside a scene build.
+    """
+    doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind,
+           "tool": tool_record(), "name": name}
+    if build is not None:
+        doc["build"] = build
+    return doc
+
+
+def stage(out, path, doc: dict) -> dict:
+    """Validate ``doc`` and stage it as the manifest ``path`` in the OutputSet ``out``."""
+    validate(doc, str(path))
+    out.write_text(path, dumps(doc))
+    return doc
 
 
 def relpath(target, base_dir) -> str:
@@ -76,13 +99,6 @@ def load(path) -> dict:
     return doc
 
 
-def read_stored(path, container: str) -> list[np.ndarray]:
-    """The stored texels of every level of a texture file, (h, w, 4) each."""
-    if container == "exr":
-        return exr.read_exr(path).levels
-    return dds.read_dds(path).levels
-
-
 def decode_levels(texture: dict, stored: list[np.ndarray]) -> list[np.ndarray]:
     """float64 values of a texture's stored levels: ``stored * scale + offset`` per channel,
     with the encoding, scales and offsets of its manifest record ``texture``."""
@@ -99,7 +115,7 @@ def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
     encoding and each channel's scale and offset.
     """
     path = Path(manifest_path).parent / texture["path"]
-    return decode_levels(texture, read_stored(path, texture["container"]))
+    return decode_levels(texture, registry.read_levels(path, texture["container"]))
 
 
 def semantic_levels(textures: list[tuple[dict, list[np.ndarray]]]) -> list[dict[str, np.ndarray]]:

@@ -32,18 +32,17 @@ import numpy as np
 
 from leanbake.core import bake as bake_mod
 from leanbake.formats import manifest
-from leanbake.core import maths
-from leanbake.core.bake import BakeOptions
+from leanbake.core import maths, precision
+from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet, ensure_dir, sha256_file
 from leanbake.progress import Progress
 
 MIX_LAYOUT = {"mix": maths.MIX_CHANNELS}
-MIX_SUFFIX = ".mix.json"
+MIX_SUFFIX = manifest.MIX_SUFFIX
 #: Options that every layer of a mixture or combination must share with the output.
 SHARED_OPTIONS = ("normal_y", "edge", "mip_filter")
 #: Reference shininess s of the approximation-error metric (see :func:`approximation_error`).
-DEFAULT_SHININESS = 1000.0
 
 #: Run-time recombination, for the manifest and for shader authors.  Symbols:
 #: Bf, Mf from layer f's LEAN pair, Bg, Mg from layer g's, C from the mixture.
@@ -99,13 +98,12 @@ def check_metric(weights, shininess: float) -> None:
     """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite."""
     if not all(np.isfinite(w) for w in weights):
         raise BadInput(f"weights {list(weights)} must be finite numbers")
-    if not (shininess > 0 and np.isfinite(shininess)):
-        raise BadInput(f"shininess {shininess}: must be a positive, finite Blinn-Phong exponent")
+    precision.check_shininess_value(shininess)
 
 
 def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
                         levels_c: list[np.ndarray], weights: tuple[float, float] = (1.0, 1.0),
-                        shininess: float = DEFAULT_SHININESS) -> dict:
+                        shininess: float = precision.DEFAULT_SHININESS) -> dict:
     """What the run-time approximation C ~ Bf Bg^T costs, per mip level.
 
     Metric (stated in the result): at each texel compare the shading
@@ -158,7 +156,7 @@ def options_from_record(record: dict, where: str) -> BakeOptions:
     """The :class:`BakeOptions` a manifest's ``options`` record was made with."""
     values = {k: v for k, v in record.items() if k != "nz_min"}
     try:
-        values["formats"] = tuple(values.get("formats", bake_mod.CONTAINERS))
+        values["formats"] = tuple(values.get("formats", BakeOptions().formats))
         return BakeOptions(**values)
     except (TypeError, BadInput) as e:
         raise BadInput(f"{where}: options not understood by this leanbake: {e}") from None
@@ -249,20 +247,6 @@ def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None) ->
 # Writers
 # --------------------------------------------------------------------------
 
-def _finish(out: OutputSet, doc: dict, path: Path) -> dict:
-    manifest.validate(doc, str(path))
-    out.write_text(path, manifest.dumps(doc))
-    return doc
-
-
-def _header(kind: str, name: str, options: BakeOptions, build: dict | None) -> dict:
-    doc = {"format": manifest.FORMAT, "format_version": manifest.FORMAT_VERSION, "kind": kind,
-           "tool": manifest.tool_record(), "name": name}
-    if build is not None:
-        doc["build"] = build
-    return doc
-
-
 def mix_manifest_path(outdir, name: str) -> Path:
     return Path(outdir) / f"{name}{MIX_SUFFIX}"
 
@@ -306,7 +290,7 @@ def bake_image_layers(layers: list[Layer], outdir: Path, progress: Progress,
 
 
 def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
-        shininess: float = DEFAULT_SHININESS, report_weights: tuple[float, float] = (1.0, 1.0),
+        shininess: float = precision.DEFAULT_SHININESS, report_weights: tuple[float, float] = (1.0, 1.0),
         progress: Progress | None = None, build: dict | None = None,
         layer_build: list[dict | None] | None = None) -> dict:
     """Bake the mixture texture of two layers into ``outdir``; returns its manifest.
@@ -342,7 +326,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     path = mix_manifest_path(outdir, name)
     with OutputSet() as out:
         written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, options, progress)
-        doc = _header("mixture", name, options, build)
+        doc = manifest.header("mixture", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir) for ll in loaded],
             "options": options.record(), "conventions": options.conventions(),
@@ -352,7 +336,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             "recombine": RECOMBINE,
             "approximation": approx,
         })
-        _finish(out, doc, path)
+        manifest.stage(out, path, doc)
     progress.step(f"{name}: done")
     return doc
 
@@ -402,22 +386,22 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     path = bake_mod.manifest_path(outdir, name)
     with OutputSet() as out:
         written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, options, progress)
-        doc = _header("combined", name, options, build)
+        doc = manifest.header("combined", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir, w) for ll, w in zip(loaded, weights)],
             "options": options.record(), "conventions": options.conventions(),
             "stats": {"texels": int(b.shape[0] * b.shape[1]), "clamped_texels": clamped,
                       "invalid_texels": sum(ll.source.slopes.invalid for ll in loaded)},
             "textures": written.records,
-            "precision": {c: bake_mod.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+            "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         })
-        _finish(out, doc, path)
+        manifest.stage(out, path, doc)
     progress.step(f"{name}: done")
     return doc
 
 
 def report(layers: list[Layer], options: BakeOptions = BakeOptions(), *,
-           weights: tuple[float, float] = (1.0, 1.0), shininess: float = DEFAULT_SHININESS) -> dict:
+           weights: tuple[float, float] = (1.0, 1.0), shininess: float = precision.DEFAULT_SHININESS) -> dict:
     """:func:`approximation_error` of two layers, computed without writing anything."""
     if len(layers) != 2:
         raise BadInput(f"the approximation error is measured for two layers, got {len(layers)}")

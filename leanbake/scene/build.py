@@ -8,7 +8,7 @@
   of cores); layer and single bakes first, mixtures (which link their layers'
   manifests) after them.  One progress display on stderr counts jobs.
 * **Scene manifest.** ``OUTDIR/leanbake-scene.json`` indexes every output
-  (schema ``leanbake/schemas/scene.schema.json``), and caches the
+  (schema ``leanbake/data/schemas/scene.schema.json``, see :mod:`leanbake.scene.scene_manifest`), and caches the
   approximation errors the planner measured.
 * **Pruning.** Outputs of leanbake manifests in OUTDIR that the plan no
   longer contains are listed; ``prune=True`` removes them.
@@ -20,8 +20,6 @@ import json
 import os
 import time
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-from functools import lru_cache
-from importlib import resources
 from multiprocessing import get_context
 from pathlib import Path, PurePosixPath as PurePath
 
@@ -32,67 +30,11 @@ from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
 from leanbake.scene import plan as plan_mod
 from leanbake.scene import scenefile as scene_mod
+from leanbake.scene.scene_manifest import (SCENE_MANIFEST, find_manifests, job_status, load_scene_manifest,
+                                           scene_manifest, scene_schema)
 from leanbake.errors import BadInput
-from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.fileio import OutputSet, ensure_dir
 from leanbake.progress import Progress
-
-SCENE_MANIFEST = "leanbake-scene.json"
-SCENE_FORMAT = "leanbake-scene"
-MANIFEST_SUFFIXES = (manifest.SUFFIX, layers_mod.MIX_SUFFIX)
-
-
-@lru_cache(maxsize=1)
-def scene_schema() -> dict:
-    return json.loads(resources.files("leanbake.data.schemas").joinpath("scene.schema.json").read_text())
-
-
-def load_scene_manifest(outdir) -> dict | None:
-    """The scene manifest in ``outdir``, or None when there is none (or it is not valid)."""
-    path = Path(outdir) / SCENE_MANIFEST
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        jsonschema.validate(doc, scene_schema())
-        return doc
-    except (OSError, ValueError, jsonschema.ValidationError):
-        return None
-
-
-def find_manifests(outdir) -> list[str]:
-    """Every leanbake output manifest under ``outdir``, relative posix paths, sorted."""
-    outdir = Path(outdir)
-    found = []
-    for root, _dirs, files in os.walk(outdir):
-        for f in files:
-            if f.endswith(MANIFEST_SUFFIXES) and not f.startswith("."):
-                found.append((Path(root) / f).relative_to(outdir).as_posix())
-    return sorted(found)
-
-
-def job_status(job: plan_mod.Job, outdir: Path) -> str:
-    """'up to date' or why the job must run ('missing', 'changed', ...)."""
-    mpath = outdir / job.manifest
-    if not mpath.is_file():
-        return "missing"
-    try:
-        doc = manifest.load(mpath)
-    except BadInput:
-        return "unreadable manifest"
-    if doc.get("build", {}).get("key") != job.key:
-        return "sources, options or tool changed"
-    for tex in doc["textures"]:
-        p = mpath.parent / tex["path"]
-        if not p.is_file() or sha256_file(p) != tex["sha256"]:
-            return f"{tex['path']} missing or modified"
-    if {t["container"] for t in doc["textures"]} != set(job.options.formats):
-        return "containers changed"
-    for ly in doc.get("layers", []):
-        link = ly.get("manifest")
-        if link:
-            p = mpath.parent / link["path"]
-            if not p.is_file() or sha256_file(p) != link["sha256"]:
-                return f"layer {link['path']} changed"
-    return "up to date"
-
 
 def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     """Bake one planned job (in a worker process); returns its id."""
@@ -155,31 +97,6 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
     if old:
         files |= {f for o in old["outputs"] for f in o["files"] if (outdir / f).is_file()}
     return sorted(files - planned)
-
-
-def scene_manifest(p: plan_mod.Plan, outdir: Path) -> dict:
-    """The index of every output, for engine import."""
-    outputs = []
-    for j in p.jobs:
-        mpath = outdir / j.manifest
-        doc = manifest.load(mpath)
-        outputs.append({**j.record(), "sha256": sha256_file(mpath),
-                        "textures": [{"path": (PurePath(j.manifest).parent / t["path"]).as_posix(),
-                                      "role": t["role"], "container": t["container"], "sha256": t["sha256"]}
-                                     for t in doc["textures"]]})
-    return {"format": SCENE_FORMAT, "format_version": 1, "tool": manifest.tool_record(),
-            "scene": {"name": p.scene.name, "path": manifest.relpath(p.scene.path, outdir),
-                      "sha256": p.scene.sha256},
-            "targets": [{"name": t.name, "spec": t.spec, "formats": list(t.options.formats),
-                         "normal_y": t.options.normal_y} for t in p.scene.targets],
-            "outputs": outputs, "left_out": [x.record() for x in p.left_out], "analysis": p.analysis}
-
-
-def make_plan(scene_path, outdir=None) -> plan_mod.Plan:
-    """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest."""
-    sc = scene_mod.load(scene_path)
-    old = load_scene_manifest(outdir) if outdir is not None else None
-    return plan_mod.plan(sc, (old or {}).get("analysis"))
 
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,

@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake.scene import build as build_mod
+from leanbake.scene import plan as plan_mod, scene_manifest
+from leanbake.formats import registry
 from leanbake.formats import manifest
 from leanbake.core import maths
 from leanbake.errors import BadInput, LeanbakeError
@@ -90,7 +91,7 @@ def _check_texture(mpath: Path, tex: dict, out: list[Problem]) -> list[np.ndarra
     if sha256_file(path) != tex["sha256"]:
         out.append(Problem(where, "hash", f"sha256 differs from {mpath.name}; the file was modified"))
     try:
-        stored = manifest.read_stored(path, tex["container"])
+        stored = registry.read_levels(path, tex["container"])
     except LeanbakeError as e:
         out.append(Problem(where, "unreadable", str(e).removeprefix(f"{path}: ")))
         return None
@@ -191,10 +192,10 @@ def check_manifest(mpath, report: Report) -> None:
 
 def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:
     """Problems of OUTDIR's scene manifest; returns the manifests it lists."""
-    path = outdir / build_mod.SCENE_MANIFEST
+    path = outdir / scene_manifest.SCENE_MANIFEST
     if not path.is_file():
         return set()
-    doc = build_mod.load_scene_manifest(outdir)
+    doc = scene_manifest.load_scene_manifest(outdir)
     if doc is None:
         report.problems.append(Problem(str(path), "unreadable", "not a valid leanbake scene manifest"))
         return set()
@@ -203,19 +204,18 @@ def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:
         listed.add(o["manifest"])
         mp = outdir / o["manifest"]
         if mp.is_file() and sha256_file(mp) != o["sha256"]:
-            report.problems.append(Problem(str(mp), "hash", f"sha256 differs from {build_mod.SCENE_MANIFEST}"))
+            report.problems.append(Problem(str(mp), "hash", f"sha256 differs from {scene_manifest.SCENE_MANIFEST}"))
     return listed
 
 
 def _check_plan(scene_path, outdir: Path, found: set[str], report: Report) -> None:
-    b = build_mod
-    p = b.make_plan(scene_path, outdir)  # reuses the measurements cached in the scene manifest
+    p = plan_mod.make_plan(scene_path, outdir)  # reuses the measurements cached in the scene manifest
     planned = {j.manifest: j for j in p.jobs}
     for m, job in planned.items():
         if m not in found:
             report.problems.append(Problem(str(outdir / m), "plan", f"planned output {job.id} is missing"))
             continue
-        status = b.job_status(job, outdir)
+        status = scene_manifest.job_status(job, outdir)
         if status != "up to date":
             report.problems.append(Problem(str(outdir / m), "plan", f"does not match the scene's plan ({status})"))
     for m in sorted(found - set(planned)):
@@ -228,10 +228,10 @@ def check(path, scene=None) -> Report:
     path = Path(path)
     report = Report([])
     if path.is_dir():
-        found = set(build_mod.find_manifests(path))
+        found = set(scene_manifest.find_manifests(path))
         listed = _check_scene_manifest(path, report)
         for m in sorted(listed - found):
-            report.problems.append(Problem(str(path / m), "missing", f"listed in {build_mod.SCENE_MANIFEST}"))
+            report.problems.append(Problem(str(path / m), "missing", f"listed in {scene_manifest.SCENE_MANIFEST}"))
         for m in sorted(found):
             check_manifest(path / m, report)
         if scene is not None:

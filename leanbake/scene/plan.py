@@ -27,12 +27,14 @@ from pathlib import PurePosixPath
 from leanbake import __version__
 from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
-from leanbake.core.bake import BakeOptions
+from leanbake.options import BakeOptions
+from leanbake.core import precision
+from leanbake.formats import registry
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
-from leanbake.scene.scenefile import Material, Scene, Target, error_at
+from leanbake.scene.scene_manifest import load_scene_manifest
+from leanbake.scene.scenefile import Material, Scene, Target, error_at, load as load_scene
 
-CONTAINER_NAMES = {"exr": "EXR", "dds": "DDS"}
 
 
 @dataclass
@@ -50,13 +52,13 @@ class Job:
     weights: list[float] = field(default_factory=list)
     depends: list[str] = field(default_factory=list)  # ids of the layer jobs of a mixture
     layer_manifests: list[str] = field(default_factory=list)  # their manifests, relative to OUTDIR
-    shininess: float = layers_mod.DEFAULT_SHININESS
+    shininess: float = precision.DEFAULT_SHININESS
     key: str = ""
     reason: str = ""
 
     @property
     def manifest(self) -> str:
-        suffix = layers_mod.MIX_SUFFIX if self.kind == "mixture" else manifest.SUFFIX
+        suffix = manifest.MIX_SUFFIX if self.kind == "mixture" else manifest.SUFFIX
         return self.name + suffix
 
     @property
@@ -133,11 +135,11 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     for target in scene.targets:
         for mat in scene.materials:
             _plan_material(scene, target, mat, add, left, sha, cache)
-        for container in ("exr", "dds"):
-            if container not in target.options.formats:
-                used = " and ".join(CONTAINER_NAMES[c] for c in target.options.formats)
-                left.append(LeftOut(target.name, "*", f"{CONTAINER_NAMES[container]} textures",
-                                    f"{CONTAINER_NAMES[container]} left out: target {target.name} uses {used}"))
+        for container in registry.CONTAINERS.values():
+            if container.name not in target.options.formats:
+                used = " and ".join(registry.CONTAINERS[c].title for c in target.options.formats)
+                left.append(LeftOut(target.name, "*", f"{container.title} textures",
+                                    f"{container.title} left out: target {target.name} uses {used}"))
     return Plan(scene, jobs, left, cache)
 
 
@@ -222,3 +224,9 @@ def format_table(p: Plan, status: dict[str, str] | None = None) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(r[:5], widths)) + "  " + r[5] for r in rows]
     lines.append(f"{len(p.jobs)} outputs planned, {len(p.left_out)} left out")
     return "\n".join(line.rstrip() for line in lines)
+
+
+def make_plan(scene_path, outdir=None) -> Plan:
+    """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest."""
+    old = load_scene_manifest(outdir) if outdir is not None else None
+    return plan(load_scene(scene_path), (old or {}).get("analysis"))

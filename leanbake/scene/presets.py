@@ -1,6 +1,6 @@
 """Presets: TOML files of bake options, shipped in ``presets/``.
 
-A preset's ``[bake]`` table holds :class:`leanbake.core.bake.BakeOptions` fields.
+A preset's ``[bake]`` table holds :class:`leanbake.options.BakeOptions` fields.
 Selection is by name (``default``, ``unreal``, ``unity``, ``godot``) or by a
 path to a ``.toml`` file.  Explicit command-line flags override the preset.
 """
@@ -8,14 +8,13 @@ path to a ``.toml`` file.  Explicit command-line flags override the preset.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import fields
 from importlib import resources
 from pathlib import Path
 
-from leanbake.core.bake import BakeOptions
+from leanbake.options import OPTION_FIELDS, BakeOptions
 from leanbake.errors import BadInput
 
-OPTION_NAMES = {f.name for f in fields(BakeOptions)}
+OPTION_NAMES = set(OPTION_FIELDS)
 #: Preset keys that are not bake options but are understood elsewhere.
 EXTRA_KEYS = {"shininess"}
 

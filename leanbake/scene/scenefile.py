@@ -35,17 +35,15 @@ from pathlib import Path, PurePosixPath
 import OpenImageIO as oiio
 
 from leanbake.core import bake as bake_mod
-from leanbake.core import inputs
-from leanbake.core import maths
 from leanbake.scene import presets
-from leanbake.core.bake import BakeOptions
+from leanbake.core import precision
+from leanbake.formats import registry
+from leanbake.options import DEFAULTS, LAYER_FIELDS, OPTION_FIELDS, SOURCE_FIELDS, BakeOptions, choices_text
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
-CONTAINER_TARGETS = {"exr": ("exr",), "dds": ("dds",)}
 DEFAULT_TOLERANCE = 0.01
-DEFAULT_SHININESS = 1000.0
 
 _NUMBER = (int, float)
 #: table -> key -> (python types, description for errors)
@@ -54,10 +52,14 @@ SCENE_KEYS = {"name": (str, "a string"), "targets": (list, "a list of target nam
 MATERIAL_KEYS = {"layers": (list, "a list of layer tables"), "weights": (list, "a list of numbers"),
                  "runtime_weights": (bool, "true or false"), "relative_motion": (bool, "true or false"),
                  "output": (str, "a relative path"), "tolerance": (_NUMBER, "a number"),
-                 "edge": (str, "wrap or clamp"), "mip_filter": (str, "box or tent")}
-LAYER_KEYS = {"name": (str, "a name"), "source": (str, "a path"), "kind": (str, "height, normal or auto"),
-              "height_scale": (_NUMBER, "a number"), "normal_y": (str, "gl or dx"),
-              "slope_filter": (str, "central or sobel")}
+                 **{f: (str, "one of " + choices_text(f)) for f in ("edge", "mip_filter")}}
+#: A layer table's keys: its name and source, and the bake options a layer may set
+#: (:data:`leanbake.options.LAYER_FIELDS`).  ``normal_y`` is the older spelling
+#: of ``input_normal_y`` (the source normal map's convention) and still read.
+LAYER_KEYS = {"name": (str, "a name"), "source": (str, "a path"),
+              **{f: ((str, "one of " + choices_text(f)) if OPTION_FIELDS[f].metadata["choices"]
+                     else (_NUMBER, "a number")) for f in LAYER_FIELDS}}
+LAYER_KEYS["normal_y"] = LAYER_KEYS["input_normal_y"]
 
 
 # --------------------------------------------------------------------------
@@ -165,20 +167,22 @@ class _Checker:
 class LayerDecl:
     """One layer: ``source`` (absolute path) and its own options.
 
-    ``normal_y``: the Y convention of a normal-map source (None: the target's).
+    ``overrides``: the layer's own bake options (keys of
+    :data:`leanbake.options.LAYER_FIELDS`), as a sorted tuple of pairs.
     """
     name: str
     source: Path
-    kind: str = "auto"
-    height_scale: float = 1.0
-    normal_y: str | None = None
-    slope_filter: str | None = None
+    overrides: tuple = ()
 
     def options(self, base: BakeOptions) -> BakeOptions:
-        """``base`` (the material's options for one target) with this layer's own settings."""
-        over = {"kind": self.kind, "height_scale": float(self.height_scale), "input_normal_y": self.normal_y}
-        if self.slope_filter is not None:
-            over["slope_filter"] = self.slope_filter
+        """``base`` (the material's options for one target) with this layer's own settings.
+
+        The options that belong to a source (kind, height scale, input Y
+        convention) take their defaults when the layer does not set them,
+        never a target preset's values.
+        """
+        over = {f: getattr(DEFAULTS, f) for f in SOURCE_FIELDS}
+        over.update(self.overrides)
         return base.replace(**over)
 
 
@@ -248,8 +252,8 @@ def _target(ck: _Checker, where: tuple, spec: str, base_dir: Path) -> Target:
     if not isinstance(spec, str):
         raise ck.error(where, f"expected a target name, got {spec!r}")
     try:
-        if spec in CONTAINER_TARGETS:
-            options, _ = presets.resolve("default", {"formats": CONTAINER_TARGETS[spec]})
+        if spec in registry.CONTAINERS:  # a bare container name: the default preset, that container only
+            options, _ = presets.resolve("default", {"formats": (spec,)})
             return Target(spec, spec, options)
         if spec.endswith(".toml"):
             path = base_dir / spec
@@ -272,12 +276,19 @@ def _layer(ck: _Checker, where: tuple, value, index: int, base_dir: Path) -> Lay
     if not src.is_file():
         raise ck.error(where + ("source",), f"source {t['source']!r} does not exist ({src})")
     name = ck.name(where + ("name",), t.get("name", bake_mod.default_name(src)))
-    choices = {"kind": inputs.KINDS, "normal_y": maths.NORMAL_Y, "slope_filter": maths.SLOPE_FILTERS}
-    for key, allowed in choices.items():
-        if key in t and t[key] not in allowed:
+    if "normal_y" in t:
+        if "input_normal_y" in t:
+            raise ck.error(where + ("normal_y",), "give input_normal_y only (normal_y is its older name)")
+        t["input_normal_y"] = t.pop("normal_y")
+    over = {}
+    for key in LAYER_FIELDS:
+        if key not in t:
+            continue
+        allowed = OPTION_FIELDS[key].metadata["choices"]
+        if allowed is not None and t[key] not in allowed:
             raise ck.error(where + (key,), f"{t[key]!r}; expected one of {', '.join(allowed)}")
-    decl = LayerDecl(name, src, t.get("kind", "auto"), float(t.get("height_scale", 1.0)),
-                     t.get("normal_y"), t.get("slope_filter"))
+        over[key] = float(t[key]) if isinstance(OPTION_FIELDS[key].default, float) else t[key]
+    decl = LayerDecl(name, src, tuple(sorted(over.items())))
     try:
         decl.options(BakeOptions())
     except BadInput as e:
@@ -320,7 +331,8 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
     why = check_output_path(output)
     if why:
         raise ck.error(where + ("output",), f"output {output!r} {why}")
-    for key, allowed in (("edge", maths.EDGE_MODES), ("mip_filter", maths.MIP_FILTERS)):
+    for key in ("edge", "mip_filter"):
+        allowed = OPTION_FIELDS[key].metadata["choices"]
         if key in t and t[key] not in allowed:
             raise ck.error(where + (key,), f"{t[key]!r}; expected one of {', '.join(allowed)}")
     sizes = [(d, _image_size(d.source)) for d in decls]
@@ -362,9 +374,10 @@ def load(path) -> Scene:
     if len(set(tnames)) != len(tnames):
         raise ck.error(("scene", "targets"), f"a target is listed twice: {tnames}")
     tolerance = float(head.get("tolerance", DEFAULT_TOLERANCE))
-    shininess = float(head.get("shininess", DEFAULT_SHININESS))
-    if not (shininess > 0 and math.isfinite(shininess)):
-        raise ck.error(("scene", "shininess"), f"{shininess}; must be positive and finite")
+    try:
+        shininess = precision.check_shininess_value(head.get("shininess", precision.DEFAULT_SHININESS), "shininess")
+    except BadInput as e:
+        raise ck.error(("scene", "shininess"), str(e)) from None
     if not tolerance >= 0:
         raise ck.error(("scene", "tolerance"), f"{tolerance}; must be >= 0")
     if not doc["materials"]:

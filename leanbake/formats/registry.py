@@ -1,0 +1,227 @@
+"""The one registry of containers and pixel formats.
+
+Every fact about a container (its name, file extension, magic bytes, size
+limit, the option that picks its pixel format, how to write, read and
+describe it) and about a pixel format (its encoding, label and container
+code) is written here once.  Everything else (the bake options, the writers
+of a bake, ``info``, ``check``, the planner, the report) asks the registry.
+
+Adding a container means one module (a writer, a reader and a header
+summary) and one :class:`Container` entry in :data:`CONTAINERS`; adding a
+pixel format means one :class:`PixelFormat` entry in :data:`PIXEL_FORMATS`.
+``tests/test_registry.py`` walks the registry, so a new entry is tested
+end to end (write, read back, ``info``, ``check``) without new tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from leanbake.formats import dds, exr
+from leanbake.errors import BadInput
+
+#: Texture channel names, in storage order.
+RGBA = ("R", "G", "B", "A")
+
+
+@dataclass(frozen=True)
+class PixelFormat:
+    """One way of storing a 4-channel texture in one container.
+
+    Parameters
+    ----------
+    container : str
+        The container's name (a key of :data:`CONTAINERS`).
+    name : str
+        The value of the container's option (``exr_type``, ``dds_format``).
+    encoding : str
+        The storage encoding, a key of :data:`leanbake.core.encoding.ENCODINGS`.
+    code : int or None
+        The container's own format number (DXGI for DDS), None where the
+        container has none (EXR names its pixel type).
+    """
+    container: str
+    name: str
+    encoding: str
+    code: int | None = None
+
+    @property
+    def label(self) -> str:
+        """Name in messages and tables: ``EXR half``, ``DDS unorm16``."""
+        return f"{CONTAINERS[self.container].title} {self.name}"
+
+    @property
+    def key(self) -> str:
+        """Name in report options and file names: ``exr-half``, ``dds-unorm16``."""
+        return f"{self.container}-{self.name}"
+
+    def record(self) -> dict:
+        """The manifest's ``pixel_format`` record of a texture in this format."""
+        return CONTAINERS[self.container].pixel_record(self)
+
+
+@dataclass(frozen=True)
+class Container:
+    """One texture container.
+
+    Parameters
+    ----------
+    name : str
+        Name in options, manifests and scene files (``exr``).
+    title : str
+        Name in messages (``EXR``).
+    extension : str
+        File extension with the dot.
+    magic : bytes
+        The first bytes of every file of this container.
+    option : str
+        The :class:`~leanbake.options.BakeOptions` field that picks the pixel format.
+    default_format : str
+        That option's default value.
+    max_side : int or None
+        Largest width or height the container's common readers accept.
+    write : callable
+        ``write(path, levels, pixel_format, semantics, wrap)``: stage the
+        stored levels (largest first, (h, w, 4) each, in the encoding's
+        dtype) to ``path``.  ``semantics``: the 4 channel semantics;
+        ``wrap``: periodic | clamp.
+    read : callable
+        ``read(path) -> list of (h, w, 4) stored levels``.
+    describe : callable
+        ``describe(path) -> dict``: header facts only, no pixels.
+    header : callable
+        ``header(path) -> (pixel_format name, width, height, levels)``,
+        from the header alone; ``check`` compares it with the manifest.
+    pixel_record : callable
+        ``pixel_record(pixel_format) -> dict``, the manifest's record.
+    """
+    name: str
+    title: str
+    extension: str
+    magic: bytes
+    option: str
+    default_format: str
+    max_side: int | None
+    write: Callable
+    read: Callable
+    describe: Callable
+    header: Callable
+    pixel_record: Callable
+
+    @property
+    def pixel_formats(self) -> dict[str, PixelFormat]:
+        """This container's pixel formats by option value, in registry order."""
+        return {pf.name: pf for pf in PIXEL_FORMATS if pf.container == self.name}
+
+
+# --- EXR -------------------------------------------------------------------
+
+def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
+    exr.write_exr(path, levels, RGBA, pf.name, wrap=wrap,
+                  attributes={"leanbake:semantics": ",".join(semantics)})
+
+
+def _exr_header(path) -> tuple[str, int, int, int]:
+    img = exr.read_exr(path, read_pixels=False)
+    return img.pixel_type, img.width, img.height, len(img.levels)
+
+
+def _exr_describe(path) -> dict:
+    img = exr.read_exr(path, read_pixels=False)
+    return {"pixel_type": img.pixel_type, "channels": list(img.channel_names),
+            "semantics": img.attributes.get("leanbake:semantics", ""), "tiled": img.tiled,
+            "tile_size": list(img.tile_size), "compression": img.compression,
+            "level_mode": img.level_mode, "rounding": img.rounding,
+            "width": img.width, "height": img.height, "mip_count": len(img.levels),
+            "level_sizes": [[lv.shape[1], lv.shape[0]] for lv in img.levels]}
+
+
+# --- DDS -------------------------------------------------------------------
+
+def _dds_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
+    dds.write_dds(path, levels, pf.code)
+
+
+def _dds_header(path) -> tuple[str, int, int, int]:
+    img = dds.read_dds(path)
+    names = {pf.code: pf.name for pf in PIXEL_FORMATS if pf.container == "dds"}
+    return names.get(img.dxgi_format, f"DXGI {img.dxgi_format}"), img.width, img.height, len(img.levels)
+
+
+def _dds_describe(path) -> dict:
+    return dds.describe(dds.read_dds(path))
+
+
+CONTAINERS: dict[str, Container] = {c.name: c for c in (
+    Container("exr", "EXR", ".exr", b"\x76\x2f\x31\x01", "exr_type", "half", None,
+              write=_exr_write, read=lambda path: exr.read_exr(path).levels,
+              describe=_exr_describe, header=_exr_header,
+              pixel_record=lambda pf: {"exr_type": pf.name}),
+    Container("dds", "DDS", ".dds", b"DDS ", "dds_format", "unorm16", dds.MAX_SIDE,
+              write=_dds_write, read=lambda path: dds.read_dds(path).levels,
+              describe=_dds_describe, header=_dds_header,
+              pixel_record=lambda pf: {"dxgi_format": pf.code, "dxgi_name": dds.FORMAT_NAMES[pf.code]}),
+)}
+
+#: Every pixel format, ordered from the least to the most precise encoding.
+#: EXR half and DDS float16 are the same numbers (IEEE half) in two containers.
+PIXEL_FORMATS: tuple[PixelFormat, ...] = (
+    PixelFormat("exr", "half", "half"),
+    PixelFormat("dds", "float16", "half", dds.DXGI_FORMATS["R16G16B16A16_FLOAT"]),
+    PixelFormat("dds", "unorm16", "unorm16", dds.DXGI_FORMATS["R16G16B16A16_UNORM"]),
+    PixelFormat("dds", "snorm16", "snorm16", dds.DXGI_FORMATS["R16G16B16A16_SNORM"]),
+    PixelFormat("exr", "float", "float"),
+)
+
+#: Largest side any container accepts: inputs larger than this are refused.
+MAX_SIDE = min(c.max_side for c in CONTAINERS.values() if c.max_side)
+
+#: The pixel-format label of every encoding a LEAN pair can be stored in -> encoding name.
+ENCODING_LABELS = {pf.label: pf.encoding for pf in PIXEL_FORMATS}
+
+
+def container(name: str) -> Container:
+    """The registry entry of a container by name, or BadInput."""
+    try:
+        return CONTAINERS[name]
+    except KeyError:
+        raise BadInput(f"unknown container {name!r}; expected one of {', '.join(CONTAINERS)}") from None
+
+
+def pixel_format(container_name: str, name: str) -> PixelFormat:
+    """The registry entry of one of a container's pixel formats, or BadInput."""
+    formats = container(container_name).pixel_formats
+    try:
+        return formats[name]
+    except KeyError:
+        raise BadInput(f"unknown {container_name} pixel format {name!r}; "
+                       f"expected one of {', '.join(formats)}") from None
+
+
+def by_key(key: str) -> PixelFormat:
+    """A pixel format by its :attr:`PixelFormat.key` (``exr-half``), or BadInput."""
+    for pf in PIXEL_FORMATS:
+        if pf.key == key:
+            return pf
+    raise BadInput(f"unknown pixel format {key!r}; expected one of "
+                   f"{', '.join(pf.key for pf in PIXEL_FORMATS)}")
+
+
+def sniff(path) -> Container | None:
+    """The container whose magic bytes start ``path`` (reads only those bytes), or None."""
+    longest = max(len(c.magic) for c in CONTAINERS.values())
+    with open(path, "rb") as f:
+        head = f.read(longest)
+    for c in CONTAINERS.values():
+        if head.startswith(c.magic):
+            return c
+    return None
+
+
+def read_levels(path, container_name: str) -> list[np.ndarray]:
+    """The stored texels of every level of a texture file, (h, w, 4) each."""
+    return container(container_name).read(Path(path))
