@@ -1,7 +1,7 @@
-"""The required shape of the results (issue 4), on maps chosen per property.
+"""The required shape of the results, on maps chosen per property.
 
 Every number here comes from the evaluation against the supersampled ground
-truth; the thresholds are the properties the issue states, not values copied
+truth; the thresholds are the properties the evaluation must show, not values copied
 from a run.
 """
 

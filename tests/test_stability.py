@@ -1,4 +1,4 @@
-"""Numerical stability of the bake (issue 4, bake side).
+"""Numerical stability of the bake (the bake side).
 
 * ``precision.max_safe_shininess`` follows Olano's criterion, recomputed here from the
   decoded files: eps_V = max(eps_M, 2 max|B| eps_B), s_max = 1 / eps_V.

@@ -1,4 +1,4 @@
-"""`leanbake mix` and `leanbake combine`: bump layers (issue 3).
+"""`leanbake mix` and `leanbake combine`: bump layers.
 
 Both take the shared bake options (``--format``, ``--normal-y``, ``--edge`` ...)
 for the outputs and the defaults of every layer, plus per-layer overrides

@@ -1,4 +1,4 @@
-"""`leanbake report` and `leanbake preview`: error against run time (issue 4)."""
+"""`leanbake report` and `leanbake preview`: error against run time."""
 
 from __future__ import annotations
 

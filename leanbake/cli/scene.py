@@ -1,4 +1,4 @@
-"""`leanbake plan`, `build` and `check`: scenes and asset checks (issue 3).
+"""`leanbake plan`, `build` and `check`: scenes and asset checks.
 
 Exit codes: 0 success (check: no problems); 1 bad input, failed build or
 (check) at least one problem found; 2 usage error; 130 interrupted.

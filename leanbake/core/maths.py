@@ -1,6 +1,6 @@
 """The LEAN maths: slopes, moments, mip filtering and covariance.
 
-Conventions (see ``../shared/LEAN-NOTES.md`` and README "Conventions"):
+Conventions (``docs/conventions.md`` states them for users):
 
 * Arrays are indexed ``[row, column]``; shapes are ``(H, W)`` for scalar fields
   and ``(H, W, C)`` for vector fields.  Row 0 is the top of the image.

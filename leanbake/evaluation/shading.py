@@ -14,7 +14,7 @@ Conventions
   S.xx, S.xy, S.yy); the Blinn-Phong exponent ``s`` adds ``I / s``
   (Blinn-Phong with exponent s tends to Beckmann with slope variance 1/s).
 
-The lobe, LEAN-NOTES "Shading" steps 1-7::
+The lobe (Olano & Baker, with the erratum's normalization), steps 1-7::
 
     ht  = (h.x / h.z, h.y / h.z)
     S   = Sigma + I / s

@@ -1,7 +1,7 @@
 """Bump layers: mixture textures, generation-time combining, the run-time recombination.
 
 Two height (or normal) layers f and g with weights t and u have slopes
-``b = t bf + u bg`` (see ``LEAN-NOTES.md``, "Layers").  Their LEAN moments at
+``b = t bf + u bg`` (see ``docs/layers.md``).  Their LEAN moments at
 every mip level, for *any* t and u, are
 
 * ``B    = t Bf + u Bg``
