@@ -1,22 +1,142 @@
-"""Safe output: every file is written to a temporary name and renamed into place.
+"""Safe input and output: regular files in, staged files renamed into place out, one writer per directory.
 
-An :class:`OutputSet` stages all files of one bake in the output directory
-under hidden temporary names.  Only when every file is complete does
-:meth:`OutputSet.commit` rename them into place (the manifest last), so a
-failed or interrupted bake leaves the earlier outputs untouched and no
-partial files behind.
+* **Output sets.** An :class:`OutputSet` stages all files of one bake in the
+  output directory under hidden temporary names (see :func:`is_temp_name`).
+  Only when every file is complete does :meth:`OutputSet.commit` rename them
+  into place (the manifest last), so a failed or interrupted bake leaves the
+  earlier outputs untouched and no partial files behind.  While a process
+  stages a file it holds a shared ``flock`` on it, so a temporary file that
+  nobody holds is *stale* (its writer was killed) and
+  :func:`remove_stale_temps` may delete it.
+* **The output lock.** :func:`output_lock` takes an exclusive advisory lock
+  (``fcntl.flock``) on ``OUTDIR/.leanbake.lock``, so two builds into one
+  directory never interleave.
+* **Inputs.** :func:`require_regular_file` refuses, before anything opens
+  it, a path that is not a regular file (a FIFO would block forever, a device
+  would never end); :func:`open_regular` opens one without that risk.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import hashlib
 import os
+import re
 import signal
+import stat
 import tempfile
 import threading
 from pathlib import Path
 
-from leanbake.errors import OutputError
+from leanbake.errors import BadInput, LeanbakeError, OutputError
+
+#: The advisory lock file of an output directory (never a temporary file, never an output).
+LOCK_NAME = ".leanbake.lock"
+
+#: Names :meth:`OutputSet.stage` gives the temporary file of a target ``T``:
+#: ``.T.XXXXXXXX.tmp.EXT``, with ``XXXXXXXX`` the 8 characters of
+#: ``tempfile.mkstemp`` and ``.EXT`` the target's own suffix (``T``'s last
+#: ``.suffix``, empty when it has none).
+_TEMP_RE = re.compile(r"\.(?P<target>.+)\.[a-z0-9_]{8}\.tmp(?P<ext>(?:\.[^./]*)?)")
+
+#: File types other than regular files, as named in messages.
+_FILE_TYPES = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"),
+               (stat.S_ISDIR, "a directory"))
+
+
+def is_temp_name(name: str) -> bool:
+    """Whether a file name is one leanbake gives its temporary (staged) files.
+
+    Parameters
+    ----------
+    name : str
+        A base name (no directory part).
+
+    Returns
+    -------
+    bool
+        True for ``.T.XXXXXXXX.tmp.EXT`` where ``.EXT`` is the last suffix of
+        ``T`` (``.exr``, ``.dds``, ``.json``); the lock file and every output
+        name are False.
+    """
+    m = _TEMP_RE.fullmatch(name)
+    return bool(m) and Path(m["target"]).suffix == m["ext"]
+
+
+def _file_type(mode: int) -> str | None:
+    """What a stat mode is when it is not a regular file (None: it is one)."""
+    if stat.S_ISREG(mode):
+        return None
+    return next((what for test, what in _FILE_TYPES if test(mode)), "not a regular file")
+
+
+def require_regular_file(path, what: str = "") -> Path:
+    """``path`` when it is (or is a symlink to) a regular file; BadInput in one line otherwise.
+
+    Nothing is opened, so a FIFO or a device cannot block or be read.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is for, for the message (e.g. ``"scene file"``).
+
+    Raises
+    ------
+    BadInput
+        ``PATH: no such file``, ``PATH: is a directory...`` or ``PATH: is a FIFO
+        (named pipe), not a regular file...``.
+    """
+    path = Path(path)
+    label = f"{what} " if what else ""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise BadInput(f"{path}: no such {label or 'file'}".rstrip()) from None
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    kind = _file_type(mode)
+    if kind is not None:
+        raise BadInput(f"{path}: is {kind}, not a regular file; leanbake reads only regular files")
+    return path
+
+
+def open_regular(path, what: str = ""):
+    """Open a regular file for binary reading, refusing anything else without blocking.
+
+    The path is checked with :func:`require_regular_file`, then opened with
+    ``O_NONBLOCK`` (so a file swapped for a FIFO in between cannot block) and
+    checked again on the open descriptor.  Returns a binary file object.
+    """
+    path = require_regular_file(path, what)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    kind = _file_type(os.fstat(fd).st_mode)
+    if kind is not None:
+        os.close(fd)
+        raise BadInput(f"{path}: is {kind}, not a regular file; leanbake reads only regular files")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
+
+
+def base_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be an output base name (None: it can).
+
+    A base name names files inside the output directory: not empty, not
+    ``.``/``..``, no ``/``, ``\\`` or NUL, and not hidden (a leading ``.``).
+    """
+    if not name:
+        return "is empty"
+    if "/" in name or "\\" in name or "\0" in name:
+        return "contains a path separator; give a base name, and choose the directory with -o"
+    if name.startswith("."):
+        return "starts with '.'; give a base name, and choose the directory with -o"
+    return None
 
 
 def sha256_file(path) -> str:
@@ -40,16 +160,100 @@ def ensure_dir(path) -> Path:
     return path
 
 
+def write_probe(path, size: int = 1 << 20) -> str | None:
+    """Why writing to ``path`` fails, found by appending up to ``size`` bytes (then truncating back).
+
+    For writers that report only that a write failed (OpenImageIO): returns
+    the operating system's message, e.g. "No space left on device", or None
+    when appending works.
+    """
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError as e:
+        return e.strerror or str(e)
+    end = os.fstat(fd).st_size
+    try:
+        chunk = bytes(64 << 10)
+        written = 0
+        while written < size:
+            written += os.write(fd, chunk)
+        return None
+    except OSError as e:
+        return e.strerror or str(e)
+    finally:
+        try:
+            os.ftruncate(fd, end)
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def _is_held(path) -> bool:
+    """Whether some process holds a lock on the file (a live staged file)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return True  # cannot tell: leave it
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def stale_temps(outdir) -> list[Path]:
+    """Temporary files under ``outdir`` that no live process is writing, sorted.
+
+    Only regular files (never symlinks or directories) whose names pass
+    :func:`is_temp_name`, found without following symlinked directories, so
+    every one is inside ``outdir``.  A file a live writer holds (see
+    :class:`OutputSet`) is not stale.
+    """
+    found = []
+    for root, dirs, files in os.walk(outdir):  # never follows symlinked directories
+        dirs.sort()
+        for name in sorted(files):
+            if not is_temp_name(name):
+                continue
+            p = Path(root) / name
+            try:
+                regular = stat.S_ISREG(os.lstat(p).st_mode)
+            except OSError:
+                continue
+            if regular and not _is_held(p):
+                found.append(p)
+    return found
+
+
+def remove_stale_temps(outdir) -> list[Path]:
+    """Delete :func:`stale_temps` of ``outdir`` (left by killed writers); returns those removed."""
+    removed = []
+    for p in stale_temps(outdir):
+        try:
+            os.unlink(p)
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            raise OutputError(f"{p}: cannot remove stale temporary file: {e.strerror or e}") from None
+    return removed
+
+
 class OutputSet:
     """Files staged for one atomic-as-possible commit.
 
     Use as a context manager; :meth:`stage` returns a temporary path in the
     target's directory to write to.  Leaving the block with an exception
-    removes every temporary file.
+    removes every temporary file.  Each staged file is held with a shared
+    ``flock`` until it is committed or removed, which marks it as live for
+    :func:`stale_temps`.
     """
 
     def __init__(self) -> None:
         self._staged: list[tuple[str, Path]] = []
+        self._holds: list[int] = []
 
     def stage(self, target) -> str:
         target = Path(target)
@@ -58,10 +262,25 @@ class OutputSet:
             fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix,
                                        dir=target.parent)
         except OSError as e:
-            raise OutputError(f"{target.parent}: cannot write: {e.strerror or e}") from None
-        os.close(fd)
+            raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        self._holds.append(fd)
         self._staged.append((tmp, target))
         return tmp
+
+    def target_of(self, tmp) -> Path | None:
+        """The target a staged temporary path stands for (None: not staged here)."""
+        return next((t for p, t in self._staged if p == str(tmp)), None)
+
+    def path_of(self, target) -> Path:
+        """Where ``target``'s bytes are now: its staged file, else ``target`` itself."""
+        target = Path(target)
+        return next((Path(p) for p, t in self._staged if t == target), target)
+
+    def _release(self) -> None:
+        for fd in self._holds:
+            os.close(fd)
+        self._holds.clear()
 
     def write_text(self, target, text: str) -> None:
         tmp = self.stage(target)
@@ -87,6 +306,7 @@ class OutputSet:
                 except OSError as e:
                     raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
             self._staged.clear()
+            self._release()
         finally:
             if main:
                 signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
@@ -98,6 +318,7 @@ class OutputSet:
             except FileNotFoundError:
                 pass
         self._staged.clear()
+        self._release()
 
     def __enter__(self) -> "OutputSet":
         return self
@@ -107,3 +328,108 @@ class OutputSet:
             self.commit()
         else:
             self.abort()
+
+
+class LockBusy(LeanbakeError):
+    """The output directory is locked by another leanbake process (``--no-wait``).
+
+    The CLI exits with :attr:`exit_code` 75 (``EX_TEMPFAIL``: try again later).
+    """
+
+    exit_code = 75
+
+
+def _created_dirs(path: Path) -> list[Path]:
+    """Create ``path`` and missing parents; returns the ones created, deepest first."""
+    missing = []
+    p = path
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    ensure_dir(path)
+    return missing
+
+
+@contextlib.contextmanager
+def output_lock(outdir, *, wait: bool = True, on_wait=None):
+    """Hold the exclusive advisory lock of an output directory.
+
+    The lock is ``fcntl.flock`` on ``OUTDIR/.leanbake.lock`` (created when
+    missing, never an output, never removed while the directory has other
+    files).  It is released when the block ends, or by the kernel when the
+    process dies, so a killed build never leaves a directory locked.
+    ``OUTDIR`` and its missing parents are created; when the block fails and
+    they hold nothing but the lock file, they are removed again, so a failed
+    run leaves no empty output directory behind.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+    wait : bool
+        When another process holds the lock: wait for it (True) or raise
+        :class:`LockBusy` at once (False).
+    on_wait : callable(Path) or None
+        Called once, with the lock file's path, before waiting.
+
+    Yields
+    ------
+    Path
+        ``outdir``.
+    """
+    outdir = Path(outdir)
+    created = _created_dirs(outdir)
+    lock = outdir / LOCK_NAME
+    fd = None
+    try:
+        told = False
+        while True:
+            try:
+                fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except OSError as e:
+                raise OutputError(f"{lock}: cannot create the output lock: {e.strerror or e}") from None
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise OutputError(f"{lock}: the output lock is not a regular file")
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                if e.errno not in (errno.EWOULDBLOCK, errno.EACCES):
+                    raise OutputError(f"{lock}: cannot lock: {e.strerror or e}") from None
+                if not wait:
+                    raise LockBusy(f"{outdir}: another leanbake process is writing here "
+                                   f"(it holds {lock}); try again later, or drop --no-wait to wait") from None
+                if not told and on_wait is not None:
+                    on_wait(lock)
+                told = True
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            # The holder before us may have removed the lock file (a failed run
+            # in a directory it created): then lock the file that is there now.
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(lock, follow_symlinks=False))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+            fd = None
+        ok = False
+        try:
+            yield outdir
+            ok = True
+        finally:
+            if not ok and created:
+                _remove_if_only_lock(created, lock)
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def _remove_if_only_lock(created: list[Path], lock: Path) -> None:
+    """Remove the directories a failed run created, when they hold nothing but the lock file."""
+    try:
+        if [p.name for p in created[0].iterdir()] == [LOCK_NAME]:
+            os.unlink(lock)
+        for d in created:
+            os.rmdir(d)  # only succeeds while empty
+    except OSError:
+        pass

@@ -66,7 +66,7 @@ def test_bake_writes_the_pair_and_reports_the_kind(heights, tmp_path):
     out = tmp_path / "out"
     p = run_cli("bake", heights, "-o", out, "--height-scale", "3")
     assert p.returncode == 0, p.stderr
-    assert sorted(files_of(out)) == ["rock.lean.json", "rock.lean1.dds", "rock.lean1.exr",
+    assert sorted(files_of(out)) == [".leanbake.lock", "rock.lean.json", "rock.lean1.dds", "rock.lean1.exr",
                                      "rock.lean2.dds", "rock.lean2.exr"]
     assert "(height)" in p.stderr and p.stdout == ""
     assert not temp_files(out)

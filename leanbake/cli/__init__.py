@@ -1,7 +1,9 @@
 """The ``leanbake`` command line: a thin click layer over the library.
 
 Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
-traceback); 2 usage error (click's own); 130 interrupted.
+traceback); 2 usage error (click's own, or one line for a bad ``--name``);
+75 the output directory is locked and the command must not wait (build
+``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
 
 Commands live in ``cli`` (bake, info) and in ``cli_layers``, ``cli_scene``
 and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
@@ -19,7 +21,9 @@ from leanbake.cli import layers as cli_layers
 from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
 from leanbake.formats import info as info_mod
-from leanbake.cli.util import bake_options, emit_json, json_option, quiet_option, resolve_options, user_errors
+from leanbake import fileio
+from leanbake.cli.util import (bake_options, check_name_option, emit_json, json_option, lock_wait_message,
+                               quiet_option, resolve_options, user_errors)
 from leanbake.errors import LeanbakeError
 from leanbake.progress import Progress
 
@@ -49,29 +53,35 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs
         shininess = extra.get("shininess")
     if name and len(inputs) > 1:
         raise click.UsageError("--name needs a single input")
+    check_name_option("--name", name)
     names = [name or bake_mod.default_name(p) for p in inputs]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
                             "bake them into different directories or use --name")
     progress = Progress(quiet=quiet, total=len(inputs))
-    results = []
-    for path, n in zip(inputs, names):
-        doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
-                            shininess=shininess, allow_unsafe=allow_unsafe)
-        progress.advance()
-        shading = doc.get("shininess")
-        if shading and shading["unsafe"]:  # a warning is shown even with --quiet
-            click.echo(f"leanbake: warning: {path}: " + precision.shininess_message(
-                shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
-        results.append(summary(outdir, doc))
-        clamped = doc["stats"]["clamped_texels"]
-        note = f"; {clamped} steep texels clamped to n.z = 0.01" if clamped else ""
-        progress.message(f"leanbake: {path} ({doc['source']['kind']}{note}) -> "
-                         f"{', '.join(t['path'] for t in doc['textures'])}")
+    with fileio.output_lock(outdir, on_wait=lock_wait_message):
+        results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe)
+                   for path, n in zip(inputs, names)]
     progress.finish()
     if as_json:
         emit_json({"ok": True, "results": results})
+
+
+def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe) -> dict:
+    """Bake one input of ``leanbake bake``; returns its --json record."""
+    doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
+                        shininess=shininess, allow_unsafe=allow_unsafe)
+    progress.advance()
+    shading = doc.get("shininess")
+    if shading and shading["unsafe"]:  # a warning is shown even with --quiet
+        click.echo(f"leanbake: warning: {path}: " + precision.shininess_message(
+            shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
+    clamped = doc["stats"]["clamped_texels"]
+    note = f"; {clamped} steep texels clamped to n.z = 0.01" if clamped else ""
+    progress.message(f"leanbake: {path} ({doc['source']['kind']}{note}) -> "
+                     f"{', '.join(t['path'] for t in doc['textures'])}")
+    return summary(outdir, doc)
 
 
 def summary(outdir, doc: dict) -> dict:

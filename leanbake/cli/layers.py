@@ -13,8 +13,10 @@ import click
 from leanbake.layers import mixture as layers_mod
 from leanbake.core import precision
 from leanbake.options import LAYER_FIELDS, OPTION_FIELDS
-from leanbake.cli.util import (click_type, option_flag, option_help, bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
-                              user_errors)
+from leanbake import fileio
+from leanbake.cli.util import (click_type, option_flag, option_help, bake_options, check_name_option, emit_json,
+                               json_option, lock_wait_message, parse_floats, quiet_option, resolve_options,
+                               user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -53,6 +55,13 @@ def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, d
                            f"drop the --*-{LAYER_LETTERS[i]} options")
         out.append(layers_mod.Layer(str(path), options.replace(**over), name))
     return out, options, extra
+
+
+def check_names(name: str | None, kwargs: dict) -> None:
+    """Exit 2 in one line unless --name and every --name-LETTER is a plain base name."""
+    check_name_option("--name", name)
+    for letter in LAYER_LETTERS:
+        check_name_option(f"--name-{letter}", kwargs.get(f"layer_name_{letter}"))
 
 
 def parse_weights(text: str, count: int | None = None) -> list[float]:
@@ -99,6 +108,7 @@ def mix(a, b, outdir, name, report, report_weights, shininess, quiet, as_json, *
     earlier bakes.  Images are baked to their own LEAN pairs too, which the
     mixture manifest NAME.mix.json links by path and sha256.
     """
+    check_names(name, kwargs)
     lay, options, _extra = build_layers([a, b], kwargs)
     weights = tuple(parse_weights(report_weights, 2))
     precision.check_shininess_value(shininess, "--shininess")
@@ -109,8 +119,9 @@ def mix(a, b, outdir, name, report, report_weights, shininess, quiet, as_json, *
         result = {"ok": True, "approximation": rep}
     else:
         progress = Progress(quiet=quiet)
-        doc = layers_mod.mix(lay, outdir, options, name=name, shininess=shininess,
-                             report_weights=weights, progress=progress)
+        with fileio.output_lock(outdir, on_wait=lock_wait_message):
+            doc = layers_mod.mix(lay, outdir, options, name=name, shininess=shininess,
+                                 report_weights=weights, progress=progress)
         progress.finish()
         rep = doc["approximation"]
         mpath = layers_mod.mix_manifest_path(outdir, doc["name"])
@@ -142,10 +153,12 @@ def combine(inputs, weights, outdir, name, quiet, as_json, **kwargs):
     """
     if len(inputs) < 2:
         raise click.UsageError("combine needs at least two inputs")
+    check_names(name, kwargs)
     lay, options, _extra = build_layers(inputs, kwargs)
     w = parse_weights(weights, len(inputs))
     progress = Progress(quiet=quiet)
-    doc = layers_mod.combine(lay, w, outdir, options, name=name, progress=progress)
+    with fileio.output_lock(outdir, on_wait=lock_wait_message):
+        doc = layers_mod.combine(lay, w, outdir, options, name=name, progress=progress)
     progress.finish()
     progress.message(f"leanbake: combined -> {', '.join(t['path'] for t in doc['textures'])}")
     if as_json:

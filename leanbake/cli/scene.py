@@ -1,7 +1,8 @@
 """`leanbake plan`, `build` and `check`: scenes and asset checks.
 
 Exit codes: 0 success (check: no problems); 1 bad input, failed build or
-(check) at least one problem found; 2 usage error; 130 interrupted.
+(check) at least one problem found; 2 usage error; 75 (build --no-wait)
+another process holds the output directory's lock; 130 interrupted.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import click
 from leanbake.scene import build as build_mod, scene_manifest
 from leanbake.scene import check as check_mod
 from leanbake.scene import plan as plan_mod
-from leanbake.cli.util import emit_json, json_option, quiet_option, user_errors
+from leanbake.cli.util import emit_json, json_option, lock_wait_message, quiet_option, user_errors
 from leanbake.progress import Progress
 
 
@@ -45,13 +46,16 @@ def plan(scene, outdir, as_json):
 @click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), help="Parallel worker processes [number of cores].")
 @click.option("--prune", is_flag=True, help="Remove outputs the plan no longer contains.")
+@click.option("--no-wait", is_flag=True,
+              help="When another leanbake process is writing OUTDIR, fail at once (exit 75) instead of waiting.")
 @quiet_option
 @json_option
 @user_errors
-def build(scene, outdir, jobs, prune, quiet, as_json):
+def build(scene, outdir, jobs, prune, no_wait, quiet, as_json):
     """Build SCENE into OUTDIR incrementally: only outputs whose sources, options or tool changed."""
     progress = Progress(quiet=quiet)
-    res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress)
+    res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress,
+                          wait=not no_wait, on_wait=lock_wait_message)
     if not res["built"]:
         progress.message(f"leanbake: nothing to do: all {len(res['up_to_date'])} outputs of scene "
                          f"{res['scene']} in {outdir} are up to date ({res['seconds']:.2f}s)")
@@ -62,6 +66,8 @@ def build(scene, outdir, jobs, prune, quiet, as_json):
         progress.message(f"leanbake: not in the plan: {f} (remove with --prune)")
     for f in res["pruned"]:
         progress.message(f"leanbake: pruned {f}")
+    for f in res["stale_temps_removed"]:
+        progress.message(f"leanbake: removed stale temporary file {f} (left by a killed run)")
     if as_json:
         emit_json(res)
 

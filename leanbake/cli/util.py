@@ -10,12 +10,15 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import signal
 import sys
+from pathlib import Path
 
 import click
 
 from leanbake.scene import presets
+from leanbake import fileio
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.options import OPTION_FIELDS, BakeOptions
 
@@ -39,21 +42,44 @@ def _on_sigterm(signum, frame):
     raise KeyboardInterrupt
 
 
+def lock_wait_message(lock) -> None:
+    """Say (even with --quiet, so a wait never looks like a hang) that we wait for another writer."""
+    click.echo(f"leanbake: waiting for another leanbake process writing {Path(lock).parent} "
+               f"(it holds {lock}); Ctrl-C to give up", err=True)
+
+
+def _interrupted(as_json: bool):
+    """Exit 130 after an interrupt: one line, and no later signal can change the exit."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    if as_json:
+        emit_json({"ok": False, "error": "interrupted"})
+    click.echo("leanbake: interrupted; earlier outputs are untouched", err=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(130)  # not sys.exit: interpreter shutdown must not wait on anything
+
+
 def user_errors(fn):
-    """Turn user-facing failures into one stderr line and exit status 1."""
+    """Turn user-facing failures into one stderr line and their exit status.
+
+    Exit status: 1 for a :class:`LeanbakeError` (or its ``exit_code``, e.g. 75
+    when the output directory is locked and the command must not wait), 130
+    for SIGINT or SIGTERM.
+    """
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         signal.signal(signal.SIGTERM, _on_sigterm)
+        as_json = kwargs.get("as_json", False)
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            _interrupted(as_json)
         except LeanbakeError as e:
-            fail(str(e), kwargs.get("as_json", False))
+            fail(str(e), as_json, getattr(e, "exit_code", 1))
         except OSError as e:
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
-            fail(f"{where}{e.strerror or e}", kwargs.get("as_json", False))
-        except KeyboardInterrupt:
-            click.echo("leanbake: interrupted; earlier outputs are untouched", err=True)
-            sys.exit(130)
+            fail(f"{where}{e.strerror or e}", as_json)
     return wrapper
 
 
@@ -63,6 +89,20 @@ def fail(message: str, as_json: bool = False, code: int = 1):
         emit_json({"ok": False, "error": message})
     click.echo(f"leanbake: error: {message}", err=True)
     sys.exit(code)
+
+
+def usage_fail(message: str):
+    """A usage error as one line (click's own UsageError prints three), exit status 2."""
+    fail(message, code=2)
+
+
+def check_name_option(option: str, value: str | None) -> None:
+    """Exit 2 in one line unless an output base-name option is a plain base name."""
+    if value is None:
+        return
+    why = fileio.base_name_problem(value)
+    if why:
+        usage_fail(f"{option} {value!r} {why}")
 
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress on stderr.")

@@ -20,7 +20,8 @@ import numpy as np
 
 from leanbake.core import inputs, maths, precision
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
-from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.errors import BadInput, LeanbakeError, OutputError
+from leanbake.fileio import OutputSet, base_name_problem, ensure_dir, sha256_file
 from leanbake.formats import manifest, registry
 from leanbake.options import BakeOptions
 from leanbake.progress import Progress
@@ -130,7 +131,10 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         progress.step(f"{name}: {role}.{pf.container}")
         levels = role_levels[role]
         coded = encode_levels(levels, ENCODINGS[pf.encoding], keep_decoded=False)
-        registry.CONTAINERS[pf.container].write(tmp, coded.stored, pf, layout[role], wrap)
+        try:
+            registry.CONTAINERS[pf.container].write(tmp, coded.stored, pf, layout[role], wrap)
+        except LeanbakeError as e:  # name the output, not its temporary file
+            raise OutputError(str(e).replace(tmp, str(out.target_of(tmp)))) from None
         h, w = levels[0].shape[:2]
         record = {
             "role": role, "path": f"{name}.{role}.{pf.container}", "sha256": sha256_file(tmp),
@@ -166,7 +170,8 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
          loaded: Source | None = None) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
-    Nothing in ``outdir`` changes unless every output was written completely.
+    Nothing in ``outdir`` changes unless every output was written completely,
+    and ``outdir`` is created only once the source is decoded.
     ``build``: an optional record (e.g. a scene build's key) stored as the
     manifest's ``build`` entry.  ``shininess``: the shading exponent the map
     is meant for; above the max safe shininess of a written encoding the bake
@@ -175,27 +180,39 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     ``loaded``: ``source`` already decoded by :func:`load_source` with these
     options and ``outdir`` as base (saves decoding it again).
     """
+    with OutputSet() as out:
+        return stage_bake(out, source, outdir, options, name=name, progress=progress, build=build,
+                          shininess=shininess, allow_unsafe=allow_unsafe, loaded=loaded)
+
+
+def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOptions(), *,
+               name: str | None = None, progress: Progress | None = None, build: dict | None = None,
+               shininess: float | None = None, allow_unsafe: bool = False,
+               loaded: Source | None = None) -> dict:
+    """:func:`bake`, staging every file in ``out`` (the caller commits it with the rest of its set)."""
     progress = progress or Progress(quiet=True)
-    outdir = ensure_dir(outdir)
     name = name or default_name(source)
+    why = base_name_problem(name)
+    if why:
+        raise BadInput(f"output name {name!r} {why}")
     progress.step(f"{name}: reading {source}")
     src = loaded or load_source(source, options, outdir)
+    outdir = ensure_dir(outdir)
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
     shading = None if shininess is None else precision.check_shininess(
         roles, b_max, options.labels(), shininess, allow_unsafe, str(source))
-    with OutputSet() as out:
-        written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
-        doc = {
-            **manifest.header("lean", name, build), "source": src.record,
-            "options": options.record(), "conventions": options.conventions(),
-            "stats": {"texels": src.slopes.texels, "clamped_texels": src.slopes.clamped,
-                      "invalid_texels": src.slopes.invalid},
-            "textures": written.records,
-            "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
-            **({"shininess": shading} if shading is not None else {}),
-        }
-        manifest.stage(out, manifest_path(outdir, name), doc)
+    written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
+    doc = {
+        **manifest.header("lean", name, build), "source": src.record,
+        "options": options.record(), "conventions": options.conventions(),
+        "stats": {"texels": src.slopes.texels, "clamped_texels": src.slopes.clamped,
+                  "invalid_texels": src.slopes.invalid},
+        "textures": written.records,
+        "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+        **({"shininess": shading} if shading is not None else {}),
+    }
+    manifest.stage(out, manifest_path(outdir, name), doc)
     progress.step(f"{name}: done")
     return doc

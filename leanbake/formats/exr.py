@@ -12,6 +12,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from leanbake.errors import BadInput, OutputError
+from leanbake.fileio import write_probe
 
 TILE = 64
 PIXEL_TYPES = {"half": (oiio.HALF, np.float16), "float": (oiio.FLOAT, np.float32)}
@@ -34,6 +35,23 @@ def _spec(level: np.ndarray, channel_names: tuple[str, ...], pixel_type: str,
     return spec
 
 
+#: Rows of tiles written per call: OpenImageIO's whole-image write_image
+#: deadlocks its worker threads when the disk fills up, while write_tiles
+#: returns an error; this many tile rows per call keep the compression parallel.
+BAND_TILE_ROWS = 4
+
+
+def _write_failure(path: str, what: str, oiio_error: str) -> OutputError:
+    """The one-line error of a failed write, naming the operating-system cause when there is one.
+
+    OpenImageIO reports only "File output failed"; the cause (no space left
+    on device, quota exceeded, I/O error) is found by writing to the file again.
+    """
+    cause = write_probe(path)
+    detail = cause or (oiio_error.strip().splitlines() or ["unknown error"])[-1]
+    return OutputError(f"{path}: cannot write {what}: {detail}")
+
+
 def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...],
               pixel_type: str = "half", wrap: str = "periodic", attributes: dict | None = None) -> None:
     """Write a mip chain as one tiled, ZIP-compressed, MIPMAP_LEVELS EXR file.
@@ -42,11 +60,14 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     down) of the one before.  ``pixel_type``: half | float.  ``wrap``: the
     wrap mode recorded for texture samplers (periodic | clamp).  ``attributes``:
     extra string attributes for the header (e.g. ``leanbake:semantics``).
+    Each level is written in bands of :data:`BAND_TILE_ROWS` tile rows, so a
+    failed write (a full disk) ends in OutputError instead of a hang.
     """
     dtype = PIXEL_TYPES[pixel_type][1]
     out = oiio.ImageOutput.create(path)
     if out is None:
         raise OutputError(f"{path}: cannot create an EXR writer: {oiio.geterror()}")
+    failure = None
     try:
         for i, level in enumerate(levels):
             spec = _spec(level, channel_names, pixel_type, wrap)
@@ -54,11 +75,22 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
                 spec.attribute(key, str(value))
             mode = "Create" if i == 0 else "AppendMIPLevel"
             if not out.open(path, spec, mode):
-                raise OutputError(f"{path}: cannot write EXR level {i}: {out.geterror()}")
-            if not out.write_image(np.ascontiguousarray(level, dtype=dtype)):
-                raise OutputError(f"{path}: cannot write EXR level {i}: {out.geterror()}")
+                failure = (f"EXR level {i}", out.geterror())
+                break
+            h, w = level.shape[:2]
+            band = TILE * BAND_TILE_ROWS
+            for y in range(0, h, band):
+                rows = np.ascontiguousarray(level[y:y + band], dtype=dtype)
+                if not out.write_tiles(0, w, y, min(h, y + band), 0, 1, rows):
+                    failure = (f"EXR level {i}", out.geterror())
+                    break
+            if failure:
+                break
     finally:
-        out.close()
+        if not out.close() and failure is None:
+            failure = ("EXR", out.geterror())
+    if failure:
+        raise _write_failure(path, *failure)
 
 
 @dataclass

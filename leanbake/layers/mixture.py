@@ -35,7 +35,7 @@ from leanbake.formats import manifest
 from leanbake.core import maths, precision
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
-from leanbake.fileio import OutputSet, ensure_dir, sha256_file
+from leanbake.fileio import OutputSet, base_name_problem, ensure_dir, sha256_file
 from leanbake.progress import Progress
 
 MIX_LAYOUT = {"mix": maths.MIX_CHANNELS}
@@ -231,7 +231,9 @@ def _check_sizes(loaded: list[LoadedLayer]) -> None:
         raise BadInput(f"layers of different sizes: {desc}; layers must share one UV grid")
 
 
-def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None) -> dict:
+def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None,
+                  out: OutputSet | None = None) -> dict:
+    """A layer's manifest record; a linked manifest staged in ``out`` is hashed there."""
     rec = {"source": ll.source.record, "options": ll.options.record()}
     if ll.layer.name:
         rec["name"] = ll.layer.name
@@ -239,7 +241,7 @@ def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None) ->
         rec["weight"] = float(weight)
     if ll.manifest_path is not None:
         rec["manifest"] = {"path": manifest.relpath(ll.manifest_path, outdir),
-                           "sha256": sha256_file(ll.manifest_path)}
+                           "sha256": sha256_file(out.path_of(ll.manifest_path) if out else ll.manifest_path)}
     return rec
 
 
@@ -261,30 +263,52 @@ def layer_levels(loaded: LoadedLayer, options: BakeOptions) -> list[np.ndarray]:
     return bake_mod.lean_levels(loaded.source.slopes.b, options.replace(bake_roughness=None))
 
 
-def bake_image_layers(layers: list[Layer], outdir: Path, progress: Progress,
-                      build: list[dict | None] | None = None,
-                      loaded: list[LoadedLayer] | None = None) -> list[Layer]:
-    """Bake every image layer to its own LEAN pair; returns the layers as manifests.
+def layer_output_names(layers: list[Layer]) -> list[str | None]:
+    """The base name each image layer is baked as (None for manifest layers), checked up front.
 
-    ``loaded``: the layers already decoded by :func:`load_layer` (with
-    ``outdir`` as base), so their sources are not decoded again.
+    Fails (BadInput) before anything is written when two different layers
+    (other files, or other options) would be baked under one name, or a name
+    is not a plain base name.
     """
-    names = {}
-    result = []
-    for i, layer in enumerate(layers):
+    names: dict[str, tuple] = {}
+    out: list[str | None] = []
+    for layer in layers:
         if layer.is_manifest:
-            result.append(layer)
+            out.append(None)
             continue
         name = layer.name or bake_mod.default_name(layer.path)
+        why = base_name_problem(name)
+        if why:
+            raise BadInput(f"layer name {name!r} {why}")
         key = (str(Path(layer.path).resolve()), layer.options)
-        if name in names and names[name] != key:
+        if names.setdefault(name, key) != key:
             raise BadInput(f"two different layers would both be baked as {name}; give them names "
                            "(--name-a/--name-b)")
-        if name not in names:
-            bake_mod.bake(layer.path, outdir, layer.options, name=name, progress=progress,
-                          build=None if build is None else build[i],
-                          loaded=None if loaded is None else loaded[i].source)
-            names[name] = key
+        out.append(name)
+    return out
+
+
+def bake_image_layers(out: OutputSet, layers: list[Layer], outdir: Path, progress: Progress,
+                      build: list[dict | None] | None = None,
+                      loaded: list[LoadedLayer] | None = None) -> list[Layer]:
+    """Stage every image layer's own LEAN pair in ``out``; returns the layers as manifests.
+
+    ``loaded``: the layers already decoded by :func:`load_layer` (with
+    ``outdir`` as base), so their sources are not decoded again.  Names are
+    checked by :func:`layer_output_names` before anything is staged.
+    """
+    names = layer_output_names(layers)
+    done = set()
+    result = []
+    for i, (layer, name) in enumerate(zip(layers, names)):
+        if name is None:
+            result.append(layer)
+            continue
+        if name not in done:
+            bake_mod.stage_bake(out, layer.path, outdir, layer.options, name=name, progress=progress,
+                                build=None if build is None else build[i],
+                                loaded=None if loaded is None else loaded[i].source)
+            done.add(name)
         result.append(Layer(str(bake_mod.manifest_path(outdir, name)), layer.options, name))
     return result
 
@@ -295,11 +319,14 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
         layer_build: list[dict | None] | None = None) -> dict:
     """Bake the mixture texture of two layers into ``outdir``; returns its manifest.
 
-    Image layers are first baked to their own LEAN pairs (``NAME.lean*``) so the
-    mixture can link them (path + sha256 of their manifests).  ``options``:
-    the containers, encodings and the :data:`SHARED_OPTIONS` of the mixture.
-    The manifest also records the recombination formulas and the
-    :func:`approximation_error` at ``report_weights`` and ``shininess``.
+    Image layers are baked to their own LEAN pairs too (``NAME.lean*``) so the
+    mixture can link them (path + sha256 of their manifests).  Everything is
+    checked and decoded before anything is written, and the layer pairs and
+    the mixture are one output set: a refused or failed mix changes nothing in
+    ``outdir``.  ``options``: the containers, encodings and the
+    :data:`SHARED_OPTIONS` of the mixture.  The manifest also records the
+    recombination formulas and the :func:`approximation_error` at
+    ``report_weights`` and ``shininess``.
     """
     if len(layers) != 2:
         raise BadInput(f"a mixture needs exactly two layers, got {len(layers)}")
@@ -307,17 +334,16 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
         raise BadInput("a mixture cannot carry baked roughness; add 1/s once at shading time")
     check_metric(report_weights, shininess)
     progress = progress or Progress(quiet=True)
-    outdir = ensure_dir(outdir)
+    layer_names = layer_output_names(layers)
+    if name is None:
+        name = "_".join(n or bake_mod.default_name(ly.path) for n, ly in zip(layer_names, layers)) + "_mix"
+    why = base_name_problem(name)
+    if why:
+        raise BadInput(f"mixture name {name!r} {why}")
     # Decode first so bad input fails before anything is written.
     loaded = [load_layer(layer, options, outdir) for layer in layers]
     _check_sizes(loaded)
-    linked = bake_image_layers(layers, outdir, progress, layer_build, loaded)
-    for i, layer in enumerate(linked):
-        if not layers[i].is_manifest:
-            loaded[i].manifest_path = Path(layer.path)
-            loaded[i].layer = layer
-    if name is None:
-        name = "_".join(bake_mod.default_name(ll.layer.path) for ll in loaded) + "_mix"
+    outdir = ensure_dir(outdir)
     progress.step(f"{name}: cross terms {loaded[0].size[0]}x{loaded[0].size[1]}")
     bf, bg = (ll.source.slopes.b for ll in loaded)
     levels_c = mixture_levels(bf, bg, options)
@@ -325,10 +351,15 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
                                  levels_c, report_weights, shininess)
     path = mix_manifest_path(outdir, name)
     with OutputSet() as out:
+        linked = bake_image_layers(out, layers, outdir, progress, layer_build, loaded)
+        for i, layer in enumerate(linked):
+            if not layers[i].is_manifest:
+                loaded[i].manifest_path = Path(layer.path)
+                loaded[i].layer = layer
         written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, options, progress)
         doc = manifest.header("mixture", name, build)
         doc.update({
-            "layers": [_layer_record(ll, outdir) for ll in loaded],
+            "layers": [_layer_record(ll, outdir, out=out) for ll in loaded],
             "options": options.record(), "conventions": options.conventions(),
             "stats": {"texels": loaded[0].source.slopes.texels},
             "textures": written.records,
@@ -374,11 +405,14 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     if not all(np.isfinite(w) for w in weights):
         raise BadInput(f"weights {weights} must be finite numbers")
     progress = progress or Progress(quiet=True)
-    outdir = ensure_dir(outdir)
+    if name is None:
+        name = "_".join(bake_mod.default_name(ly.path) for ly in layers) + "_combined"
+    why = base_name_problem(name)
+    if why:
+        raise BadInput(f"output name {name!r} {why}")
     loaded = [load_layer(layer, options.replace(bake_roughness=None), outdir) for layer in layers]
     _check_sizes(loaded)
-    if name is None:
-        name = "_".join(bake_mod.default_name(ll.layer.path) for ll in loaded) + "_combined"
+    outdir = ensure_dir(outdir)
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
     roles = bake_mod.lean_roles(b, options)

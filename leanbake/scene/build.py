@@ -19,8 +19,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-from multiprocessing import get_context
 from pathlib import Path, PurePosixPath as PurePath
 
 import jsonschema
@@ -32,9 +30,11 @@ from leanbake.scene import plan as plan_mod
 from leanbake.scene import scenefile as scene_mod
 from leanbake.scene.scene_manifest import (SCENE_MANIFEST, find_manifests, job_status, load_scene_manifest,
                                            scene_manifest, scene_schema)
+from leanbake import fileio
 from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet, ensure_dir
 from leanbake.progress import Progress
+from leanbake.workers import WorkerPool
 
 def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     """Bake one planned job (in a worker process); returns its id."""
@@ -57,26 +57,16 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
 
 
 def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress: Progress,
-              pool: ProcessPoolExecutor | None) -> None:
+              pool: WorkerPool | None) -> None:
     if pool is None:
         for job in batch:
             progress.step(f"building {job.id}")
             run_job(job, str(outdir), scene_name)
             progress.advance(f"built {job.id}")
         return
-    futures = {pool.submit(run_job, job, str(outdir), scene_name): job for job in batch}
-    for job in batch:
-        progress.step(f"building {job.id}")
-    pending = set(futures)
-    while pending:
-        done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-        for fut in done:
-            exc = fut.exception()
-            if exc is not None:
-                for other in pending:
-                    other.cancel()
-                raise exc
-            progress.advance(f"built {futures[fut].id}")
+    pool.run([(job.id, run_job, (job, str(outdir), scene_name)) for job in batch],
+             on_start=lambda jid: progress.step(f"building {jid}"),
+             on_done=lambda jid: progress.advance(f"built {jid}"))
 
 
 def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
@@ -100,13 +90,59 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
 
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
-          progress: Progress | None = None) -> dict:
-    """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds)."""
+          progress: Progress | None = None, wait: bool = True, on_wait=None) -> dict:
+    """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds).
+
+    Every build, whatever runs its jobs, goes through here: the scene is
+    validated before anything is created, then the whole build holds
+    ``outdir``'s lock (:func:`leanbake.fileio.output_lock`) and first removes
+    the stale temporary files a killed earlier run left
+    (:func:`leanbake.fileio.remove_stale_temps`).
+
+    Parameters
+    ----------
+    scene_path : str or Path
+        The scene file.
+    outdir : str or Path
+        The output directory; created when missing (and removed again when
+        the build fails and it holds nothing).
+    jobs : int, optional
+        Worker processes (default: the number of cores).
+    prune : bool
+        Remove outputs the plan no longer contains.
+    progress : Progress, optional
+        Where progress goes (default: nowhere).
+    wait : bool
+        When another process holds the lock: wait (True) or raise
+        :class:`leanbake.fileio.LockBusy` (False).
+    on_wait : callable(Path), optional
+        Called once before waiting for the lock.
+
+    Returns
+    -------
+    dict
+        ``built`` (id, why), ``up_to_date``, ``prunable``, ``pruned``,
+        ``left_out``, ``seconds``, ``jobs``, ``stale_temps_removed``.
+    """
+    scene = scene_mod.load(scene_path)  # a bad scene fails before OUTDIR exists
+    with fileio.output_lock(outdir, wait=wait, on_wait=on_wait):
+        removed = fileio.remove_stale_temps(outdir)
+        try:
+            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress)
+        finally:
+            fileio.remove_stale_temps(outdir)  # those of workers killed by this run
+    res["stale_temps_removed"] = [Path(p).relative_to(outdir).as_posix() for p in removed]
+    return res
+
+
+def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, prune: bool = False,
+                  progress: Progress | None = None) -> dict:
+    """:func:`build`'s work, while holding the output lock."""
     start = time.monotonic()
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
     old = load_scene_manifest(outdir)
-    p = plan_mod.plan(scene_mod.load(scene_path), (old or {}).get("analysis"))
+    p = plan_mod.plan(scene, (old or {}).get("analysis"))
     stale_ids = set()
     status = {}
     for j in p.jobs:  # in plan order, so a mixture sees its layers' verdicts
@@ -123,15 +159,10 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         progress.total = len(todo)
         waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]
         workers = min(jobs, max(len(w) for w in waves))
-        pool = (ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
-                if workers > 1 else None)
-        try:
+        with (WorkerPool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
             for wave in waves:
                 if wave:
                     _run_wave(wave, outdir, p.scene.name, progress, pool)
-        finally:
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
     pruned = []
     if prune:
         for f in extra:

@@ -1,0 +1,231 @@
+"""Worker processes that end cleanly on every fault: interrupts, dead workers, a dead parent.
+
+:class:`WorkerPool` runs calls in a few ``spawn``-ed worker processes, one
+call per worker at a time, and knows which call each worker runs.  So:
+
+* **A worker that dies mid-job** (the OOM killer's SIGKILL) ends the run with
+  :class:`WorkerDied`, one line naming the job and the signal; the other
+  workers are stopped (their jobs cancelled) before it is raised.
+* **Ctrl-C / SIGTERM.** Workers ignore SIGINT (the parent owns the
+  terminal's interrupt); the parent stops them with SIGTERM, on which a
+  worker unwinds its job (an :class:`~leanbake.fileio.OutputSet` removes its
+  temporary files) and exits with status 130 without a traceback.  Workers
+  that do not end within :data:`STOP_SECONDS` are killed; a killed writer's
+  temporary files are stale and the caller removes them
+  (:func:`leanbake.fileio.remove_stale_temps`).  The stopping itself cannot
+  be interrupted, so a second Ctrl-C cannot leave workers behind.
+* **A dead parent.** Each worker asks the kernel for SIGTERM when its parent
+  dies (``prctl(PR_SET_PDEATHSIG)``) and checks the parent is still the one
+  that started it, so a SIGKILLed build never leaves workers holding its
+  output pipes open.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import os
+import signal
+import sys
+from multiprocessing import get_context
+from multiprocessing.connection import wait as wait_ready
+
+from leanbake.errors import LeanbakeError
+
+#: Seconds stopped workers get to remove their temporary files before they are killed.
+STOP_SECONDS = 10.0
+#: Signals the parent holds back while it starts or stops workers.
+HELD = {signal.SIGINT, signal.SIGTERM}
+PR_SET_PDEATHSIG = 1
+
+
+class WorkerDied(LeanbakeError):
+    """A worker process ended while it ran a job."""
+
+
+class _Stopped(BaseException):
+    """Raised in a worker by SIGTERM: unwind the job (removing its temporary files) and exit."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Stopped
+
+
+def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
+    """Ask Linux to send ``sig`` to this process when its parent dies; False where unsupported."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _worker_main(conn, parent_pid: int) -> None:
+    """A worker's loop: receive (fn, args), send ("ok", result) or ("error", exception)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    set_parent_death_signal(signal.SIGTERM)
+    # Started with SIGINT and SIGTERM blocked (see WorkerPool): deliver them now.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
+    try:
+        if os.getppid() != parent_pid:  # the parent died before the death signal was set
+            raise _Stopped
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:  # the parent closed its end
+                return
+            if msg is None:
+                return
+            fn, args = msg
+            try:
+                reply = ("ok", fn(*args))
+            except _Stopped:
+                raise
+            except Exception as e:  # noqa: BLE001 - sent to the parent, which raises it
+                reply = ("error", e)
+            try:
+                conn.send(reply)
+            except Exception as e:  # noqa: BLE001 - e.g. an exception that does not pickle
+                conn.send(("error", RuntimeError(f"{type(reply[1]).__name__}: {reply[1]} ({e})")))
+    except _Stopped:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    except (BrokenPipeError, ConnectionResetError):
+        os._exit(1)
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold SIGINT and SIGTERM back (main thread only); they take effect after the block."""
+    import threading
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+    try:
+        yield
+    finally:
+        if main:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
+
+
+def _death(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "ended"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        hint = " (out of memory?)" if -exitcode == signal.SIGKILL else ""
+        return f"was killed by {name}{hint}"
+    return f"exited with status {exitcode}"
+
+
+class _Worker:
+    def __init__(self, ctx, parent_pid: int) -> None:
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, parent_pid), daemon=True)
+        self.proc.start()
+        child.close()
+        self.job: str | None = None
+
+
+class WorkerPool:
+    """``size`` worker processes; use as a context manager, then :meth:`run` batches of calls.
+
+    Leaving the block normally lets the workers finish and exit; leaving it
+    with an exception (a failed job, an interrupt) stops them first (SIGTERM,
+    then SIGKILL after :data:`STOP_SECONDS`).
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.workers: list[_Worker] = []
+
+    def __enter__(self) -> "WorkerPool":
+        ctx = get_context("spawn")
+        with _signals_held():  # workers start with them blocked, until their handlers are in place
+            try:
+                for _ in range(self.size):
+                    self.workers.append(_Worker(ctx, os.getpid()))
+            except BaseException:
+                self._stop()
+                raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self._finish()
+        else:
+            self._stop()
+
+    def run(self, calls, on_start=None, on_done=None) -> dict:
+        """Run ``calls``, a list of (job id, fn, args); returns {job id: result}.
+
+        ``on_start(job_id)`` and ``on_done(job_id)`` are called in this process.
+        The first failure is raised: the job's own exception (a
+        :class:`~leanbake.errors.LeanbakeError` stays one line), or
+        :class:`WorkerDied` naming the job whose worker died.
+        """
+        queue = list(calls)
+        results: dict = {}
+        idle = list(self.workers)
+        running = 0
+        while queue or running:
+            while queue and idle:
+                w = idle.pop(0)
+                job_id, fn, args = queue.pop(0)
+                w.job = job_id
+                w.conn.send((fn, args))
+                running += 1
+                if on_start:
+                    on_start(job_id)
+            ready = wait_ready([w.conn for w in self.workers] + [w.proc.sentinel for w in self.workers])
+            for w in self.workers:
+                if w.conn in ready and w.job is not None:
+                    try:
+                        status, value = w.conn.recv()
+                    except (EOFError, OSError):
+                        w.proc.join(1.0)
+                        raise WorkerDied(f"job {w.job}: its worker process {w.proc.pid} "
+                                         f"{_death(w.proc.exitcode)}; the other jobs were cancelled") from None
+                    job_id, w.job = w.job, None
+                    running -= 1
+                    idle.append(w)
+                    if status == "error":
+                        raise value
+                    results[job_id] = value
+                    if on_done:
+                        on_done(job_id)
+                elif w.proc.sentinel in ready and not w.conn.poll():
+                    w.proc.join(1.0)
+                    what = f"job {w.job}: its worker process" if w.job else "a worker process"
+                    raise WorkerDied(f"{what} {w.proc.pid} {_death(w.proc.exitcode)}; "
+                                     "the other jobs were cancelled")
+        return results
+
+    def _finish(self) -> None:
+        for w in self.workers:
+            with contextlib.suppress(OSError):
+                w.conn.send(None)
+        for w in self.workers:
+            w.proc.join(STOP_SECONDS)
+        self._stop()
+
+    def _stop(self) -> None:
+        """Stop every live worker: SIGTERM, wait, SIGKILL; cannot be interrupted."""
+        with _signals_held():
+            live = [w for w in self.workers if w.proc.is_alive()]
+            for w in live:
+                with contextlib.suppress(OSError):
+                    w.proc.terminate()
+            for w in live:
+                w.proc.join(STOP_SECONDS)
+                if w.proc.is_alive():
+                    w.proc.kill()
+                    w.proc.join(STOP_SECONDS)
+            for w in self.workers:
+                w.conn.close()
