@@ -3,6 +3,9 @@
 Images are read with OpenImageIO in their native type and converted to float64:
 unsigned-integer data becomes [0, 1] (``c / (2^bits - 1)``), float data is
 taken as it is.  No colour transform is ever applied (no sRGB decode).
+Only regular files are opened; alpha is read unassociated (as stored, never
+multiplied into the colour) and ignored by the bake; deep images and files of
+several images (multi-part EXR, multi-page TIFF) are refused.
 
 * **Heights** (1 channel, or RGB with equal channels): ``h`` in stored units,
   times ``height_scale`` gives texels; slopes ``b = -grad h`` (see
@@ -28,6 +31,7 @@ import OpenImageIO as oiio
 from leanbake.core import maths
 from leanbake.errors import BadInput
 from leanbake.formats import registry
+from leanbake.fileio import require_regular_file
 
 MAX_SIDE = registry.MAX_SIDE  # the smallest container limit per side (DDS, DirectXTex)
 KINDS = ("height", "normal", "auto")
@@ -45,6 +49,14 @@ class SourceImage:
     pixels: np.ndarray
     pixel_type: str
     channel_names: tuple[str, ...]
+    alpha_channel: int = -1
+
+    @property
+    def colour(self) -> np.ndarray:
+        """(H, W, C') the pixels without the alpha channel (alpha never affects a bake)."""
+        if self.alpha_channel < 0:
+            return self.pixels
+        return np.delete(self.pixels, self.alpha_channel, axis=-1)
 
     @property
     def unorm(self) -> bool:
@@ -144,16 +156,37 @@ def read_image(path: str) -> SourceImage:
         raise
 
 
+def _open_config() -> oiio.ImageSpec:
+    """Reader hints: keep alpha unassociated (never premultiply colour by alpha on read)."""
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    return config
+
+
+def _check_single_image(path: str, inp, spec) -> None:
+    """Refuse deep images and files of several images (multi-part EXR, multi-page TIFF)."""
+    if spec.deep:
+        raise BadInput(f"{path}: a deep image (several samples per pixel); leanbake bakes flat images only")
+    if inp.seek_subimage(1, 0):
+        parts = 2
+        while inp.seek_subimage(parts, 0):
+            parts += 1
+        raise BadInput(f"{path}: holds {parts} images (parts or pages); leanbake reads single-image "
+                       "files only, extract the one to bake")
+    inp.geterror()  # seeking past the last image is not an error
+
+
 def _read_image(path: str) -> SourceImage:
-    if not os.path.exists(path):
-        raise BadInput(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise BadInput(f"{path}: is a directory, not an image")
-    inp = oiio.ImageInput.open(path)
+    require_regular_file(path)  # a FIFO or device would block or never end
+    inp = oiio.ImageInput.open(path, _open_config())
     if inp is None:
         msg = oiio.geterror().strip().splitlines()
         raise BadInput(f"{path}: cannot read image: {msg[-1] if msg else 'unknown format'}")
     try:
+        spec = inp.spec()
+        _check_single_image(path, inp, spec)
+        if not inp.seek_subimage(0, 0):
+            raise BadInput(f"{path}: cannot read image: {inp.geterror() or 'no first image'}")
         spec = inp.spec()
         w, h, c = spec.width, spec.height, spec.nchannels
         if w <= 0 or h <= 0:
@@ -185,18 +218,20 @@ def _read_image(path: str) -> SourceImage:
     if not np.all(np.isfinite(pixels)):
         bad = int(np.count_nonzero(~np.isfinite(pixels)))
         raise BadInput(f"{path}: {bad} pixel values are NaN or Inf")
-    return SourceImage(path, pixels, pixel_type, tuple(spec.channelnames))
+    return SourceImage(path, pixels, pixel_type, tuple(spec.channelnames), spec.alpha_channel)
 
 
 def detect_kind(img: SourceImage, requested: str = "auto") -> str:
     """``height`` or ``normal``: the requested kind, or the one ``auto`` implies.
 
     auto: 1 channel, or 3-4 channels with R == G == B everywhere, is a height
-    map; any other 2-, 3- or 4-channel image is a normal map.
+    map; any other 2-, 3- or 4-channel image is a normal map.  An alpha
+    channel (as the file declares it) is not counted: grey + alpha is a
+    height map, RGBA a normal map or, with R == G == B, a height map.
     """
     if requested not in KINDS:
         raise BadInput(f"unknown kind {requested!r}; expected one of {', '.join(KINDS)}")
-    c = img.shape[2]
+    c = img.colour.shape[2]
     if requested == "height":
         if c == 2:
             raise BadInput(f"{img.path}: a 2-channel image cannot be a height map")
@@ -208,7 +243,7 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
     if c == 1:
         return "height"
     if c >= 3:
-        p = img.pixels
+        p = img.colour
         if np.array_equal(p[..., 0], p[..., 1]) and np.array_equal(p[..., 0], p[..., 2]):
             return "height"
     return "normal"
@@ -217,9 +252,11 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
 def decode_normals(img: SourceImage) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (H, W, 3) of a normal map, and a mask of invalid texels.
 
-    Invalid: zero length or n.z <= 0 after renormalization.
+    Invalid: zero length or n.z <= 0 after renormalization.  Alpha is ignored
+    (read unassociated, so it never scales the stored normal).
     """
-    p = img.pixels[..., :3] if img.shape[2] >= 3 else img.pixels[..., :2]
+    colour = img.colour
+    p = colour[..., :3] if colour.shape[2] >= 3 else colour[..., :2]
     v = 2.0 * p - 1.0 if img.unorm else p.copy()
     if v.shape[2] == 2:
         z = np.sqrt(np.clip(1.0 - v[..., 0] ** 2 - v[..., 1] ** 2, 0.0, None))
@@ -255,7 +292,7 @@ def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
     two differ its y is flipped.  Height-map slopes are computed in ``normal_y``.
     """
     if kind == "height":
-        b = maths.slopes_from_height(img.pixels[..., 0], height_scale, edge=edge,
+        b = maths.slopes_from_height(img.colour[..., 0], height_scale, edge=edge,
                                      slope_filter=slope_filter, normal_y=normal_y)
         b, clamped = maths.clamp_slopes(b)
         return Slopes(b, kind, clamped, 0)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from leanbake.formats import manifest, registry
 from leanbake.errors import BadInput
+from leanbake.fileio import open_regular
 
 
 
@@ -16,12 +17,10 @@ def describe_file(path) -> dict:
     ``container`` is the registry's name (``exr``, ``dds``) or ``manifest``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
     try:
-        found = registry.sniff(path)
-        with open(path, "rb") as f:
+        with open_regular(path) as f:  # a FIFO or device is refused, never opened blocking
             head = f.read(1)
+        found = registry.sniff(path)
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
     if found is not None:

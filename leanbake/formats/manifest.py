@@ -21,6 +21,7 @@ from leanbake import __version__
 from leanbake.formats import registry
 from leanbake.core.encoding import ENCODINGS
 from leanbake.errors import BadInput
+from leanbake.fileio import open_regular
 
 FORMAT = "leanbake-manifest"
 FORMAT_VERSION = 1
@@ -85,10 +86,8 @@ def load(path) -> dict:
     """Read and validate a manifest."""
     path = str(path)
     try:
-        with open(path, encoding="utf-8") as f:
-            doc = json.load(f)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: no such file") from None
+        with open_regular(path) as f:  # a FIFO or device is refused, never opened blocking
+            doc = json.loads(f.read().decode("utf-8"))
     except (OSError, UnicodeDecodeError) as e:
         raise BadInput(f"{path}: cannot read: {e}") from None
     except json.JSONDecodeError as e:

@@ -19,6 +19,9 @@ category                meaning
                         entries are bounded by eps_V is at most 2 eps_V)
 ``mixture``             a mixture does not belong to its linked layers
 ``plan``                outputs do not match what the scene plans
+``temp``                a stale leanbake temporary file (its writer was killed;
+                        the next ``build`` removes it).  The lock file
+                        ``.leanbake.lock`` is never a problem.
 ======================= ======================================================
 """
 
@@ -33,6 +36,7 @@ from leanbake.scene import plan as plan_mod, scene_manifest
 from leanbake.formats import registry
 from leanbake.formats import manifest
 from leanbake.core import maths
+from leanbake import fileio
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.fileio import sha256_file
 
@@ -223,6 +227,13 @@ def _check_plan(scene_path, outdir: Path, found: set[str], report: Report) -> No
                                                                 "`leanbake build --prune`)"))
 
 
+def _check_temps(outdir: Path, report: Report) -> None:
+    """One ``temp`` problem per stale temporary file under ``outdir`` (see :func:`leanbake.fileio.stale_temps`)."""
+    for p in fileio.stale_temps(outdir):
+        report.problems.append(Problem(str(p), "temp", "stale temporary file left by a killed leanbake run "
+                                                       "(`leanbake build` removes it)"))
+
+
 def check(path, scene=None) -> Report:
     """Check a manifest file or an output directory (optionally against a scene file)."""
     path = Path(path)
@@ -234,6 +245,7 @@ def check(path, scene=None) -> Report:
             report.problems.append(Problem(str(path / m), "missing", f"listed in {scene_manifest.SCENE_MANIFEST}"))
         for m in sorted(found):
             check_manifest(path / m, report)
+        _check_temps(path, report)
         if scene is not None:
             _check_plan(scene, path, found, report)
         if not found and not listed and scene is None:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from leanbake.options import OPTION_FIELDS, BakeOptions
 from leanbake.errors import BadInput
+from leanbake.fileio import open_regular
 
 OPTION_NAMES = set(OPTION_FIELDS)
 #: Preset keys that are not bake options but are understood elsewhere.
@@ -29,8 +30,9 @@ def _read(name_or_path: str) -> tuple[str, str]:
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         try:
-            return str(path), path.read_text(encoding="utf-8")
-        except OSError as e:
+            with open_regular(path, "preset") as f:  # a FIFO or device is refused, never opened blocking
+                return str(path), f.read().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as e:
             raise BadInput(f"{path}: cannot read preset: {e.strerror or e}") from None
     res = resources.files("leanbake.data.presets").joinpath(f"{name_or_path}.toml")
     if not res.is_file():

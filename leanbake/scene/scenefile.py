@@ -40,7 +40,7 @@ from leanbake.core import precision
 from leanbake.formats import registry
 from leanbake.options import DEFAULTS, LAYER_FIELDS, OPTION_FIELDS, SOURCE_FIELDS, BakeOptions, choices_text
 from leanbake.errors import BadInput
-from leanbake.fileio import sha256_file
+from leanbake.fileio import open_regular, require_regular_file, sha256_file
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 DEFAULT_TOLERANCE = 0.01
@@ -273,8 +273,12 @@ def _target(ck: _Checker, where: tuple, spec: str, base_dir: Path) -> Target:
 def _layer(ck: _Checker, where: tuple, value, index: int, base_dir: Path) -> LayerDecl:
     t = ck.table(where, value, LAYER_KEYS, required=("source",))
     src = base_dir / t["source"]
-    if not src.is_file():
+    if not src.exists():
         raise ck.error(where + ("source",), f"source {t['source']!r} does not exist ({src})")
+    try:
+        require_regular_file(src)  # a FIFO or device would block the header read
+    except BadInput as e:
+        raise ck.error(where + ("source",), f"source {t['source']!r}: {str(e).removeprefix(f'{src}: ')}") from None
     name = ck.name(where + ("name",), t.get("name", bake_mod.default_name(src)))
     if "normal_y" in t:
         if "input_normal_y" in t:
@@ -325,8 +329,9 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
                                            and math.isfinite(x) for x in w):
             raise ck.error(where + ("weights",), f"expected {len(decls)} numbers, one per layer, got {w!r}")
         weights = tuple(float(x) for x in w)
-    elif mode != "single" and len(decls) != 2:
-        raise ck.error(where + ("layers",), f"{mode.replace('_', ' ')} needs exactly two layers, got {len(decls)}")
+    elif mode == "runtime_weights" and len(decls) != 2:  # a mixture texture pairs two layers
+        raise ck.error(where + ("layers",), f"runtime weights need exactly two layers (a mixture pairs two), "
+                                            f"got {len(decls)}")
     output = t.get("output", name)
     why = check_output_path(output)
     if why:
@@ -348,19 +353,33 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
     return Material(name, decls, mode, output, weights, tol, t.get("edge"), t.get("mip_filter"), sizes[0][1])
 
 
+_TOML_AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)$|\s*\(at end of document\)$")
+
+
+def toml_error(path: Path, text: str, e: tomllib.TOMLDecodeError) -> BadInput:
+    """``PATH:LINE:COL: invalid TOML: ...``, the position the other scene errors use."""
+    msg = str(e)
+    m = _TOML_AT.search(msg)
+    if m and m.group(1):
+        line, col = int(m.group(1)), int(m.group(2))
+    else:  # at the end of the document (or a message without a position)
+        lines = text.split("\n")
+        line, col = len(lines), len(lines[-1]) + 1
+    return BadInput(f"{path}:{line}:{col}: invalid TOML: {msg[:m.start()] if m else msg}")
+
+
 def load(path) -> Scene:
     """Read and validate a scene file; every error names the file and line where possible."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise BadInput(f"{path}: no such scene file") from None
+        with open_regular(path, "scene file") as f:  # a FIFO or device is refused, never opened blocking
+            text = f.read().decode("utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise BadInput(f"{path}: cannot read scene file: {e}") from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise BadInput(f"{path}: invalid TOML: {e}") from None
+        raise toml_error(path, text, e) from None
     ck = _Checker(path, text)
     ck.table((), doc, {"scene": (dict, "a table"), "materials": (dict, "a table of materials")},
              required=("materials",))
