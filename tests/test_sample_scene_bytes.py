@@ -78,5 +78,5 @@ def test_sample_scene_bytes_are_unchanged(tmp_path):
     out = tmp_path / "build"
     run_cli("build", str(tmp_path / "sample_assets" / "scene.toml"), "-o", str(out), "--quiet", check=True)
     got = {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-           for p in sorted(out.rglob("*")) if p.is_file()}
+           for p in sorted(out.rglob("*")) if p.is_file() and p.name != ".leanbake.lock"}  # the lock is no output
     assert got == PINNED
