@@ -1,0 +1,562 @@
+"""Process and file safety: full disks, signals, dead workers and parents, stale temporary files,
+the output lock, inputs that are not regular files, alpha, multi-part and deep EXR, atomic mixes.
+
+Everything that could hang runs in a subprocess with a hard timeout, so a regression fails
+instead of hanging.  Jobs are held at a known point (textures staged, manifest not yet written)
+by a ``sitecustomize`` hook on PYTHONPATH, which every spawned worker imports too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from conftest import height_png
+from leanbake import fileio
+
+TIMEOUT = 60  # seconds; every subprocess here ends far sooner unless it hangs
+
+HOOK = '''
+import os
+if os.environ.get("LEANBAKE_TEST_HOLD"):
+    import pathlib, time
+    from leanbake import fileio
+    _write_text = fileio.OutputSet.write_text
+    def _held(self, target, text):
+        if str(target).endswith(".lean.json"):
+            d = pathlib.Path(os.environ["LEANBAKE_TEST_HOLD"])
+            (d / str(os.getpid())).write_text(str(target))
+            time.sleep(float(os.environ.get("LEANBAKE_TEST_HOLD_SECONDS", "60")))
+        return _write_text(self, target, text)
+    fileio.OutputSet.write_text = _held
+'''
+
+
+# --------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------
+
+def run(*args, timeout: float = TIMEOUT, env=None) -> subprocess.CompletedProcess:
+    """``python -m leanbake ARGS`` with a hard timeout: a hang fails the test."""
+    try:
+        return subprocess.run([sys.executable, "-m", "leanbake", *map(str, args)], capture_output=True,
+                              text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"leanbake {' '.join(map(str, args))} hung for {timeout} s")
+
+
+def error_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if line.strip()]
+
+
+def assert_one_line(p, code: int, *fragments):
+    lines = error_lines(p.stderr)
+    assert p.returncode == code, p.stderr
+    assert len(lines) == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    for f in fragments:
+        assert f.lower() in lines[0].lower(), lines[0]
+    return lines[0]
+
+
+def temps(d: Path) -> list[str]:
+    """Every hidden ``.tmp`` file under ``d`` (a rule of its own, wider than the code's recognizer)."""
+    return sorted(p.relative_to(d).as_posix() for p in d.rglob("*")
+                  if p.name.startswith(".") and ".tmp" in p.name and p.is_file() and not p.is_symlink())
+
+
+def snapshot(d: Path) -> dict:
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in d.rglob("*") if p.is_file()}
+
+
+def write_scene(tmp_path: Path, names=("a", "b", "c", "d"), size=16, seed=0) -> Path:
+    rng = np.random.default_rng(seed)
+    lines = ['[scene]\nname = "s"\ntargets = ["exr"]\n']
+    for n in names:
+        height_png(tmp_path / f"{n}.png", rng.random((size, size)))
+        lines.append(f'[materials.{n}]\nlayers = [{{ source = "{n}.png", height_scale = 4 }}]\n')
+    s = tmp_path / "scene.toml"
+    s.write_text("\n".join(lines))
+    return s
+
+
+@pytest.fixture
+def held(tmp_path):
+    """(env, pid dir): jobs that stage their textures, record their pid, then sleep 60 s."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(HOOK)
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")]),
+               LEANBAKE_TEST_HOLD=str(pids))
+    return env, pids
+
+
+def start_build(scene, out, env, *extra) -> subprocess.Popen:
+    """A build in its own process group (as a shell job is), for group signals."""
+    return subprocess.Popen([sys.executable, "-m", "leanbake", "build", str(scene), "-o", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+
+
+def wait_for(cond, what: str, timeout: float = TIMEOUT):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(0.02)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def finish(proc: subprocess.Popen, timeout: float = TIMEOUT) -> tuple[str, str]:
+    """communicate() with a hard timeout; on a hang kill the whole group and fail."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        kill_group(proc)
+        proc.kill()
+        proc.communicate(timeout=10)
+        pytest.fail(f"process did not end within {timeout} s (or its workers kept its pipes open)")
+
+
+def kill_group(proc):
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def png16(path: Path, pixels: np.ndarray) -> Path:
+    """A 16-bit grey, grey+alpha, RGB or RGBA PNG written byte by byte (no image library), so
+    the stored values are exactly ``pixels`` (uint16, (H, W, C)), alpha unassociated."""
+    h, w, c = pixels.shape
+    colour_type = {1: 0, 2: 4, 3: 2, 4: 6}[c]
+    raw = b"".join(b"\0" + pixels[y].astype(">u2").tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, colour_type, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    return path
+
+
+def read_exr_levels(path: Path) -> np.ndarray:
+    inp = oiio.ImageInput.open(str(path))
+    assert inp is not None, oiio.geterror()
+    try:
+        return np.asarray(inp.read_image(0, 0, 0, inp.spec().nchannels, oiio.FLOAT))
+    finally:
+        inp.close()
+
+
+# --------------------------------------------------------------------------
+# Disk full
+# --------------------------------------------------------------------------
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MiB tmpfs (as root); skipped, saying why, where mounting is impossible."""
+    d = tmp_path / "disk"
+    d.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a 3 MiB tmpfs needs root")
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(d)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.strip()}")
+    yield d
+    subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+def test_disk_full_during_exr_bake_fails_in_one_line(tmp_path, small_disk):
+    """A 512^2 EXR bake on a 3 MiB disk: exit 1, one line naming the file and the cause, no
+    temporary files, the earlier outputs of the same name byte-identical (and no hang)."""
+    out = small_disk / "out"
+    rng = np.random.default_rng(5)
+    small = height_png(tmp_path / "small.png", rng.random((16, 16)))
+    assert run("bake", small, "-o", out, "--name", "tex", "--format", "exr", "-q").returncode == 0
+    before = snapshot(out)
+    big = height_png(tmp_path / "big.png", rng.random((512, 512)))
+    p = run("bake", big, "-o", out, "--name", "tex", "--format", "exr", "--exr-type", "float", "-q")
+    line = assert_one_line(p, 1, "no space left on device", "tex.lean")
+    assert ".tmp" not in line  # names the output, not its temporary file
+    assert temps(out) == []
+    assert snapshot(out) == before
+
+
+def test_disk_full_during_parallel_build_ends_and_closes_pipes(tmp_path, small_disk):
+    """build -j2 on a full disk: one line, exit 1, every worker gone (the pipes close), no temp files."""
+    scene = write_scene(tmp_path, names=("a", "b"), size=512, seed=6)
+    out = small_disk / "out"
+    proc = start_build(scene, out, None, "-j", "2", "-q")
+    _, err = finish(proc)
+    assert proc.returncode == 1, err
+    lines = error_lines(err)
+    assert len(lines) == 1 and "no space left on device" in lines[0].lower(), err
+    assert temps(out) == []
+
+
+# --------------------------------------------------------------------------
+# Signals, dead workers, a dead parent
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig, count", [(signal.SIGINT, 1), (signal.SIGINT, 2), (signal.SIGTERM, 1)],
+                         ids=["ctrl-c", "ctrl-c-twice", "sigterm"])
+def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig, count):
+    """Ctrl-C (once, or twice 0.1 s apart) or SIGTERM to the build's process group while two
+    workers hold staged textures: exit 130 promptly, one line, no worker tracebacks, no temp files."""
+    env, pids = held
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    proc = start_build(scene, out, env, "-j", "2", "-q")
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 2 and len(temps(out)) >= 2, "two jobs to stage textures")
+        for i in range(count):
+            os.killpg(proc.pid, sig)
+            time.sleep(0.1)
+        _, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 130, err
+    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
+    assert temps(out) == []
+
+
+def test_workers_exit_when_the_parent_is_killed(tmp_path, held):
+    """SIGKILL to the build process alone: its workers end (so its stderr pipe reaches EOF) and
+    remove their temporary files."""
+    env, pids = held
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    proc = start_build(scene, out, env, "-j", "2", "-q")
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 2 and len(temps(out)) >= 2, "two jobs to stage textures")
+        workers = [int(p.name) for p in pids.iterdir()]
+        os.kill(proc.pid, signal.SIGKILL)
+        finish(proc, timeout=20)  # EOF only once every worker holding the pipe has exited
+        for pid in workers:
+            wait_for(lambda: not Path(f"/proc/{pid}").exists() or
+                     Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] == "Z", f"worker {pid} to exit", 20)
+    finally:
+        kill_group(proc)
+    assert temps(out) == []
+
+
+def test_worker_killed_mid_job_fails_in_one_line_naming_it(tmp_path, held):
+    """A worker SIGKILLed mid-job (as the OOM killer does): one line naming that job, exit 1,
+    the other job cancelled, no temporary files, no BrokenProcessPool traceback."""
+    env, pids = held
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    proc = start_build(scene, out, env, "-j", "2", "-q")
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 2 and len(temps(out)) >= 2, "two jobs to stage textures")
+        victim = sorted(pids.iterdir())[0]
+        material = Path(victim.read_text()).name.split(".")[0]
+        os.kill(int(victim.name), signal.SIGKILL)
+        _, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 1, err
+    lines = error_lines(err)
+    assert len(lines) == 1, err
+    assert f"job exr/{material}:" in lines[0] and "SIGKILL" in lines[0], lines[0]
+    assert "BrokenProcessPool" not in err and "Traceback" not in err
+    assert temps(out) == []
+
+
+# --------------------------------------------------------------------------
+# Stale temporary files
+# --------------------------------------------------------------------------
+
+def test_temp_name_recognizer_matches_what_output_sets_stage(tmp_path):
+    """is_temp_name is true for every name OutputSet.stage makes, false for outputs and the lock."""
+    out = fileio.OutputSet()
+    staged = [Path(out.stage(tmp_path / n)).name
+              for n in ("r.lean1.exr", "r.lean2.dds", "r.lean.json", "leanbake-scene.json", "noext")]
+    out.abort()
+    assert all(fileio.is_temp_name(n) for n in staged), staged
+    for name in ("r.lean1.exr", "r.lean.json", ".leanbake.lock", "leanbake-scene.json", ".notes.tmp",
+                 ".r.lean1.exr.abcd1234.tmp.dds", ".r.lean1.exr.ABCD1234.tmp.exr", ".r.exr.abc.tmp.exr"):
+        assert not fileio.is_temp_name(name), name
+
+
+def test_stale_temps_of_a_killed_build_are_reported_by_check_and_removed_by_build(tmp_path, held):
+    """After a SIGKILLed build: `check` reports each stale temporary file (category temp, never the
+    lock file); the next build removes only regular files with temporary names, inside OUTDIR."""
+    env, pids = held
+    scene = write_scene(tmp_path, names=("a", "b"))
+    out = tmp_path / "out"
+    assert run("build", scene, "-o", out, "-q").returncode == 0
+    (tmp_path / "b.png").write_bytes((tmp_path / "a.png").read_bytes())  # b must be rebuilt
+    proc = start_build(scene, out, dict(env), "-j", "1", "-q")
+    try:
+        wait_for(lambda: len(temps(out)) >= 2, "the job to stage textures")
+        os.killpg(proc.pid, signal.SIGKILL)
+        finish(proc)
+    finally:
+        kill_group(proc)
+    stale = temps(out)
+    assert stale
+    # Decoys with temporary names that are no regular file inside OUTDIR must survive.
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    (out / "exr" / ".x.lean1.exr.abcd1234.tmp.exr").symlink_to(victim)
+    (out / "exr" / ".y.lean1.exr.abcd1234.tmp.exr").mkdir()
+    (out / "exr" / ".notes.tmp").write_text("not ours")
+    p = run("check", out, "--json")
+    rep = json.loads(p.stdout)
+    flagged = sorted(Path(q["file"]).relative_to(out).as_posix() for q in rep["problems"] if q["category"] == "temp")
+    assert flagged == stale and p.returncode == 1
+    assert not any(".leanbake.lock" in q["file"] for q in rep["problems"])
+    b = run("build", scene, "-o", out, "-q", "--json")
+    assert b.returncode == 0, b.stderr
+    assert sorted(json.loads(b.stdout)["stale_temps_removed"]) == stale
+    assert [t for t in temps(out) if t in stale] == []
+    assert victim.read_text() == "keep" and (out / "exr" / ".x.lean1.exr.abcd1234.tmp.exr").is_symlink()
+    assert (out / "exr" / ".y.lean1.exr.abcd1234.tmp.exr").is_dir() and (out / "exr" / ".notes.tmp").exists()
+    (out / "exr" / ".x.lean1.exr.abcd1234.tmp.exr").unlink()
+    (out / "exr" / ".y.lean1.exr.abcd1234.tmp.exr").rmdir()
+    (out / "exr" / ".notes.tmp").unlink()
+    assert run("check", out).returncode == 0
+
+
+# --------------------------------------------------------------------------
+# The output lock
+# --------------------------------------------------------------------------
+
+def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
+    """While another process holds OUTDIR's lock, `build --no-wait` exits 75 in one line; `build`
+    and `bake` say they wait, and go on once the lock is released."""
+    scene = write_scene(tmp_path, names=("a",))
+    out = tmp_path / "out"
+    assert run("build", scene, "-o", out, "-q").returncode == 0
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom leanbake import fileio\n"
+                               "with fileio.output_lock(sys.argv[1]):\n print('held', flush=True)\n"
+                               " sys.stdin.readline()", str(out)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    waiting = []
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        p = run("build", scene, "-o", out, "--no-wait", "-q")
+        assert_one_line(p, 75, "another leanbake process", str(out))
+        for args in (["build", scene, "-o", out, "-q"], ["bake", tmp_path / "a.png", "-o", out, "-q"]):
+            w = subprocess.Popen([sys.executable, "-m", "leanbake", *map(str, args)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+            waiting.append(w)
+            assert "waiting for another leanbake process" in w.stderr.readline()
+            assert w.poll() is None
+        holder.stdin.write("\n")
+        holder.stdin.flush()
+        for w in waiting:
+            _, err = finish(w)
+            assert w.returncode == 0, err
+    finally:
+        for w in [holder, *waiting]:
+            if w.poll() is None:
+                w.kill()
+        holder.communicate()
+    assert (out / fileio.LOCK_NAME).is_file() and run("check", out).returncode == 0
+
+
+def test_output_lock_is_exclusive_and_reentrant_processes_wait(tmp_path):
+    """output_lock: a second holder in another process is refused with wait=False (LockBusy)."""
+    out = tmp_path / "o"
+    with fileio.output_lock(out):
+        p = subprocess.run([sys.executable, "-c", "import sys\nfrom leanbake import fileio\ntry:\n"
+                            " with fileio.output_lock(sys.argv[1], wait=False): print('got it')\n"
+                            "except fileio.LockBusy as e: print('busy', e.exit_code)", str(out)],
+                           capture_output=True, text=True, timeout=TIMEOUT)
+        assert p.stdout.strip() == "busy 75", p.stderr
+    with fileio.output_lock(out, wait=False):
+        pass
+
+
+# --------------------------------------------------------------------------
+# Inputs that are not regular files
+# --------------------------------------------------------------------------
+
+def test_fifos_and_devices_are_refused_before_opening(tmp_path):
+    """A FIFO (or /dev/zero) as a bake, mix, info, scene-source or scene-file input: one line that
+    says what it is, exit 1, promptly; `info` never says "no such file"."""
+    fifo = tmp_path / "pipe.png"
+    os.mkfifo(fifo)
+    good = height_png(tmp_path / "g.png", np.random.default_rng(1).random((8, 8)))
+    out = tmp_path / "out"
+    assert_one_line(run("bake", fifo, "-o", out, "-q"), 1, "fifo", str(fifo))
+    assert_one_line(run("bake", "/dev/zero", "-o", out, "-q"), 1, "character device")
+    assert_one_line(run("mix", good, fifo, "-o", out, "-q"), 1, "fifo")
+    line = assert_one_line(run("info", fifo), 1, "fifo")
+    assert "no such file" not in line
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[materials.m]\nlayers = [{ source = "pipe.png" }]\n')
+    assert_one_line(run("build", scene, "-o", out, "-q"), 1, "scene.toml:2", "fifo")
+    scene_fifo = tmp_path / "fifo.toml"
+    os.mkfifo(scene_fifo)
+    assert_one_line(run("build", scene_fifo, "-o", out, "-q"), 1, "fifo")
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------
+# Alpha, multi-part and deep inputs
+# --------------------------------------------------------------------------
+
+N_TILT = np.array([0.2, -0.3, 1.0]) / np.linalg.norm([0.2, -0.3, 1.0])
+
+
+@pytest.mark.parametrize("alpha", [0.9, 0.5, 0.0])
+def test_alpha_does_not_change_a_flat_normal_map(tmp_path, alpha):
+    """A flat RGBA normal map bakes to the analytic answer whatever its alpha: N is the decoded
+    normal, B = (n.x/n.z, n.y/n.z), Sigma = 0 (alpha read unassociated, then ignored)."""
+    c = np.rint((N_TILT * 0.5 + 0.5) * 65535)
+    pix = np.empty((8, 8, 4))
+    pix[..., :3] = c
+    pix[..., 3] = np.rint(alpha * 65535)
+    src = png16(tmp_path / "n.png", pix.astype(np.uint16))
+    out = tmp_path / "out"
+    p = run("bake", src, "-o", out, "--format", "exr", "--exr-type", "float", "-q")
+    assert p.returncode == 0, p.stderr
+    v = 2.0 * c / 65535 - 1.0  # the stored normal, decoded and renormalized independently
+    n = v / np.linalg.norm(v)
+    b = n[:2] / n[2]
+    lean1, lean2 = read_exr_levels(out / "n.lean1.exr"), read_exr_levels(out / "n.lean2.exr")
+    np.testing.assert_allclose(lean1[..., :3], np.broadcast_to(n, (8, 8, 3)), atol=1e-6)
+    np.testing.assert_allclose(lean2[..., :2], np.broadcast_to(b, (8, 8, 2)), atol=1e-6)
+    np.testing.assert_allclose(lean2[..., 2:], np.broadcast_to(b ** 2, (8, 8, 2)), atol=1e-6)  # M = B B^T
+    np.testing.assert_allclose(lean1[..., 3], b[0] * b[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("channels", [2, 4], ids=["grey+alpha", "rgba"])
+def test_height_map_with_alpha_uses_its_first_channel(tmp_path, channels):
+    """Grey+alpha and RGBA (R = G = B) height maps bake exactly like the grey map alone."""
+    rng = np.random.default_rng(3)
+    h = rng.integers(0, 65536, (16, 16))
+    alpha = rng.integers(0, 65536, (16, 16))
+    pix = np.stack([h] * (channels - 1) + [alpha], axis=-1).astype(np.uint16)
+    with_alpha = png16(tmp_path / "ha.png", pix)
+    grey = png16(tmp_path / "h.png", h[..., None].astype(np.uint16))
+    for src in (with_alpha, grey):
+        p = run("bake", src, "-o", tmp_path / "out", "--format", "exr", "--exr-type", "float",
+                "--height-scale", "4", "-q", "--json")
+        assert p.returncode == 0, p.stderr
+        assert '"kind": "height"' in p.stdout
+    for role in ("lean1", "lean2"):
+        np.testing.assert_array_equal(read_exr_levels(tmp_path / "out" / f"ha.{role}.exr"),
+                                      read_exr_levels(tmp_path / "out" / f"h.{role}.exr"))
+
+
+def test_multi_part_and_deep_exr_inputs_are_refused(tmp_path):
+    """Two-part EXR and deep EXR inputs: one line saying why, exit 1."""
+    multi = tmp_path / "multi.exr"
+    specs = []
+    for name in ("a", "b"):
+        spec = oiio.ImageSpec(8, 8, 1, oiio.FLOAT)
+        spec.channelnames = ("Y",)
+        spec.attribute("name", name)
+        specs.append(spec)
+    o = oiio.ImageOutput.create(str(multi))
+    assert o.open(str(multi), specs), o.geterror()
+    assert o.write_image(np.zeros((8, 8, 1), np.float32))
+    assert o.open(str(multi), specs[1], "AppendSubimage"), o.geterror()
+    assert o.write_image(np.ones((8, 8, 1), np.float32))
+    o.close()
+    assert_one_line(run("bake", multi, "-o", tmp_path / "out", "-q"), 1, "holds 2 images")
+
+    deep = tmp_path / "deep.exr"
+    spec = oiio.ImageSpec(4, 4, 2, oiio.FLOAT)
+    spec.channelnames = ("Z", "A")
+    spec.deep = True
+    buf = oiio.ImageBuf(spec)
+    for y in range(4):
+        for x in range(4):
+            buf.set_deep_samples(x, y, 0, 1)
+            buf.set_deep_value(x, y, 0, 0, 0, 1.0)
+            buf.set_deep_value(x, y, 0, 1, 0, 1.0)
+    assert buf.write(str(deep)), buf.geterror()
+    assert_one_line(run("bake", deep, "-o", tmp_path / "out", "-q"), 1, "deep")
+    assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------
+# Atomic, confined outputs; scene rules
+# --------------------------------------------------------------------------
+
+def test_refused_mix_leaves_earlier_outputs_untouched(tmp_path):
+    """bake g.png, then a mix that must be refused (two different layers named g): exit 1, and
+    every earlier output is byte-identical (nothing was written before the refusal)."""
+    g = height_png(tmp_path / "g.png", np.random.default_rng(2).random((16, 16)))
+    out = tmp_path / "out"
+    assert run("bake", g, "-o", out, "-q").returncode == 0
+    before = snapshot(out)
+    p = run("mix", g, g, "--height-scale-a", "4", "--height-scale-b", "2", "-o", out, "-q")
+    assert_one_line(p, 1, "both be baked as g")
+    assert snapshot(out) == before and temps(out) == []
+
+
+def test_failed_commands_create_no_output_directory(tmp_path):
+    """A failed bake, mix, combine or build (bad input or scene) leaves no new directory behind."""
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    good = height_png(tmp_path / "g.png", np.random.default_rng(4).random((8, 8)))
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[materials.m]\nlayers = [{ source = "missing.png" }]\n')
+    for args in (["bake", bad], ["mix", good, bad], ["combine", good, bad, "--weights", "1,1"],
+                 ["build", scene]):
+        out = tmp_path / "new" / "deeper" / "out"
+        p = run(*args, "-o", out)
+        assert p.returncode == 1, (args, p.stderr)
+        assert not (tmp_path / "new").exists(), args
+
+
+def test_relative_motion_with_three_layers_builds_every_layer(tmp_path):
+    """relative_motion with three layers: three per-layer LEAN pairs, no mixture; runtime
+    weights (a mixture) still need exactly two layers."""
+    rng = np.random.default_rng(8)
+    for n in ("x", "y", "z"):
+        height_png(tmp_path / f"{n}.png", rng.random((8, 8)))
+    layers = ", ".join(f'{{ source = "{n}.png" }}' for n in ("x", "y", "z"))
+    scene = tmp_path / "scene.toml"
+    scene.write_text(f'[scene]\ntargets = ["exr"]\n[materials.m]\nrelative_motion = true\nlayers = [{layers}]\n')
+    out = tmp_path / "out"
+    p = run("build", scene, "-o", out, "-q")
+    assert p.returncode == 0, p.stderr
+    assert sorted(q.name for q in (out / "exr").glob("*.lean.json")) == ["m_x.lean.json", "m_y.lean.json",
+                                                                       "m_z.lean.json"]
+    assert not list(out.rglob("*.mix*"))
+    scene.write_text(scene.read_text().replace("relative_motion", "runtime_weights"))
+    assert_one_line(run("build", scene, "-o", out, "-q"), 1, "exactly two layers")
+
+
+def test_invalid_toml_names_file_line_and_column(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[scene]\nname = "s"\ntargets = [exr]\n')
+    line = assert_one_line(run("plan", scene), 1)
+    assert re.search(r"scene\.toml:3:\d+: invalid TOML: ", line), line
+    scene.write_text('[scene]\nname = "s')
+    line = assert_one_line(run("plan", scene), 1)
+    assert re.search(r"scene\.toml:2:\d+: invalid TOML: ", line), line
+
+
+@pytest.mark.parametrize("name", ["../x", "/tmp/leanbake-abs-name", "sub/x", "a\\b", ".hidden"])
+def test_bake_name_must_be_a_base_name(tmp_path, name):
+    """--name with a separator, '..' or an absolute path: exit 2, one line, nothing written."""
+    g = height_png(tmp_path / "g.png", np.random.default_rng(9).random((8, 8)))
+    out = tmp_path / "o"
+    p = run("bake", g, "-o", out, "--name", name, "-q")
+    assert_one_line(p, 2, "--name")
+    assert not out.exists() and not list(tmp_path.glob("x*")) and not list(Path("/tmp").glob("leanbake-abs-name*"))
+    assert_one_line(run("mix", g, g, "-o", out, "--name-a", name, "-q"), 2, "--name-a")
