@@ -551,12 +551,15 @@ def test_invalid_toml_names_file_line_and_column(tmp_path):
     assert re.search(r"scene\.toml:2:\d+: invalid TOML: ", line), line
 
 
-@pytest.mark.parametrize("name", ["../x", "/tmp/leanbake-abs-name", "sub/x", "a\\b", ".hidden"])
+@pytest.mark.parametrize("name", ["../x", "ABSOLUTE", "sub/x", "a\\b", ".hidden"])
 def test_bake_name_must_be_a_base_name(tmp_path, name):
     """--name with a separator, '..' or an absolute path: exit 2, one line, nothing written."""
+    if name == "ABSOLUTE":
+        name = str(tmp_path / "abs" / "x")
     g = height_png(tmp_path / "g.png", np.random.default_rng(9).random((8, 8)))
     out = tmp_path / "o"
     p = run("bake", g, "-o", out, "--name", name, "-q")
     assert_one_line(p, 2, "--name")
-    assert not out.exists() and not list(tmp_path.glob("x*")) and not list(Path("/tmp").glob("leanbake-abs-name*"))
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]  # nothing written, in -o or outside
     assert_one_line(run("mix", g, g, "-o", out, "--name-a", name, "-q"), 2, "--name-a")
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]

@@ -10,12 +10,18 @@
 * **Scene manifest.** ``OUTDIR/leanbake-scene.json`` indexes every output
   (schema ``leanbake/data/schemas/scene.schema.json``, see :mod:`leanbake.scene.scene_manifest`), and caches the
   approximation errors the planner measured.
+* **One writer.** A build holds OUTDIR's advisory lock from start to end
+  (a second build waits, or refuses with ``wait=False``) and removes the
+  stale temporary files killed runs left there.  Workers are a
+  :class:`leanbake.workers.WorkerPool`: a worker that dies, an interrupt or
+  a dead parent ends the build in one line with no temporary files left.
 * **Pruning.** Outputs of leanbake manifests in OUTDIR that the plan no
   longer contains are listed; ``prune=True`` removes them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
