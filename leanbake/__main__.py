@@ -1,3 +1,28 @@
-from leanbake.cli import main
+"""``python -m leanbake`` and the ``leanbake`` command.
 
-main()
+SIGINT and SIGTERM are handled from the first instant: while the command
+line is still being imported (about a second), an interrupt prints the one
+line every interrupt prints and exits 130 (nothing has been written yet).
+The commands then install handlers that unwind their work (see
+:func:`leanbake.cli.util.user_errors`).
+"""
+
+import os
+import signal
+
+
+def _interrupted_early(signum, frame):
+    os.write(2, b"leanbake: interrupted; earlier outputs are untouched\n")
+    os._exit(130)
+
+
+def run() -> None:
+    """Entry point: handle interrupts, then run the click command line."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupted_early)
+    from leanbake.cli import main
+    main()
+
+
+if __name__ == "__main__":
+    run()

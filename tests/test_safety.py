@@ -214,11 +214,13 @@ def test_disk_full_during_parallel_build_ends_and_closes_pipes(tmp_path, small_d
 # Signals, dead workers, a dead parent
 # --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("sig, count", [(signal.SIGINT, 1), (signal.SIGINT, 2), (signal.SIGTERM, 1)],
-                         ids=["ctrl-c", "ctrl-c-twice", "sigterm"])
-def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig, count):
-    """Ctrl-C (once, or twice 0.1 s apart) or SIGTERM to the build's process group while two
-    workers hold staged textures: exit 130 promptly, one line, no worker tracebacks, no temp files."""
+@pytest.mark.parametrize("sig, count, group", [(signal.SIGINT, 1, True), (signal.SIGINT, 2, True),
+                                               (signal.SIGTERM, 1, True), (signal.SIGINT, 1, False)],
+                         ids=["ctrl-c", "ctrl-c-twice", "sigterm-group", "sigint-parent-only"])
+def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig, count, group):
+    """Ctrl-C (once, or twice 0.1 s apart) or SIGTERM to the build's process group, or SIGINT to
+    the parent alone (``timeout -s INT``), while two workers hold staged textures: exit 130
+    promptly, one line, no worker tracebacks, no temp files."""
     env, pids = held
     scene = write_scene(tmp_path)
     out = tmp_path / "out"
@@ -226,7 +228,7 @@ def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig,
     try:
         wait_for(lambda: len(list(pids.iterdir())) >= 2 and len(temps(out)) >= 2, "two jobs to stage textures")
         for i in range(count):
-            os.killpg(proc.pid, sig)
+            (os.killpg if group else os.kill)(proc.pid, sig)
             time.sleep(0.1)
         _, err = finish(proc, timeout=30)
     finally:
@@ -234,6 +236,19 @@ def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig,
     assert proc.returncode == 130, err
     assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
     assert temps(out) == []
+
+
+@pytest.mark.parametrize("delay", [0.3, 0.7])
+def test_interrupt_while_starting_exits_130_with_one_line(tmp_path, delay):
+    """Ctrl-C while the command line is still importing (its first second; the interpreter's own
+    first few milliseconds are out of reach): one line and exit 130, no traceback."""
+    scene = write_scene(tmp_path, names=("a",))
+    proc = start_build(scene, tmp_path / "out", None, "-q")
+    time.sleep(delay)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = finish(proc, timeout=30)
+    assert proc.returncode == 130, err
+    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
 
 
 def test_workers_exit_when_the_parent_is_killed(tmp_path, held):

@@ -69,6 +69,7 @@ def user_errors(fn):
     """
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # unwind: staged files are removed
         signal.signal(signal.SIGTERM, _on_sigterm)
         as_json = kwargs.get("as_json", False)
         try:
