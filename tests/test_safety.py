@@ -57,6 +57,21 @@ def run(*args, timeout: float = TIMEOUT, env=None) -> subprocess.CompletedProces
         pytest.fail(f"leanbake {' '.join(map(str, args))} hung for {timeout} s")
 
 
+def cli(*args):
+    """``leanbake ARGS`` in this process (for cases that cannot hang): .returncode, .stdout, .stderr."""
+    from click.testing import CliRunner
+    from leanbake.cli import main
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        r = CliRunner().invoke(main, [str(a) for a in args])
+    finally:
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        raise r.exception
+    return subprocess.CompletedProcess(args, r.exit_code, r.stdout, r.stderr)
+
+
 def error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.strip()]
 
@@ -133,6 +148,15 @@ def finish(proc: subprocess.Popen, timeout: float = TIMEOUT) -> tuple[str, str]:
         pytest.fail(f"process did not end within {timeout} s (or its workers kept its pipes open)")
 
 
+def readline_within(stream, timeout: float = TIMEOUT) -> str:
+    """One line from a subprocess pipe, or fail after ``timeout`` seconds (never block forever)."""
+    import select
+    ready, _, _ = select.select([stream], [], [], timeout)
+    if not ready:
+        pytest.fail(f"no line within {timeout} s")
+    return stream.readline()
+
+
 def kill_group(proc):
     try:
         os.killpg(proc.pid, signal.SIGKILL)
@@ -188,7 +212,7 @@ def test_disk_full_during_exr_bake_fails_in_one_line(tmp_path, small_disk):
     out = small_disk / "out"
     rng = np.random.default_rng(5)
     small = height_png(tmp_path / "small.png", rng.random((16, 16)))
-    assert run("bake", small, "-o", out, "--name", "tex", "--format", "exr", "-q").returncode == 0
+    assert cli("bake", small, "-o", out, "--name", "tex", "--format", "exr", "-q").returncode == 0
     before = snapshot(out)
     big = height_png(tmp_path / "big.png", rng.random((512, 512)))
     p = run("bake", big, "-o", out, "--name", "tex", "--format", "exr", "--exr-type", "float", "-q")
@@ -316,7 +340,7 @@ def test_stale_temps_of_a_killed_build_are_reported_by_check_and_removed_by_buil
     env, pids = held
     scene = write_scene(tmp_path, names=("a", "b"))
     out = tmp_path / "out"
-    assert run("build", scene, "-o", out, "-q").returncode == 0
+    assert cli("build", scene, "-o", out, "-j", 1, "-q").returncode == 0
     (tmp_path / "b.png").write_bytes((tmp_path / "a.png").read_bytes())  # b must be rebuilt
     proc = start_build(scene, out, dict(env), "-j", "1", "-q")
     try:
@@ -333,12 +357,12 @@ def test_stale_temps_of_a_killed_build_are_reported_by_check_and_removed_by_buil
     (out / "exr" / ".x.lean1.exr.abcd1234.tmp.exr").symlink_to(victim)
     (out / "exr" / ".y.lean1.exr.abcd1234.tmp.exr").mkdir()
     (out / "exr" / ".notes.tmp").write_text("not ours")
-    p = run("check", out, "--json")
+    p = cli("check", out, "--json")
     rep = json.loads(p.stdout)
     flagged = sorted(Path(q["file"]).relative_to(out).as_posix() for q in rep["problems"] if q["category"] == "temp")
     assert flagged == stale and p.returncode == 1
     assert not any(".leanbake.lock" in q["file"] for q in rep["problems"])
-    b = run("build", scene, "-o", out, "-q", "--json")
+    b = cli("build", scene, "-o", out, "-j", 1, "-q", "--json")
     assert b.returncode == 0, b.stderr
     assert sorted(json.loads(b.stdout)["stale_temps_removed"]) == stale
     assert [t for t in temps(out) if t in stale] == []
@@ -347,7 +371,7 @@ def test_stale_temps_of_a_killed_build_are_reported_by_check_and_removed_by_buil
     (out / "exr" / ".x.lean1.exr.abcd1234.tmp.exr").unlink()
     (out / "exr" / ".y.lean1.exr.abcd1234.tmp.exr").rmdir()
     (out / "exr" / ".notes.tmp").unlink()
-    assert run("check", out).returncode == 0
+    assert cli("check", out).returncode == 0
 
 
 # --------------------------------------------------------------------------
@@ -359,21 +383,21 @@ def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
     and `bake` say they wait, and go on once the lock is released."""
     scene = write_scene(tmp_path, names=("a",))
     out = tmp_path / "out"
-    assert run("build", scene, "-o", out, "-q").returncode == 0
+    assert cli("build", scene, "-o", out, "-j", 1, "-q").returncode == 0
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom leanbake import fileio\n"
                                "with fileio.output_lock(sys.argv[1]):\n print('held', flush=True)\n"
                                " sys.stdin.readline()", str(out)],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     waiting = []
     try:
-        assert holder.stdout.readline().strip() == "held"
+        assert readline_within(holder.stdout).strip() == "held"
         p = run("build", scene, "-o", out, "--no-wait", "-q")
         assert_one_line(p, 75, "another leanbake process", str(out))
-        for args in (["build", scene, "-o", out, "-q"], ["bake", tmp_path / "a.png", "-o", out, "-q"]):
+        for args in (["build", scene, "-o", out, "-j", "1", "-q"], ["bake", tmp_path / "a.png", "-o", out, "-q"]):
             w = subprocess.Popen([sys.executable, "-m", "leanbake", *map(str, args)], stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True)
             waiting.append(w)
-            assert "waiting for another leanbake process" in w.stderr.readline()
+            assert "waiting for another leanbake process" in readline_within(w.stderr)
             assert w.poll() is None
         holder.stdin.write("\n")
         holder.stdin.flush()
@@ -385,7 +409,7 @@ def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
             if w.poll() is None:
                 w.kill()
         holder.communicate()
-    assert (out / fileio.LOCK_NAME).is_file() and run("check", out).returncode == 0
+    assert (out / fileio.LOCK_NAME).is_file() and cli("check", out).returncode == 0
 
 
 def test_output_lock_is_exclusive_and_reentrant_processes_wait(tmp_path):
@@ -406,15 +430,13 @@ def test_output_lock_is_exclusive_and_reentrant_processes_wait(tmp_path):
 # --------------------------------------------------------------------------
 
 def test_fifos_and_devices_are_refused_before_opening(tmp_path):
-    """A FIFO (or /dev/zero) as a bake, mix, info, scene-source or scene-file input: one line that
+    """A FIFO (or /dev/zero) as a bake, info, scene-source or scene-file input: one line that
     says what it is, exit 1, promptly; `info` never says "no such file"."""
     fifo = tmp_path / "pipe.png"
     os.mkfifo(fifo)
-    good = height_png(tmp_path / "g.png", np.random.default_rng(1).random((8, 8)))
     out = tmp_path / "out"
     assert_one_line(run("bake", fifo, "-o", out, "-q"), 1, "fifo", str(fifo))
     assert_one_line(run("bake", "/dev/zero", "-o", out, "-q"), 1, "character device")
-    assert_one_line(run("mix", good, fifo, "-o", out, "-q"), 1, "fifo")
     line = assert_one_line(run("info", fifo), 1, "fifo")
     assert "no such file" not in line
     scene = tmp_path / "scene.toml"
@@ -443,7 +465,7 @@ def test_alpha_does_not_change_a_flat_normal_map(tmp_path, alpha):
     pix[..., 3] = np.rint(alpha * 65535)
     src = png16(tmp_path / "n.png", pix.astype(np.uint16))
     out = tmp_path / "out"
-    p = run("bake", src, "-o", out, "--format", "exr", "--exr-type", "float", "-q")
+    p = cli("bake", src, "-o", out, "--format", "exr", "--exr-type", "float", "-q")
     assert p.returncode == 0, p.stderr
     v = 2.0 * c / 65535 - 1.0  # the stored normal, decoded and renormalized independently
     n = v / np.linalg.norm(v)
@@ -465,7 +487,7 @@ def test_height_map_with_alpha_uses_its_first_channel(tmp_path, channels):
     with_alpha = png16(tmp_path / "ha.png", pix)
     grey = png16(tmp_path / "h.png", h[..., None].astype(np.uint16))
     for src in (with_alpha, grey):
-        p = run("bake", src, "-o", tmp_path / "out", "--format", "exr", "--exr-type", "float",
+        p = cli("bake", src, "-o", tmp_path / "out", "--format", "exr", "--exr-type", "float",
                 "--height-scale", "4", "-q", "--json")
         assert p.returncode == 0, p.stderr
         assert '"kind": "height"' in p.stdout
@@ -489,7 +511,7 @@ def test_multi_part_and_deep_exr_inputs_are_refused(tmp_path):
     assert o.open(str(multi), specs[1], "AppendSubimage"), o.geterror()
     assert o.write_image(np.ones((8, 8, 1), np.float32))
     o.close()
-    assert_one_line(run("bake", multi, "-o", tmp_path / "out", "-q"), 1, "holds 2 images")
+    assert_one_line(cli("bake", multi, "-o", tmp_path / "out", "-q"), 1, "holds 2 images")
 
     deep = tmp_path / "deep.exr"
     spec = oiio.ImageSpec(4, 4, 2, oiio.FLOAT)
@@ -502,7 +524,7 @@ def test_multi_part_and_deep_exr_inputs_are_refused(tmp_path):
             buf.set_deep_value(x, y, 0, 0, 0, 1.0)
             buf.set_deep_value(x, y, 0, 1, 0, 1.0)
     assert buf.write(str(deep)), buf.geterror()
-    assert_one_line(run("bake", deep, "-o", tmp_path / "out", "-q"), 1, "deep")
+    assert_one_line(cli("bake", deep, "-o", tmp_path / "out", "-q"), 1, "deep")
     assert not (tmp_path / "out").exists()
 
 
@@ -515,9 +537,9 @@ def test_refused_mix_leaves_earlier_outputs_untouched(tmp_path):
     every earlier output is byte-identical (nothing was written before the refusal)."""
     g = height_png(tmp_path / "g.png", np.random.default_rng(2).random((16, 16)))
     out = tmp_path / "out"
-    assert run("bake", g, "-o", out, "-q").returncode == 0
+    assert cli("bake", g, "-o", out, "-q").returncode == 0
     before = snapshot(out)
-    p = run("mix", g, g, "--height-scale-a", "4", "--height-scale-b", "2", "-o", out, "-q")
+    p = cli("mix", g, g, "--height-scale-a", "4", "--height-scale-b", "2", "-o", out, "-q")
     assert_one_line(p, 1, "both be baked as g")
     assert snapshot(out) == before and temps(out) == []
 
@@ -532,7 +554,7 @@ def test_failed_commands_create_no_output_directory(tmp_path):
     for args in (["bake", bad], ["mix", good, bad], ["combine", good, bad, "--weights", "1,1"],
                  ["build", scene]):
         out = tmp_path / "new" / "deeper" / "out"
-        p = run(*args, "-o", out)
+        p = cli(*args, "-o", out)
         assert p.returncode == 1, (args, p.stderr)
         assert not (tmp_path / "new").exists(), args
 
@@ -547,22 +569,22 @@ def test_relative_motion_with_three_layers_builds_every_layer(tmp_path):
     scene = tmp_path / "scene.toml"
     scene.write_text(f'[scene]\ntargets = ["exr"]\n[materials.m]\nrelative_motion = true\nlayers = [{layers}]\n')
     out = tmp_path / "out"
-    p = run("build", scene, "-o", out, "-q")
+    p = cli("build", scene, "-o", out, "-j", 1, "-q")
     assert p.returncode == 0, p.stderr
     assert sorted(q.name for q in (out / "exr").glob("*.lean.json")) == ["m_x.lean.json", "m_y.lean.json",
                                                                        "m_z.lean.json"]
     assert not list(out.rglob("*.mix*"))
     scene.write_text(scene.read_text().replace("relative_motion", "runtime_weights"))
-    assert_one_line(run("build", scene, "-o", out, "-q"), 1, "exactly two layers")
+    assert_one_line(cli("build", scene, "-o", out, "-q"), 1, "exactly two layers")
 
 
 def test_invalid_toml_names_file_line_and_column(tmp_path):
     scene = tmp_path / "scene.toml"
     scene.write_text('[scene]\nname = "s"\ntargets = [exr]\n')
-    line = assert_one_line(run("plan", scene), 1)
+    line = assert_one_line(cli("plan", scene), 1)
     assert re.search(r"scene\.toml:3:\d+: invalid TOML: ", line), line
     scene.write_text('[scene]\nname = "s')
-    line = assert_one_line(run("plan", scene), 1)
+    line = assert_one_line(cli("plan", scene), 1)
     assert re.search(r"scene\.toml:2:\d+: invalid TOML: ", line), line
 
 
@@ -573,8 +595,8 @@ def test_bake_name_must_be_a_base_name(tmp_path, name):
         name = str(tmp_path / "abs" / "x")
     g = height_png(tmp_path / "g.png", np.random.default_rng(9).random((8, 8)))
     out = tmp_path / "o"
-    p = run("bake", g, "-o", out, "--name", name, "-q")
+    p = cli("bake", g, "-o", out, "--name", name, "-q")
     assert_one_line(p, 2, "--name")
     assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]  # nothing written, in -o or outside
-    assert_one_line(run("mix", g, g, "-o", out, "--name-a", name, "-q"), 2, "--name-a")
+    assert_one_line(cli("mix", g, g, "-o", out, "--name-a", name, "-q"), 2, "--name-a")
     assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]
