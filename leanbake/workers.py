@@ -28,6 +28,7 @@ import ctypes.util
 import os
 import signal
 import sys
+import threading
 from multiprocessing import get_context
 from multiprocessing.connection import wait as wait_ready
 
@@ -100,7 +101,6 @@ def _worker_main(conn, parent_pid: int) -> None:
 @contextlib.contextmanager
 def _signals_held():
     """Hold SIGINT and SIGTERM back (main thread only); they take effect after the block."""
-    import threading
     main = threading.current_thread() is threading.main_thread()
     if main:
         signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
