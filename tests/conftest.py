@@ -59,3 +59,13 @@ def run_cli(*args, check: bool = False) -> subprocess.CompletedProcess:
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Print the worst GPU-vs-numpy relative errors that the GPU tests measured."""
+    import gpu
+    if gpu.MEASURED:
+        terminalreporter.write_sep("-", "GPU vs numpy: worst relative error where D > 1e-3 max D")
+        for label, m in sorted(gpu.MEASURED.items()):
+            terminalreporter.write_line(f"{label:55s} D {m['ndf']:.2e}  specular {m['specular']:.2e}  "
+                                        f"({m['pixels']} px)")
