@@ -23,6 +23,7 @@ import numpy as np
 
 from leanbake.core import inputs, maths
 from leanbake.errors import BadInput
+from leanbake import shaders as shaders_mod
 from leanbake.formats import registry
 
 
@@ -63,6 +64,8 @@ class BakeOptions:
     ``normal_y`` is the tangent-space convention of the outputs (and of the
     height-map slopes); ``input_normal_y`` that of an input normal map, when
     it differs (None: the same), in which case n.y is flipped on reading.
+    ``shaders``: shading languages (:data:`leanbake.shaders.LANGUAGES`) whose
+    includes :func:`leanbake.shaders.stage` writes beside the textures.
     """
     kind: str = option("auto", "Input kind (auto: 1 channel or grey RGB = height, else normal).",
                        choices=inputs.KINDS, layer=True, source=True)
@@ -87,8 +90,14 @@ class BakeOptions:
                                       choices=tuple(registry.CONTAINERS), metavar="LIST", flag="--format")
     max_clamped: float = option(0.01, f"Fail when a larger fraction of texels is clamped to "
                                       f"n.z = {maths.NZ_MIN:g}.", metavar="FRACTION")
+    shaders: tuple[str, ...] = option((), "Also write shader includes beside the textures, listed in the "
+                                          "manifest, for these shading languages, comma-separated: "
+                                          f"{', '.join([*shaders_mod.LANGUAGES, *shaders_mod.ALIASES])}.",
+                                      metavar="LIST")
 
     def __post_init__(self) -> None:
+        # shading languages: canonical names (glsl -> glsl330), unknown ones refused
+        object.__setattr__(self, "shaders", shaders_mod.parse_languages(self.shaders))
         for f in fields(self):
             allowed, value = f.metadata["choices"], getattr(self, f.name)
             if allowed is None or (value is None and f.default is None):
@@ -112,6 +121,7 @@ class BakeOptions:
         """JSON form, for manifests and build hashes."""
         d = dataclasses.asdict(self)
         d["formats"] = list(self.formats)
+        d["shaders"] = list(self.shaders)
         d["nz_min"] = maths.NZ_MIN
         return d
 

@@ -25,8 +25,11 @@ import pytest
 
 import gpu
 import leanref
-from leanbake import bake as bake_mod, layers as layers_mod, shading, shaders
-from leanbake.bake import BakeOptions
+from leanbake import shaders
+from leanbake.core import bake as bake_mod
+from leanbake.core.bake import BakeOptions
+from leanbake.evaluation import shading
+from leanbake.layers import mixture as layers_mod
 
 pytestmark = pytest.mark.gpu
 

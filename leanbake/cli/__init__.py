@@ -20,6 +20,7 @@ from leanbake.core import bake as bake_mod, precision
 from leanbake.cli import layers as cli_layers
 from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
+from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod
 from leanbake import fileio
 from leanbake.cli.util import (bake_options, check_name_option, emit_json, json_option, lock_wait_message,
@@ -110,6 +111,6 @@ def info(file, as_json):
         click.echo(info_mod.format_text(doc))
 
 
-for _module in (cli_layers, cli_scene, cli_report):
+for _module in (cli_layers, cli_scene, cli_report, cli_shaders):
     for _command in _module.COMMANDS:
         main.add_command(_command)

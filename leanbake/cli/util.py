@@ -152,6 +152,9 @@ def resolve_options(kwargs: dict) -> tuple[BakeOptions, dict]:
         v = kwargs.pop(n, None)
         if v is not None:
             given[n] = v
-    if "formats" in given:
-        given["formats"] = tuple(f.strip() for f in given["formats"].split(",") if f.strip())
+    for n, v in list(given.items()):  # list options (formats, shaders) are comma-separated on the command line
+        if isinstance(OPTION_FIELDS[n].default, tuple) and isinstance(v, str):
+            given[n] = tuple(x.strip() for x in v.split(",") if x.strip())
+    if "shaders" in given:
+        given["shaders"] = tuple(f.strip() for f in given["shaders"].split(",") if f.strip())
     return presets.resolve(preset or "default", given)

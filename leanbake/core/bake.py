@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from leanbake.core import inputs, maths, precision
+from leanbake import shaders as shaders_mod
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
 from leanbake.errors import BadInput, LeanbakeError, OutputError
 from leanbake.fileio import OutputSet, base_name_problem, ensure_dir, sha256_file
@@ -213,6 +214,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         **({"shininess": shading} if shading is not None else {}),
     }
+    shaders_mod.stage(out, outdir, doc, options.shaders)
     manifest.stage(out, manifest_path(outdir, name), doc)
     progress.step(f"{name}: done")
     return doc

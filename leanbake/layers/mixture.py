@@ -33,6 +33,7 @@ import numpy as np
 from leanbake.core import bake as bake_mod
 from leanbake.formats import manifest
 from leanbake.core import maths, precision
+from leanbake import shaders as shaders_mod
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet, base_name_problem, ensure_dir, sha256_file
@@ -367,6 +368,8 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             "recombine": RECOMBINE,
             "approximation": approx,
         })
+        layer_docs = [manifest.load(ll.manifest_path) for ll in loaded] if options.shaders else None
+        shaders_mod.stage(out, outdir, doc, options.shaders, layers=layer_docs)
         manifest.stage(out, path, doc)
     progress.step(f"{name}: done")
     return doc
@@ -429,6 +432,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
             "textures": written.records,
             "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         })
+        shaders_mod.stage(out, outdir, doc, options.shaders)
         manifest.stage(out, path, doc)
     progress.step(f"{name}: done")
     return doc

@@ -89,7 +89,8 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
         except BadInput:
             continue
         base = PurePath(m).parent
-        files |= {(base / t["path"]).as_posix() for t in doc["textures"] if (outdir / base / t["path"]).is_file()}
+        files |= {(base / t["path"]).as_posix() for t in [*doc["textures"], *doc.get("shaders", [])]
+                  if (outdir / base / t["path"]).is_file()}
     if old:
         files |= {f for o in old["outputs"] for f in o["files"] if (outdir / f).is_file()}
     return sorted(files - planned)

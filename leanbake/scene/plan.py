@@ -30,6 +30,7 @@ from leanbake.formats import manifest
 from leanbake.options import BakeOptions
 from leanbake.core import precision
 from leanbake.formats import registry
+from leanbake import shaders as shaders_mod
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
 from leanbake.scene.scene_manifest import load_scene_manifest
@@ -67,7 +68,11 @@ class Job:
 
     def files(self) -> list[str]:
         """Every file this job writes, relative to OUTDIR, manifest last."""
-        return [f"{self.name}.{r}.{c}" for c in self.options.formats for r in self.roles] + [self.manifest]
+        folder, _, base = self.name.rpartition("/")
+        shader_files = [f"{folder}/{f}" if folder else f for lang in self.options.shaders
+                        for f in shaders_mod.file_names(base, lang)]
+        return ([f"{self.name}.{r}.{c}" for c in self.options.formats for r in self.roles] + shader_files
+                + [self.manifest])
 
     def record(self) -> dict:
         return {"id": self.id, "target": self.target, "material": self.material, "kind": self.kind,

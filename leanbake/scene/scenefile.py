@@ -38,6 +38,7 @@ from leanbake.core import bake as bake_mod
 from leanbake.scene import presets
 from leanbake.core import precision
 from leanbake.formats import registry
+from leanbake import shaders as shaders_mod
 from leanbake.options import DEFAULTS, LAYER_FIELDS, OPTION_FIELDS, SOURCE_FIELDS, BakeOptions, choices_text
 from leanbake.errors import BadInput
 from leanbake.fileio import open_regular, require_regular_file, sha256_file
@@ -48,7 +49,8 @@ DEFAULT_TOLERANCE = 0.01
 _NUMBER = (int, float)
 #: table -> key -> (python types, description for errors)
 SCENE_KEYS = {"name": (str, "a string"), "targets": (list, "a list of target names"),
-              "tolerance": (_NUMBER, "a number"), "shininess": (_NUMBER, "a number")}
+              "tolerance": (_NUMBER, "a number"), "shininess": (_NUMBER, "a number"),
+              "shaders": (list, "a list of shading languages")}
 MATERIAL_KEYS = {"layers": (list, "a list of layer tables"), "weights": (list, "a list of numbers"),
                  "runtime_weights": (bool, "true or false"), "relative_motion": (bool, "true or false"),
                  "output": (str, "a relative path"), "tolerance": (_NUMBER, "a number"),
@@ -389,6 +391,12 @@ def load(path) -> Scene:
     if not targets_spec:
         raise ck.error(("scene", "targets"), "needs at least one target")
     targets = tuple(_target(ck, ("scene", "targets"), s, base_dir) for s in targets_spec)
+    if "shaders" in head:  # the scene's shading languages replace the targets' (presets') own
+        try:
+            langs = shaders_mod.parse_languages([str(x) for x in head["shaders"]])
+        except BadInput as e:
+            raise ck.error(("scene", "shaders"), str(e)) from None
+        targets = tuple(Target(t.name, t.spec, t.options.replace(shaders=langs)) for t in targets)
     tnames = [t.name for t in targets]
     if len(set(tnames)) != len(tnames):
         raise ck.error(("scene", "targets"), f"a target is listed twice: {tnames}")

@@ -29,7 +29,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from leanbake import __version__, manifest as manifest_mod
+from leanbake import __version__
+from leanbake.formats import manifest as manifest_mod
 from leanbake.errors import BadInput
 from leanbake.shaders.codegen import literal, translate
 from leanbake.shaders.lobe import LOBE
@@ -285,7 +286,7 @@ def godot_material(manifest: dict, include_path: str, *, container: str | None =
         f'#include "{include_path}"',
         "",
         *uniforms, *weights,
-        "uniform vec3 albedo : source_color = vec3(0.5);",
+        "uniform vec3 albedo = vec3(0.5);",
         "uniform float shininess = 1000.0;",
         "uniform float f0 = 0.04;",
         "",
@@ -389,3 +390,19 @@ def records(doc: dict, langs, *, container: str | None = None,
                          "sha256": hashlib.sha256(data).hexdigest()})
             files.append((fname, text))
     return recs, files
+
+
+def stage(out, outdir, doc: dict, langs, *, layers: list[dict] | None = None) -> None:
+    """Stage the shader files of ``langs`` beside a bake's textures and list them in ``doc``.
+
+    ``out``: the bake's :class:`leanbake.fileio.OutputSet` (the files are
+    renamed into place with the textures and the manifest, or not at all);
+    ``doc``: the manifest being written, which gets its ``shaders`` records.
+    Nothing happens for no languages.
+    """
+    if not langs:
+        return
+    recs, files = records(doc, langs, layers=layers)
+    for fname, text in files:
+        out.write_text(Path(outdir) / fname, text)
+    doc["shaders"] = recs

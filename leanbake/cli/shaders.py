@@ -1,0 +1,60 @@
+"""`leanbake shader`: the shader include of one bake, for one shading language."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from leanbake import shaders
+from leanbake.cli.util import emit_json, json_option, user_errors
+from leanbake.errors import BadInput
+from leanbake.fileio import OutputSet
+
+
+@click.command()
+@click.argument("manifest_path", metavar="MANIFEST", type=click.Path(dir_okay=False))
+@click.option("--lang", required=True, metavar="LANG",
+              help=f"Shading language: {', '.join([*shaders.LANGUAGES, *shaders.ALIASES])}.")
+@click.option("--container", metavar="NAME",
+              help="Decode this container's textures (exr, dds, ...) [dds if the bake has it, else the other].")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Write to FILE (godot: the .gdshaderinc, and the ready .gdshader material beside it) "
+                   "[stdout].")
+@json_option
+@user_errors
+def shader(manifest_path, lang, container, output, as_json):
+    """Write the shader include of the bake described by MANIFEST (.lean.json or .mix.json).
+
+    The include samples and decodes that bake's textures (decode constants as
+    literals) and provides leanbake_moments, leanbake_ndf, leanbake_ndf_lod,
+    leanbake_specular and leanbake_specular_lod, with the same names and
+    arguments in every language (see docs/shaders.md).
+    """
+    lang = shaders.language(lang)
+    if not Path(manifest_path).is_file():
+        raise BadInput(f"{manifest_path}: no such file")
+    doc, layers = shaders.load_with_layers(manifest_path)
+    container = shaders.choose_container(doc, container)
+    shaders.texture_files(manifest_path, doc, container, layers)
+    text = shaders.generate(doc, lang, container=container, layers=layers)
+    written = []
+    if output is None:
+        click.echo(text, nl=False)
+    else:
+        out_path = Path(output)
+        with OutputSet() as out:
+            out.write_text(out_path, text)
+            written.append(str(out_path))
+            if lang == "godot":
+                material = out_path.with_suffix(".gdshader")
+                if material == out_path:
+                    raise BadInput(f"{output}: name the Godot include .gdshaderinc (the material is .gdshader)")
+                out.write_text(material, shaders.godot_material(doc, out_path.name, container=container,
+                                                                layers=layers))
+                written.append(str(material))
+    if as_json and output is not None:
+        emit_json({"ok": True, "lang": lang, "container": container, "files": written})
+
+
+COMMANDS: list = [shader]
