@@ -111,11 +111,13 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
 @click.option("--height", type=click.IntRange(16, 4096), default=200, show_default=True, help="Panel height.")
 @click.option("--supersample", type=click.IntRange(1, 64), default=8, show_default=True,
               help="Ground truth: n x n sub-samples per pixel.")
+@click.option("--gpu", is_flag=True,
+              help="Shade on the GPU (OpenGL on EGL) through the generated GLSL instead of numpy.")
 @bake_options
 @quiet_option
 @json_option
 @user_errors
-def preview(input_path, shininess, output, width, height, supersample, quiet, as_json, **kwargs):
+def preview(input_path, shininess, output, width, height, supersample, gpu, quiet, as_json, **kwargs):
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
     from leanbake.evaluation import evaluate
     from leanbake.evaluation import preview as preview_mod
@@ -127,9 +129,9 @@ def preview(input_path, shininess, output, width, height, supersample, quiet, as
     progress.step(f"reading {input_path}")
     src = bake_mod.load_source(input_path, options, ".")
     surface = evaluate.Surface(bake_mod.default_name(input_path), src.slopes.b)
-    progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}")
+    progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}{' on the GPU' if gpu else ''}")
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
-                                 supersample=supersample)
+                                 supersample=supersample, gpu=gpu)
     progress.finish()
     errs = ", ".join(f"{k} {v:.3f}" for k, v in result["rmse_vs_truth"].items())
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")

@@ -203,18 +203,25 @@ def write_png(path, rgb: np.ndarray) -> None:
 
 
 def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
-            supersample: int = 8) -> dict:
+            supersample: int = 8, gpu: bool = False) -> dict:
     """Render, compose and write the preview; returns a summary with panel errors.
+
+    ``gpu``: shade the panels on the GPU through the generated GLSL
+    (:mod:`leanbake.evaluation.preview_gpu`) instead of numpy.
 
     ``rmse_vs_truth``: per technique, the RMS radiance difference from the
     ground truth panel divided by the truth's RMS (linear, before tone mapping).
     """
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
-    images = render(surface, s, options, width, height, supersample)
+    if gpu:
+        from leanbake.evaluation import preview_gpu
+        images = preview_gpu.render(surface, s, options, width, height, supersample)
+    else:
+        images = render(surface, s, options, width, height, supersample)
     write_png(path, compose(images))
     truth = images["truth"]
     norm = float(np.sqrt(np.mean(truth ** 2))) or 1.0
     errs = {k: float(np.sqrt(np.mean((images[k] - truth) ** 2)) / norm) for k, _ in PANELS[:3]}
     return {"path": str(path), "shininess": s, "panel_width": width, "panel_height": height,
-            "rmse_vs_truth": errs}
+            "renderer": "gpu" if gpu else "numpy", "rmse_vs_truth": errs}

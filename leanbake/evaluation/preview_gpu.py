@@ -1,0 +1,209 @@
+"""``leanbake preview --gpu``: the preview's four panels shaded on the GPU with the generated GLSL.
+
+The scene is :mod:`leanbake.evaluation.preview`'s: the same camera rays, plane
+hits, per-pixel LOD (log2 of the longer screen-space derivative) and light.
+The CPU computes that geometry once, in float64, and hands it to the GPU per
+pixel as two RGBA32F textures (wrapped texture coordinates, LOD and a
+coverage flag; the view direction), so both renderers shade the very same
+points.  Everything after that runs on the GPU, through OpenGL on EGL (Mesa
+llvmpipe where there is no GPU):
+
+* the textures (EXR-half values, as :func:`~leanbake.evaluation.preview.render`
+  uses) are uploaded with every baked mip level, as RGBA16F, never regenerated,
+  and sampled with hardware trilinear filtering (``textureLod``) and repeat;
+* the LEAN panel calls ``leanbake_ndf_lod`` of the include that
+  :func:`leanbake.shaders.generate` writes for these textures;
+* the plain and Toksvig panels sample the normal chains and shade their lobes
+  with the include's ``leanbake_lobe_ndf``;
+* the ground truth renders every sub-sample of the n x n grid as its own pass
+  (bilinear level-0 slopes, a Beckmann lobe of variance 1/s), averaged.
+
+Radiance is ``D / (4 l.z v.z) * l.z`` (F = G = 1), as in the numpy preview.
+The GPU computes in float32 (and llvmpipe filters in full float), so the
+panels agree with the numpy preview to about 1e-3 of the display white (see
+``tests/test_preview_gpu.py`` for the measured figure).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from leanbake import shaders
+from leanbake.core import bake as bake_mod
+from leanbake.core.encoding import ENCODINGS, encode_levels
+from leanbake.errors import LeanbakeError
+from leanbake.evaluation import evaluate, preview
+
+
+class GpuUnavailable(LeanbakeError):
+    """No OpenGL device could be created (or the gpu extra is not installed)."""
+
+
+PANEL_CODES = {"plain": 0, "toksvig": 1, "lean": 2, "truth": 3}
+
+FRAGMENT = """
+uniform sampler2D geometry;
+uniform sampler2D view_dir;
+uniform sampler2D normals_plain;
+uniform sampler2D normals_toksvig;
+uniform sampler2D slopes0;
+uniform int panel;
+uniform vec3 light;
+uniform float s;
+out vec4 color;
+
+void main() {
+    ivec2 p = ivec2(gl_FragCoord.xy);
+    vec4 g = texelFetch(geometry, p, 0);
+    vec3 v = texelFetch(view_dir, p, 0).xyz;
+    vec3 l = normalize(light);
+    vec3 h = normalize(l + normalize(v));
+    float D = 0.0;
+    if (panel == 2) {
+        D = leanbake_ndf_lod(lean1, lean2, g.xy, g.z, h, s);
+    } else if (panel == 0) {
+        vec3 n = normalize(textureLod(normals_plain, g.xy, g.z).xyz);
+        D = leanbake_lobe_ndf(n.xy / max(n.z, 1.0e-30), mat2(0.0), h, s);
+    } else if (panel == 1) {
+        vec3 n = textureLod(normals_toksvig, g.xy, g.z).xyz;
+        float r = clamp(length(n), 1.0e-12, 1.0);
+        vec3 nn = n / r;
+        float var = (1.0 - r) / r;
+        D = leanbake_lobe_ndf(nn.xy / max(nn.z, 1.0e-30), mat2(var, 0.0, 0.0, var), h, s);
+    } else {
+        D = leanbake_lobe_ndf(textureLod(slopes0, g.xy, 0.0).xy, mat2(0.0), h, s);
+    }
+    float radiance = 0.0;
+    if (g.w > 0.5 && l.z > 0.0 && v.z > 0.0) {
+        radiance = D / (4.0 * normalize(v).z);
+    }
+    color = vec4(radiance, 0.0, 0.0, 1.0);
+}
+"""
+
+VERTEX = """#version 330 core
+const vec2 corners[3] = vec2[3](vec2(-1.0, -1.0), vec2(3.0, -1.0), vec2(-1.0, 3.0));
+void main() { gl_Position = vec4(corners[gl_VertexID], 0.0, 1.0); }
+"""
+
+
+def context():
+    """A headless OpenGL 3.3 context on EGL, with PyOpenGL bound to it; GpuUnavailable if none."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    try:
+        import moderngl
+        from OpenGL import GL  # noqa: F401
+    except ImportError as e:
+        raise GpuUnavailable(f"--gpu needs the gpu extra (pip install 'leanbake[gpu]'): {e}") from None
+    try:
+        return moderngl.create_standalone_context(backend="egl", require=330)
+    except Exception as e:
+        raise GpuUnavailable(f"--gpu: no EGL OpenGL device: {' '.join(str(e).split())}") from None
+
+
+GL_FORMATS = {"<f2": ("GL_RGBA16F", "GL_HALF_FLOAT"), "<f4": ("GL_RGBA32F", "GL_FLOAT")}
+
+
+def upload(levels: list[np.ndarray], *, mipmapped: bool = True, nearest: bool = False) -> int:
+    """A GL texture of (h, w, 4) float16/float32 ``levels``, each its own mip level (none generated)."""
+    from OpenGL import GL
+    ifmt, typ = (getattr(GL, n) for n in GL_FORMATS[levels[0].dtype.str])
+    tex = int(GL.glGenTextures(1))
+    GL.glBindTexture(GL.GL_TEXTURE_2D, tex)
+    GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+    for k, lv in enumerate(levels):
+        h, w = lv.shape[:2]
+        GL.glTexImage2D(GL.GL_TEXTURE_2D, k, ifmt, w, h, 0, GL.GL_RGBA, typ, np.ascontiguousarray(lv))
+    GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_BASE_LEVEL, 0)
+    GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAX_LEVEL, len(levels) - 1)
+    minf = GL.GL_NEAREST if nearest else (GL.GL_LINEAR_MIPMAP_LINEAR if mipmapped else GL.GL_LINEAR)
+    GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, minf)
+    GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST if nearest else GL.GL_LINEAR)
+    for wrap in (GL.GL_TEXTURE_WRAP_S, GL.GL_TEXTURE_WRAP_T):
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, wrap, GL.GL_REPEAT)
+    return tex
+
+
+def _half_chain(levels: list[np.ndarray]):
+    """The EXR-half storage of a float64 chain (what the numpy preview decodes)."""
+    return encode_levels(levels, ENCODINGS["half"], keep_decoded=False)
+
+
+def lean_manifest(name: str, coded: dict, options) -> dict:
+    """The manifest facts :func:`leanbake.shaders.generate` needs, for in-memory half LEAN textures."""
+    textures = [{"role": role, "container": "memory", "encoding": "half",
+                 "channels": [{"semantic": sem, "scale": float(coded[role].scale[k]),
+                               "offset": float(coded[role].offset[k])}
+                              for k, sem in enumerate(bake_mod.LEAN_LAYOUT[role])]}
+                for role in ("lean1", "lean2")]
+    return {"name": name, "kind": "lean", "conventions": options.conventions(), "textures": textures}
+
+
+def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
+           supersample: int = 8) -> dict[str, np.ndarray]:
+    """Linear radiance images (height, width) per panel, as :func:`preview.render` returns, from the GPU."""
+    from OpenGL import GL
+    ctx = context()
+    opt = options.replace(bake_roughness=None)
+    textures = {}
+    coded = {role: _half_chain(levels) for role, levels in evaluate.BY_NAME["lean"].bake(surface, opt).items()}
+    for role, c in coded.items():
+        textures[role] = upload(c.stored)
+    for key in ("plain", "toksvig"):
+        (chain,) = evaluate.BY_NAME[key].bake(surface, opt).values()
+        textures[f"normals_{key}"] = upload(_half_chain(chain).stored)
+    b = surface.b.astype(np.float32)
+    textures["slopes0"] = upload([np.concatenate([b, np.zeros_like(b)], axis=-1)], mipmapped=False)
+    include = shaders.generate(lean_manifest(surface.name, coded, opt), "glsl330")
+    prog = ctx.program(vertex_shader=VERTEX, fragment_shader="#version 330 core\nuniform sampler2D lean1;\n"
+                       "uniform sampler2D lean2;\n" + include + FRAGMENT)
+    target = ctx.texture((width, height), 4, dtype="f4")
+    fbo = ctx.framebuffer(color_attachments=[target])
+    vao = ctx.vertex_array(prog, [])
+    light = preview.light_direction(width, height)
+    prog["light"].value = tuple(float(x) for x in light)
+    prog["s"].value = float(s)
+
+    def draw(panel: str, jitter=(0.5, 0.5)) -> np.ndarray:
+        rays = preview.camera_rays(width, height, jitter)
+        col, row = preview.plane_hit(rays)
+        ground = np.isfinite(col)
+        if panel == "truth":  # level-0 slopes: no LOD
+            lod = np.zeros((height, width))
+        else:
+            lod = preview.level_of_detail(np.where(ground, col, 0.0), np.where(ground, row, 0.0))
+        w0, h0 = surface.size
+        geom = np.stack([np.where(ground, np.mod(col / w0, 1.0), 0.0), np.where(ground, np.mod(row / h0, 1.0), 0.0),
+                         np.where(ground, lod, 0.0), ground.astype(float)], axis=-1).astype(np.float32)
+        view = np.concatenate([-rays, np.zeros((height, width, 1))], axis=-1).astype(np.float32)
+        units = {"geometry": upload([geom], mipmapped=False, nearest=True),
+                 "view_dir": upload([view], mipmapped=False, nearest=True), **textures}
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        prog["panel"].value = PANEL_CODES[panel]
+        for unit, (name, tex) in enumerate(units.items()):
+            if name in prog:
+                prog[name].value = unit
+            GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
+            GL.glBindTexture(GL.GL_TEXTURE_2D, tex)
+        vao.render(vertices=3)
+        out = np.frombuffer(fbo.read(components=4, dtype="f4"), np.float32).reshape(height, width, 4)[..., 0]
+        GL.glDeleteTextures(2, [units["geometry"], units["view_dir"]])
+        return out.astype(np.float64), ground
+
+    images = {}
+    for key in ("plain", "toksvig", "lean"):
+        images[key], images["ground"] = draw(key)
+    n = max(1, supersample)
+    acc = np.zeros((height, width))
+    for a in range(n):
+        for c in range(n):
+            acc += draw("truth", ((a + 0.5) / n, (c + 0.5) / n))[0]
+    images["truth"] = acc / (n * n)
+    GL.glDeleteTextures(len(textures), list(textures.values()))
+    for r in (vao, fbo, target, prog):
+        r.release()
+    ctx.release()
+    return images
