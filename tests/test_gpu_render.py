@@ -29,13 +29,15 @@ from leanbake import shaders
 from leanbake.core import bake as bake_mod
 from leanbake.core.bake import BakeOptions
 from leanbake.evaluation import shading
+from leanbake.formats import manifest, registry
 from leanbake.layers import mixture as layers_mod
 
 pytestmark = pytest.mark.gpu
 
-#: (container, option changes) for every encoding the code offers.
-ENCODINGS = ([(f"dds-{name}", {"formats": ("dds",), "dds_format": name}) for name in bake_mod.DDS_FORMATS]
-             + [(f"exr-{t}", {"formats": ("exr",), "exr_type": t}) for t in bake_mod.EXR_TYPES])
+#: (pixel-format key, option changes) for every EXR and DDS pixel format the registry offers
+#: (read back here by leanref's own readers: OpenImageIO for EXR, offsets for DDS).
+ENCODINGS = [(pf.key, {"formats": (pf.container,), registry.CONTAINERS[pf.container].option: pf.name})
+             for pf in registry.PIXEL_FORMATS if pf.container in ("exr", "dds")]
 TOLERANCE = 1e-3
 SCENES = ("quad", "plane")
 N = 64
@@ -126,7 +128,7 @@ def _container(doc):
 @pytest.mark.parametrize("encoding", [e for e, _ in ENCODINGS])
 def test_gl_uploads_every_baked_level_as_stored(bakes, gl, encoding):
     # the GPU holds each baked level exactly as the file stores it (custom mips, nothing regenerated)
-    doc = shaders.manifest_mod.load(bakes[encoding])
+    doc = manifest.load(bakes[encoding])
     for role in ("lean1", "lean2"):
         tex, levels = _stored(bakes[encoding], doc, role)
         handle = gpu.gl_upload(levels, tex["encoding"])
@@ -141,7 +143,7 @@ def test_gl_uploads_every_baked_level_as_stored(bakes, gl, encoding):
 @pytest.mark.parametrize("encoding", [e for e, _ in ENCODINGS])
 def test_glsl_matches_numpy_reference(bakes, gl, encoding, scene):
     path = bakes[encoding]
-    doc = shaders.manifest_mod.load(path)
+    doc = manifest.load(path)
     textures = {}
     for role in ("lean1", "lean2"):
         tex, levels = _stored(path, doc, role)
@@ -156,7 +158,7 @@ def test_glsl_matches_numpy_reference(bakes, gl, encoding, scene):
 @pytest.mark.parametrize("encoding", [e for e, _ in ENCODINGS])
 def test_wgsl_matches_numpy_reference(bakes, device, encoding, scene):
     path = bakes[encoding]
-    doc = shaders.manifest_mod.load(path)
+    doc = manifest.load(path)
     textures = []
     for role in ("lean1", "lean2"):
         tex, levels = _stored(path, doc, role)
@@ -205,7 +207,7 @@ def test_mixture_shader_matches_combined_bake(layered, gl, weights, scene):
     textures = {}
     for letter, lk in zip("fg", doc["layers"]):
         lp = mix_path.parent / lk["manifest"]["path"]
-        textures.update(_uploads(lp, shaders.manifest_mod.load(lp), f"{letter}_"))
+        textures.update(_uploads(lp, manifest.load(lp), f"{letter}_"))
     textures.update(_uploads(mix_path, doc))
     tex0 = doc["textures"][0]
     size, n = (tex0["width"], tex0["height"]), tex0["levels"]
@@ -213,7 +215,7 @@ def test_mixture_shader_matches_combined_bake(layered, gl, weights, scene):
     vs, fs = gpu.glsl_harness(shaders.generate(doc, "glsl330", layers=layer_docs), samplers, weights, scene, size, n)
     m0, m1 = gpu.gl_render(gl, vs, fs, {k: textures[k] for k in samplers})
     cpath = combined[weights]
-    cdoc = shaders.manifest_mod.load(cpath)
+    cdoc = manifest.load(cpath)
     vs, fs = gpu.glsl_harness(shaders.generate(cdoc, "glsl330"), ["lean1", "lean2"], None, scene, size, n)
     c0, c1 = gpu.gl_render(gl, vs, fs, _uploads(cpath, cdoc))
     np.testing.assert_array_equal(m0[..., 1:], c0[..., 1:])  # the same pixels, uv, lod and h
@@ -279,7 +281,7 @@ void main() {{
 
 
 def test_lobe_is_finite_and_matches_reference_in_float32(bakes, gl):
-    doc = shaders.manifest_mod.load(bakes["exr-half"])
+    doc = manifest.load(bakes["exr-half"])
     vs, _ = gpu.glsl_harness("", [], None, "quad", (1, 1), 1)
     fs = LOBE_FS.format(include=shaders.generate(doc, "glsl330"))
     o0, o1 = gpu.gl_render(gl, vs, fs, {})

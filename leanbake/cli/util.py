@@ -126,7 +126,7 @@ def option_help(name: str) -> str:
     """A bake option's help text with its default in brackets."""
     f = OPTION_FIELDS[name]
     default = f.default
-    shown = ",".join(default) if isinstance(default, tuple) else ("none" if default is None else f"{default:g}"
+    shown = (",".join(default) or "none") if isinstance(default, tuple) else ("none" if default is None else f"{default:g}"
                                                                   if isinstance(default, float) else default)
     return f"{f.metadata['help']} [{shown}]"
 
@@ -155,6 +155,4 @@ def resolve_options(kwargs: dict) -> tuple[BakeOptions, dict]:
     for n, v in list(given.items()):  # list options (formats, shaders) are comma-separated on the command line
         if isinstance(OPTION_FIELDS[n].default, tuple) and isinstance(v, str):
             given[n] = tuple(x.strip() for x in v.split(",") if x.strip())
-    if "shaders" in given:
-        given["shaders"] = tuple(f.strip() for f in given["shaders"].split(",") if f.strip())
     return presets.resolve(preset or "default", given)
