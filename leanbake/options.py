@@ -121,7 +121,10 @@ class BakeOptions:
         """JSON form, for manifests and build hashes."""
         d = dataclasses.asdict(self)
         d["formats"] = list(self.formats)
-        d["shaders"] = list(self.shaders)
+        if self.shaders:  # only when asked for: a bake without shaders keeps its bytes and build key
+            d["shaders"] = list(self.shaders)
+        else:
+            del d["shaders"]
         d["nz_min"] = maths.NZ_MIN
         return d
 
