@@ -21,6 +21,7 @@ name                   what it is
 ``read_manifest``      read and validate a manifest
 ``decode_texture``     a manifest's texture decoded to float64 levels
 ``describe_file``      header facts of an EXR, DDS or manifest
+``generate_shader``    a bake's shader include (GLSL, HLSL, WGSL, Godot)
 ``CONTAINERS``         the registry of containers
 ``PIXEL_FORMATS``      the registry of pixel formats
 ``DEFAULT_SHININESS``  the Blinn-Phong exponent assumed when none is given
@@ -47,6 +48,7 @@ _API = {
     "read_manifest": ("leanbake.formats.manifest", "load"),
     "decode_texture": ("leanbake.formats.manifest", "decode_texture"),
     "describe_file": ("leanbake.formats.info", "describe_file"),
+    "generate_shader": ("leanbake.shaders", "generate"),
     "CONTAINERS": ("leanbake.formats.registry", "CONTAINERS"),
     "PIXEL_FORMATS": ("leanbake.formats.registry", "PIXEL_FORMATS"),
     "DEFAULT_SHININESS": ("leanbake.core.precision", "DEFAULT_SHININESS"),
