@@ -313,3 +313,24 @@ def test_preset_and_scene_key_shaders(tmp_path):
     assert "dds/h.leanbake.wgsl" in index["outputs"][0]["files"]
     p = run_cli("build", scene, "-o", tmp_path / "build", "-q", "--json")  # incremental: nothing rebuilt
     assert p.returncode == 0, p.stderr
+
+
+def test_check_verifies_the_shaders(tmp_path):
+    src = height_png(tmp_path / "h.png", _height(5))
+    run_cli("bake", src, "-o", tmp_path / "o", "--shaders", "glsl,godot", "-q", check=True)
+    p = run_cli("check", tmp_path / "o")
+    assert p.returncode == 0, p.stdout + p.stderr
+    inc = tmp_path / "o" / "h.leanbake.glsl"
+    inc.write_text(inc.read_text().replace("leanbake_ndf", "other_ndf"))
+    (tmp_path / "o" / "h.leanbake.gdshader").unlink()
+    p = run_cli("check", tmp_path / "o")
+    assert p.returncode != 0
+    assert "h.leanbake.glsl: hash" in p.stdout + p.stderr and "shader h.leanbake.gdshader not found" in p.stdout + p.stderr
+    # a shader whose recorded sha256 matches but whose text is not what the manifest generates
+    mpath = tmp_path / "o" / "h.lean.json"
+    doc = json.loads(mpath.read_text())
+    rec = next(r for r in doc["shaders"] if r["path"] == "h.leanbake.glsl")
+    rec["sha256"] = hashlib.sha256(inc.read_bytes()).hexdigest()
+    mpath.write_text(json.dumps(doc))
+    p = run_cli("check", tmp_path / "o")
+    assert "h.leanbake.glsl: stale" in p.stdout + p.stderr, p.stdout + p.stderr

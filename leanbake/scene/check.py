@@ -7,10 +7,11 @@ directory (and the scene manifest there), and returns one
 ======================= ======================================================
 category                meaning
 ======================= ======================================================
-``missing``             a manifest, texture or linked layer file is absent
+``missing``             a manifest, texture, shader or linked layer file is absent
 ``hash``                a file's sha256 differs from the one recorded
 ``unreadable``          a manifest or texture cannot be parsed
-``stale``               a source changed (or vanished) since the bake
+``stale``               a source changed (or vanished) since the bake, or a shader
+                        is not what this leanbake generates for its manifest
 ``levels``              a mip level is missing, extra or of the wrong size
 ``invalid``             a texel decodes to NaN or Inf
 ``psd``                 Sigma = M - B B^T is not positive semi-definite by more
@@ -37,6 +38,7 @@ from leanbake.formats import registry
 from leanbake.formats import manifest
 from leanbake.core import maths
 from leanbake import fileio
+from leanbake import shaders
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.fileio import sha256_file
 
@@ -192,6 +194,36 @@ def check_manifest(mpath, report: Report) -> None:
             _check_psd(mpath, doc, container, by_role, report.problems)
     if doc["kind"] == "mixture":
         _check_mixture(mpath, doc, report.problems)
+    _check_shaders(mpath, doc, report.problems)
+
+
+def _check_shaders(mpath: Path, doc: dict, out: list[Problem]) -> None:
+    """Each listed shader file: present, its sha256, and the text this leanbake generates for the manifest."""
+    recs = doc.get("shaders", [])
+    if not recs:
+        return
+    try:
+        _, layer_docs = shaders.load_with_layers(mpath)
+    except BadInput as e:
+        out.append(Problem(str(mpath), "unreadable", f"cannot regenerate the shaders: {e}"))
+        return
+    for rec in recs:
+        path = mpath.parent / rec["path"]
+        if not path.is_file():
+            out.append(Problem(str(mpath), "missing", f"shader {rec['path']} not found"))
+            continue
+        if sha256_file(path) != rec["sha256"]:
+            out.append(Problem(str(path), "hash", "sha256 differs from the manifest (edited after the bake)"))
+            continue
+        try:
+            expected = dict(shaders.sources(doc, rec["lang"], container=rec.get("container"), layers=layer_docs))
+        except BadInput as e:
+            out.append(Problem(str(path), "unreadable", f"cannot regenerate the shader: {e}"))
+            continue
+        if expected.get(Path(rec["path"]).name) != path.read_text(encoding="utf-8"):
+            out.append(Problem(str(path), "stale", "differs from what this leanbake generates for the manifest "
+                                                    "(another version or other decode constants); "
+                                                    "regenerate it with `leanbake shader`"))
 
 
 def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:

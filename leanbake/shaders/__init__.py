@@ -316,8 +316,9 @@ def godot_material(manifest: dict, include_path: str, *, container: str | None =
         "    mat2 Sigma = mat2(vec2(lean_Sigma.x, lean_Sigma.y), vec2(lean_Sigma.y, lean_Sigma.z));",
         "    float spec = leanbake_lobe_specular(lean_B, Sigma, l, v, shininess, f0);",
         "    float nl = max(l.z, 0.0);",
+        "    // Godot 4's LIGHT_COLOR is the light's colour times energy times PI",
         "    DIFFUSE_LIGHT += albedo * nl * ATTENUATION * LIGHT_COLOR / PI;",
-        "    SPECULAR_LIGHT += spec * nl * ATTENUATION * LIGHT_COLOR;",
+        "    SPECULAR_LIGHT += spec * nl * ATTENUATION * LIGHT_COLOR / PI;",
         "}",
         ""])
 
