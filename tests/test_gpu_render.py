@@ -18,8 +18,6 @@ these tolerances assume a software rasterizer).  The quantization of the
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 

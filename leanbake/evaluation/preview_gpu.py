@@ -143,7 +143,29 @@ def lean_manifest(name: str, coded: dict, options) -> dict:
 
 def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
            supersample: int = 8) -> dict[str, np.ndarray]:
-    """Linear radiance images (height, width) per panel, as :func:`preview.render` returns, from the GPU."""
+    """The preview's panels, shaded on the GPU.
+
+    Parameters
+    ----------
+    surface : leanbake.evaluation.evaluate.Surface
+        What is shaded (level-0 slopes).
+    s : float
+        Blinn-Phong exponent.
+    options : leanbake.options.BakeOptions
+        The bake options of the panels' textures (baked roughness is ignored).
+    width, height : int
+        Panel size in pixels.
+    supersample : int
+        The ground truth's n x n sub-samples per pixel.
+
+    Returns
+    -------
+    dict
+        As :func:`leanbake.evaluation.preview.render`: ``plain``, ``toksvig``,
+        ``lean``, ``truth`` -> (height, width) float64 radiance per unit
+        irradiance, ``ground`` -> (height, width) bool. GpuUnavailable (one
+        line) without an EGL device or the gpu extra.
+    """
     from OpenGL import GL
     ctx = context()
     opt = options.replace(bake_roughness=None)

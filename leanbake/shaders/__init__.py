@@ -52,7 +52,18 @@ MIX_SEMANTICS = ("C.xx", "C.yy", "C.xy", "C.yx")
 
 
 def language(name: str) -> str:
-    """The canonical name of shading language ``name`` (``glsl`` is ``glsl330``), or BadInput."""
+    """The canonical name of a shading language.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`LANGUAGES` or :data:`ALIASES` (``glsl`` is ``glsl330``), any case.
+
+    Returns
+    -------
+    str
+        The key of :data:`LANGUAGES`; BadInput (one line) for an unknown language.
+    """
     lang = ALIASES.get(str(name).strip().lower(), str(name).strip().lower())
     if lang not in LANGUAGES:
         raise BadInput(f"unknown shader language {name!r}; expected one of "
@@ -69,8 +80,18 @@ def parse_languages(text) -> tuple[str, ...]:
 def choose_container(doc: dict, container: str | None = None) -> str:
     """The container whose textures a shader for ``doc`` decodes.
 
-    ``container`` if given (it must be in the manifest), else the first of
-    :data:`CONTAINER_PREFERENCE` that the manifest has.
+    Parameters
+    ----------
+    doc : dict
+        A manifest.
+    container : str, optional
+        The container asked for; it must be in the manifest.
+
+    Returns
+    -------
+    str
+        ``container``, else the first of :data:`CONTAINER_PREFERENCE` that the
+        manifest has (else its first texture's).
     """
     have = list(dict.fromkeys(t["container"] for t in doc["textures"]))
     if container is not None:
@@ -115,7 +136,6 @@ class _Plan:
     def __init__(self, doc: dict, container: str, layer_docs: list[dict] | None):
         self.kind = doc["kind"]
         self.constants: list[str] = []
-        decode: list[str] = []
         if self.kind in ("lean", "combined"):
             tex = _textures(doc, container)
             roles = [r for r in ("lean1", "lean2") if r in tex]
@@ -266,10 +286,28 @@ def godot_material(manifest: dict, include_path: str, *, container: str | None =
                    layers: list[dict] | None = None) -> str:
     """A ready Godot 4 spatial ``.gdshader`` that shades the bake through its ``.gdshaderinc``.
 
-    ``include_path``: how the material names the include, e.g.
-    ``res://textures/rock.leanbake.gdshaderinc``.  The LEAN moments are
-    sampled once in ``fragment()`` (implicit-LOD filtering needs the
-    fragment's derivatives) and the lobe is shaded per light in ``light()``.
+    The LEAN moments are sampled once in ``fragment()`` (implicit-LOD
+    filtering needs the fragment's derivatives) and passed to ``light()``,
+    which shades each light with ``leanbake_lobe_specular`` in the tangent
+    frame (``TANGENT``, ``BINORMAL``, ``NORMAL``: Godot's frame is +Y).
+
+    Parameters
+    ----------
+    manifest : dict
+        The bake's manifest (lean, combined or mixture).
+    include_path : str
+        How the material names the include, e.g. ``rock.leanbake.gdshaderinc``
+        (beside it) or ``res://textures/rock.leanbake.gdshaderinc``.
+    container, layers
+        As for :func:`generate`.
+
+    Returns
+    -------
+    str
+        The ``.gdshader`` text: uniforms ``lean1``/``lean2`` (or the mixture's
+        five textures and ``t``, ``u``) with ``hint_default_black,
+        filter_linear_mipmap_anisotropic, repeat_enable``, and ``albedo``,
+        ``shininess``, ``f0``.
     """
     container = choose_container(manifest, container)
     plan = _Plan(manifest, container, layers)
@@ -324,10 +362,19 @@ def godot_material(manifest: dict, include_path: str, *, container: str | None =
 
 
 def load_with_layers(path) -> tuple[dict, list[dict] | None]:
-    """A manifest and, for a mixture, the manifests of its two layers (resolved beside it).
+    """A manifest and, for a mixture, the manifests of its two layers.
 
-    Every path is read from the manifest, so each is checked to stay a
-    regular file; a missing layer manifest is BadInput.
+    Parameters
+    ----------
+    path : str or Path
+        A ``.lean.json`` or ``.mix.json`` manifest.
+
+    Returns
+    -------
+    (dict, list of dict or None)
+        The validated manifest and, for a mixture, its layers' manifests (found by
+        the relative paths it links, which must be regular files), else None.
+        BadInput for anything missing or invalid.
     """
     doc = manifest_mod.load(path)
     if doc["kind"] != "mixture":
@@ -396,10 +443,20 @@ def records(doc: dict, langs, *, container: str | None = None,
 def stage(out, outdir, doc: dict, langs, *, layers: list[dict] | None = None) -> None:
     """Stage the shader files of ``langs`` beside a bake's textures and list them in ``doc``.
 
-    ``out``: the bake's :class:`leanbake.fileio.OutputSet` (the files are
-    renamed into place with the textures and the manifest, or not at all);
-    ``doc``: the manifest being written, which gets its ``shaders`` records.
-    Nothing happens for no languages.
+    Parameters
+    ----------
+    out : leanbake.fileio.OutputSet
+        The bake's output set: the shader files are renamed into place with
+        the textures and the manifest, or not at all.
+    outdir : str or Path
+        The manifest's directory.
+    doc : dict
+        The manifest being written; gets its ``shaders`` records
+        (``lang``, ``path``, ``sha256``, ``container``).
+    langs : iterable of str
+        Shading languages; nothing happens for none.
+    layers : list of dict, optional
+        For a mixture: its layers' manifests.
     """
     if not langs:
         return
