@@ -182,9 +182,35 @@ def glsl_harness(include: str, samplers: list[str], weights: tuple[float, float]
     fs = "\n".join([f"#version {version}{' core' if version == '330' else ''}", *decl, include, *io,
                     FRAGMENT_BODY_GLSL.format(
                         scene=1 if scene == "plane" else 0, w=_lit(base_size[0]), h=_lit(base_size[1]),
-                        lodspan=_lit(levels + 0.6), light=_vec(PLANE_LIGHT if scene == "plane" else LIGHT), args=args, s=_lit(SHININESS), f0=_lit(F0),
-                        cam=_vec(CAMERA), per=_lit(PLANE_UV_PER_UNIT))])
+                        lod=_quad_lod(scene, levels, "gl_FragCoord.xy"), uvscale=_lit(_uv_scale(scene)),
+                        light=_vec(PLANE_LIGHT if scene == "plane" else LIGHT), s=_lit(SHININESS), f0=_lit(F0),
+                        cam=_vec(CAMERA), per=_lit(PLANE_UV_PER_UNIT),
+                        ndf=_calls(scene, args)[0], spec=_calls(scene, args)[1])])
     return vs, fs
+
+
+#: The magnified scene: uv spans 2 * 0.2 of the texture over the framebuffer's width, so a
+#: 64-texel level 0 gives 0.16 texels per pixel: LOD < 0, magnification, level 0 bilinear.
+MAGNIFIED_UV_SCALE = 0.2
+
+
+def _uv_scale(scene: str) -> float:
+    return MAGNIFIED_UV_SCALE if scene == "magnified" else 1.37
+
+
+def _quad_lod(scene: str, levels: int, frag: str) -> str:
+    """The LOD expression of a quad: random fractional LODs, or -1 (a marker) when magnified."""
+    if scene == "magnified":
+        return "-1.0"
+    return f"-0.6 + {_lit(levels + 0.6)} * lb_hash({frag})"
+
+
+def _calls(scene: str, args: str) -> tuple[str, str]:
+    """The D and BRDF calls: implicit LOD (leanbake_ndf, leanbake_specular) when magnified, else _lod."""
+    s, f0 = _lit(SHININESS), _lit(F0)
+    if scene == "magnified":
+        return f"leanbake_ndf({args}, uv, h, {s})", f"leanbake_specular({args}, uv, l, v, {s}, {f0})"
+    return f"leanbake_ndf_lod({args}, uv, lod, h, {s})", f"leanbake_specular_lod({args}, uv, lod, l, v, {s}, {f0})"
 
 
 FRAGMENT_BODY_GLSL = """
@@ -204,15 +230,15 @@ void main() {{
         v = normalize(vec3({cam}) - p);
         h = normalize(l + v);
     }} else {{
-        uv = v_uv * 1.37 + vec2(0.113, 0.271);
-        lod = -0.6 + {lodspan} * lb_hash(gl_FragCoord.xy);
+        uv = v_uv * {uvscale} + vec2(0.113, 0.271);
+        lod = {lod};
         vec2 slope = 0.9 * (vec2(lb_hash(gl_FragCoord.yx + 3.1), lb_hash(gl_FragCoord.xy + 7.7)) - 0.5);
         h = normalize(vec3(slope, 1.0));
         if (lb_hash(gl_FragCoord.xy + 1.9) < 0.03) {{ h.z = -h.z; }}
         v = 2.0 * dot(l, h) * h - l;
     }}
-    o0 = vec4(leanbake_ndf_lod({args}, uv, lod, h, {s}), uv, lod);
-    o1 = vec4(h, leanbake_specular_lod({args}, uv, lod, l, v, {s}, {f0}));
+    o0 = vec4({ndf}, uv, lod);
+    o1 = vec4(h, {spec});
 }}
 """
 
@@ -263,16 +289,16 @@ fn fs_main(in: VOut) -> FOut {{
         v = normalize(vec3<f32>({_vec(CAMERA)}) - p);
         h = normalize(l + v);
     }} else {{
-        uv = in.uv * 1.37 + vec2<f32>(0.113, 0.271);
-        lod = -0.6 + {_lit(levels + 0.6)} * lb_hash(in.pos.xy);
+        uv = in.uv * {_lit(_uv_scale(scene))} + vec2<f32>(0.113, 0.271);
+        lod = {_quad_lod(scene, levels, "in.pos.xy")};
         let slope = 0.9 * (vec2<f32>(lb_hash(in.pos.yx + 3.1), lb_hash(in.pos.xy + 7.7)) - 0.5);
         h = normalize(vec3<f32>(slope, 1.0));
         if (lb_hash(in.pos.xy + 1.9) < 0.03) {{ h.z = -h.z; }}
         v = 2.0 * dot(l, h) * h - l;
     }}
     var o: FOut;
-    o.o0 = vec4<f32>(leanbake_ndf_lod({args}, uv, lod, h, {_lit(SHININESS)}), uv, lod);
-    o.o1 = vec4<f32>(h, leanbake_specular_lod({args}, uv, lod, l, v, {_lit(SHININESS)}, {_lit(F0)}));
+    o.o0 = vec4<f32>({_calls(scene, args)[0]}, uv, lod);
+    o.o1 = vec4<f32>(h, {_calls(scene, args)[1]});
     return o;
 }}
 """])

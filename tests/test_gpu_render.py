@@ -1,10 +1,12 @@
 """Generated shaders on real GPU pipelines: the baked files, as stored, through GL and Vulkan.
 
 Every encoding a bake offers is uploaded from its file with all its mip levels
-(never regenerated) and rendered two ways: a full-screen quad with random
-fractional LODs (including below 0 and above the last level) and a receding
-plane whose LOD comes from the screen-space derivatives.  Each pixel's D
-(leanbake_ndf_lod) and specular BRDF (leanbake_specular_lod) are compared
+(never regenerated) and rendered three ways: a full-screen quad with random
+fractional LODs (including below 0 and above the last level), a receding
+plane whose LOD comes from the screen-space derivatives (both through
+leanbake_ndf_lod and leanbake_specular_lod), and a magnified quad (0.16
+texels per pixel, so level 0, bilinear) through the implicit-LOD leanbake_ndf
+and leanbake_specular.  Each pixel's D and specular BRDF are compared
 with :mod:`leanbake.shading` evaluated on the same decoded textures, with the
 trilinear filtering written out in :mod:`gpu` (numpy, float64), at the very
 uv, lod and h the GPU used (read back as float32 with the result).
@@ -37,7 +39,7 @@ pytestmark = pytest.mark.gpu
 ENCODINGS = [(pf.key, {"formats": (pf.container,), registry.CONTAINERS[pf.container].option: pf.name})
              for pf in registry.PIXEL_FORMATS if pf.container in ("exr", "dds")]
 TOLERANCE = 1e-3
-SCENES = ("quad", "plane")
+SCENES = ("quad", "plane", "magnified")
 N = 64
 
 
