@@ -334,3 +334,21 @@ def test_check_verifies_the_shaders(tmp_path):
     mpath.write_text(json.dumps(doc))
     p = run_cli("check", tmp_path / "o")
     assert "h.leanbake.glsl: stale" in p.stdout + p.stderr, p.stdout + p.stderr
+
+
+def test_build_shaders_flag_replaces_the_scene_key(tmp_path):
+    height_png(tmp_path / "h.png", _height(6))
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[scene]\ntargets = ["exr"]\nshaders = ["glsl"]\n\n'
+                     '[materials.h]\nlayers = [{ source = "h.png", kind = "height" }]\n')
+    out = tmp_path / "build"
+    run_cli("build", scene, "-o", out, "--shaders", "hlsl", "-q", check=True)
+    doc = manifest.load(out / "exr" / "h.lean.json")
+    assert [r["path"] for r in doc["shaders"]] == ["h.leanbake.hlsl", "h.leanbake.ush"]
+    assert not (out / "exr" / "h.leanbake.glsl").exists()
+    p = run_cli("check", out, "--scene", scene, "--shaders", "hlsl")
+    assert p.returncode == 0, p.stdout + p.stderr
+    p = run_cli("check", out, "--scene", scene)  # the scene's own key plans other outputs
+    assert p.returncode == 1 and "plan" in p.stdout + p.stderr
+    p = run_cli("build", scene, "-o", out, "--shaders", "cobol", "-q")
+    assert p.returncode == 1 and len(p.stderr.strip().splitlines()) == 1 and "cobol" in p.stderr

@@ -18,15 +18,22 @@ from leanbake.cli.util import emit_json, json_option, lock_wait_message, quiet_o
 from leanbake.progress import Progress
 
 
+def _langs(text: str | None):
+    """``--shaders a,b`` as a tuple; None when the flag was not given."""
+    return None if text is None else tuple(x.strip() for x in text.split(",") if x.strip())
+
+
 @click.command()
 @click.argument("scene", type=click.Path(dir_okay=False))
 @click.option("-o", "--outdir", type=click.Path(file_okay=False),
               help="Also show which outputs in OUTDIR are up to date (and reuse its cached measurements).")
+@click.option("--shaders", metavar="LIST",
+              help="Shading languages for every output, replacing the scene's shaders key (see docs/shaders.md).")
 @json_option
 @user_errors
-def plan(scene, outdir, as_json):
+def plan(scene, outdir, shaders, as_json):
     """Print the bake plan of SCENE: every output and every left-out output, with reasons."""
-    p = plan_mod.make_plan(scene, outdir)
+    p = plan_mod.make_plan(scene, outdir, _langs(shaders))
     status = None
     if outdir is not None:
         from pathlib import Path
@@ -48,14 +55,16 @@ def plan(scene, outdir, as_json):
 @click.option("--prune", is_flag=True, help="Remove outputs the plan no longer contains.")
 @click.option("--no-wait", is_flag=True,
               help="When another leanbake process is writing OUTDIR, fail at once (exit 75) instead of waiting.")
+@click.option("--shaders", metavar="LIST",
+              help="Shading languages for every output, replacing the scene's shaders key (see docs/shaders.md).")
 @quiet_option
 @json_option
 @user_errors
-def build(scene, outdir, jobs, prune, no_wait, quiet, as_json):
+def build(scene, outdir, jobs, prune, no_wait, shaders, quiet, as_json):
     """Build SCENE into OUTDIR incrementally: only outputs whose sources, options or tool changed."""
     progress = Progress(quiet=quiet)
     res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress,
-                          wait=not no_wait, on_wait=lock_wait_message)
+                          wait=not no_wait, on_wait=lock_wait_message, shaders=_langs(shaders))
     if not res["built"]:
         progress.message(f"leanbake: nothing to do: all {len(res['up_to_date'])} outputs of scene "
                          f"{res['scene']} in {outdir} are up to date ({res['seconds']:.2f}s)")
@@ -75,11 +84,13 @@ def build(scene, outdir, jobs, prune, no_wait, quiet, as_json):
 @click.command()
 @click.argument("target", type=click.Path())
 @click.option("--scene", type=click.Path(dir_okay=False), help="Also check OUTDIR against this scene's plan.")
+@click.option("--shaders", metavar="LIST",
+              help="Shading languages with --scene: the ones `build --shaders` was given (see docs/shaders.md).")
 @json_option
 @user_errors
-def check(target, scene, as_json):
+def check(target, scene, shaders, as_json):
     """Check OUTDIR_OR_MANIFEST: hashes, readability, staleness, levels, NaN/Inf, PSD, mixtures, plan."""
-    report = check_mod.check(target, scene)
+    report = check_mod.check(target, scene, _langs(shaders))
     if as_json:
         emit_json(report.record())
     else:

@@ -97,7 +97,7 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
 
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
-          progress: Progress | None = None, wait: bool = True, on_wait=None) -> dict:
+          progress: Progress | None = None, wait: bool = True, on_wait=None, shaders=None) -> dict:
     """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds).
 
     Every build, whatever runs its jobs, goes through here: the scene is
@@ -124,6 +124,8 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         :class:`leanbake.fileio.LockBusy` (False).
     on_wait : callable(Path), optional
         Called once before waiting for the lock.
+    shaders : sequence of str, optional
+        Shading languages replacing the scene's ``shaders`` key (None: the scene's).
 
     Returns
     -------
@@ -131,7 +133,7 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         ``built`` (id, why), ``up_to_date``, ``prunable``, ``pruned``,
         ``left_out``, ``seconds``, ``jobs``, ``stale_temps_removed``.
     """
-    scene = scene_mod.load(scene_path)  # a bad scene fails before OUTDIR exists
+    scene = scene_mod.load(scene_path, shaders)  # a bad scene fails before OUTDIR exists
     with fileio.output_lock(outdir, wait=wait, on_wait=on_wait):
         removed = fileio.remove_stale_temps(outdir)
         try:

@@ -244,8 +244,8 @@ def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:
     return listed
 
 
-def _check_plan(scene_path, outdir: Path, found: set[str], report: Report) -> None:
-    p = plan_mod.make_plan(scene_path, outdir)  # reuses the measurements cached in the scene manifest
+def _check_plan(scene_path, outdir: Path, found: set[str], report: Report, shaders=None) -> None:
+    p = plan_mod.make_plan(scene_path, outdir, shaders)  # reuses the measurements cached in the scene manifest
     planned = {j.manifest: j for j in p.jobs}
     for m, job in planned.items():
         if m not in found:
@@ -266,8 +266,12 @@ def _check_temps(outdir: Path, report: Report) -> None:
                                                        "(`leanbake build` removes it)"))
 
 
-def check(path, scene=None) -> Report:
-    """Check a manifest file or an output directory (optionally against a scene file)."""
+def check(path, scene=None, shaders=None) -> Report:
+    """Check a manifest file or an output directory (optionally against a scene file).
+
+    ``shaders``: with ``scene``, the shading languages it was built with when they
+    replaced the scene's own (``build --shaders``).
+    """
     path = Path(path)
     report = Report([])
     if path.is_dir():
@@ -279,7 +283,7 @@ def check(path, scene=None) -> Report:
             check_manifest(path / m, report)
         _check_temps(path, report)
         if scene is not None:
-            _check_plan(scene, path, found, report)
+            _check_plan(scene, path, found, report, shaders)
         if not found and not listed and scene is None:
             raise BadInput(f"{path}: no leanbake manifests found")
         return report

@@ -231,7 +231,10 @@ def format_table(p: Plan, status: dict[str, str] | None = None) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
-def make_plan(scene_path, outdir=None) -> Plan:
-    """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest."""
+def make_plan(scene_path, outdir=None, shaders=None) -> Plan:
+    """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest.
+
+    ``shaders``: shading languages replacing the scene's own (see :func:`~leanbake.scene.scenefile.load`).
+    """
     old = load_scene_manifest(outdir) if outdir is not None else None
-    return plan(load_scene(scene_path), (old or {}).get("analysis"))
+    return plan(load_scene(scene_path, shaders), (old or {}).get("analysis"))

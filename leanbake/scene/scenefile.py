@@ -370,8 +370,12 @@ def toml_error(path: Path, text: str, e: tomllib.TOMLDecodeError) -> BadInput:
     return BadInput(f"{path}:{line}:{col}: invalid TOML: {msg[:m.start()] if m else msg}")
 
 
-def load(path) -> Scene:
-    """Read and validate a scene file; every error names the file and line where possible."""
+def load(path, shaders=None) -> Scene:
+    """Read and validate a scene file; every error names the file and line where possible.
+
+    ``shaders``: shading languages that replace the scene's ``shaders`` key
+    (``build --shaders``); None keeps the file's.
+    """
     path = Path(path)
     try:
         with open_regular(path, "scene file") as f:  # a FIFO or device is refused, never opened blocking
@@ -396,6 +400,9 @@ def load(path) -> Scene:
             langs = shaders_mod.parse_languages([str(x) for x in head["shaders"]])
         except BadInput as e:
             raise ck.error(("scene", "shaders"), str(e)) from None
+        targets = tuple(Target(t.name, t.spec, t.options.replace(shaders=langs)) for t in targets)
+    if shaders is not None:  # and the command line's replace both
+        langs = shaders_mod.parse_languages(shaders)
         targets = tuple(Target(t.name, t.spec, t.options.replace(shaders=langs)) for t in targets)
     tnames = [t.name for t in targets]
     if len(set(tnames)) != len(tnames):
