@@ -160,6 +160,26 @@ def ensure_dir(path) -> Path:
     return path
 
 
+#: Signals held back while files are created and recorded, or renamed into place.
+HELD_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+@contextlib.contextmanager
+def signals_held():
+    """Hold SIGINT and SIGTERM back (in the main thread; a no-op elsewhere) until the block ends.
+
+    An interrupt that arrives meanwhile takes effect right after the block.
+    """
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        if main:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
+
+
 def write_probe(path, size: int = 1 << 20) -> str | None:
     """Why writing to ``path`` fails, found by appending up to ``size`` bytes (then truncating back).
 
@@ -258,14 +278,15 @@ class OutputSet:
     def stage(self, target) -> str:
         target = Path(target)
         ensure_dir(target.parent)
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix,
-                                       dir=target.parent)
-        except OSError as e:
-            raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
-        fcntl.flock(fd, fcntl.LOCK_SH)
-        self._holds.append(fd)
-        self._staged.append((tmp, target))
+        with signals_held():  # an interrupt cannot fall between creating the file and recording it
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix,
+                                           dir=target.parent)
+            except OSError as e:
+                raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
+            self._staged.append((tmp, target))
+            self._holds.append(fd)
+            fcntl.flock(fd, fcntl.LOCK_SH)
         return tmp
 
     def target_of(self, tmp) -> Path | None:
@@ -294,11 +315,7 @@ class OutputSet:
         interruption cannot leave a mix of old and new outputs; it takes
         effect right after.
         """
-        held = {signal.SIGINT, signal.SIGTERM}
-        main = threading.current_thread() is threading.main_thread()
-        if main:
-            signal.pthread_sigmask(signal.SIG_BLOCK, held)
-        try:
+        with signals_held():
             for tmp, target in self._staged:
                 try:
                     os.chmod(tmp, 0o644)
@@ -307,18 +324,17 @@ class OutputSet:
                     raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
             self._staged.clear()
             self._release()
-        finally:
-            if main:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
 
     def abort(self) -> None:
-        for tmp, _ in self._staged:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-        self._staged.clear()
-        self._release()
+        """Remove every staged file (a second interrupt cannot cut this short)."""
+        with signals_held():
+            for tmp, _ in self._staged:
+                try:
+                    os.unlink(tmp)
+                except FileNotFoundError:
+                    pass
+            self._staged.clear()
+            self._release()
 
     def __enter__(self) -> "OutputSet":
         return self

@@ -28,16 +28,14 @@ import ctypes.util
 import os
 import signal
 import sys
-import threading
 from multiprocessing import get_context
 from multiprocessing.connection import wait as wait_ready
 
 from leanbake.errors import LeanbakeError
+from leanbake.fileio import HELD_SIGNALS, signals_held
 
 #: Seconds stopped workers get to remove their temporary files before they are killed.
 STOP_SECONDS = 10.0
-#: Signals the parent holds back while it starts or stops workers.
-HELD = {signal.SIGINT, signal.SIGTERM}
 PR_SET_PDEATHSIG = 1
 
 
@@ -68,7 +66,7 @@ def _worker_main(conn, parent_pid: int) -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
     set_parent_death_signal(signal.SIGTERM)
     # Started with SIGINT and SIGTERM blocked (see WorkerPool): deliver them now.
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
     try:
         if os.getppid() != parent_pid:  # the parent died before the death signal was set
             raise _Stopped
@@ -96,19 +94,6 @@ def _worker_main(conn, parent_pid: int) -> None:
         os._exit(130)
     except (BrokenPipeError, ConnectionResetError):
         os._exit(1)
-
-
-@contextlib.contextmanager
-def _signals_held():
-    """Hold SIGINT and SIGTERM back (main thread only); they take effect after the block."""
-    main = threading.current_thread() is threading.main_thread()
-    if main:
-        signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
-    try:
-        yield
-    finally:
-        if main:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD)
 
 
 def _death(exitcode: int | None) -> str:
@@ -147,7 +132,7 @@ class WorkerPool:
 
     def __enter__(self) -> "WorkerPool":
         ctx = get_context("spawn")
-        with _signals_held():  # workers start with them blocked, until their handlers are in place
+        with signals_held():  # workers start with them blocked, until their handlers are in place
             try:
                 for _ in range(self.size):
                     self.workers.append(_Worker(ctx, os.getpid()))
@@ -217,7 +202,7 @@ class WorkerPool:
 
     def _stop(self) -> None:
         """Stop every live worker: SIGTERM, wait, SIGKILL; cannot be interrupted."""
-        with _signals_held():
+        with signals_held():
             live = [w for w in self.workers if w.proc.is_alive()]
             for w in live:
                 with contextlib.suppress(OSError):
