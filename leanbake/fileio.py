@@ -304,9 +304,13 @@ class OutputSet:
         self._holds.clear()
 
     def write_text(self, target, text: str) -> None:
+        """Stage ``text`` (UTF-8) as ``target``; a failed write names ``target`` and the cause."""
         tmp = self.stage(target)
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
+        try:
+            with open(tmp, "w", encoding="utf-8", newline="\n") as f:
+                f.write(text)
+        except OSError as e:
+            raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
 
     def commit(self) -> None:
         """Rename every staged file into place, in the order staged.
