@@ -412,8 +412,9 @@ def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
     assert (out / fileio.LOCK_NAME).is_file() and cli("check", out).returncode == 0
 
 
-def test_output_lock_is_exclusive_and_reentrant_processes_wait(tmp_path):
-    """output_lock: a second holder in another process is refused with wait=False (LockBusy)."""
+def test_output_lock_is_exclusive_across_processes(tmp_path):
+    """output_lock: a second holder in another process is refused with wait=False (LockBusy,
+    exit code 75); once released, the lock can be taken again."""
     out = tmp_path / "o"
     with fileio.output_lock(out):
         p = subprocess.run([sys.executable, "-c", "import sys\nfrom leanbake import fileio\ntry:\n"
