@@ -12,6 +12,8 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,report,gpu]'
+	# The third-party KTX2 reader the tests cross-check against (npm ktx-parse).
+	if command -v npm >/dev/null; then npm install --silent --no-audit --no-fund --prefix $(VENV)/npm ktx-parse@2.0.0; fi
 	touch $@
 
 # Incremental: a second `make bake` rebuilds nothing and says so.

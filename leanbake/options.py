@@ -24,7 +24,7 @@ import numpy as np
 from leanbake.core import inputs, maths
 from leanbake.errors import BadInput
 from leanbake import shaders as shaders_mod
-from leanbake.formats import registry
+from leanbake.formats import engines, registry
 
 
 def option(default, help: str, *, choices=None, metavar: str | None = None, flag: str | None = None,
@@ -83,10 +83,14 @@ class BakeOptions:
     bake_roughness: float | None = option(None, "Add 1/S to M.xx and M.yy (none: add 1/s at shading time).",
                                           metavar="S")
     exr_type: str = option(registry.CONTAINERS["exr"].default_format, "EXR pixel type.",
-                           choices=tuple(registry.CONTAINERS["exr"].pixel_formats))
-    dds_format: str = option(registry.CONTAINERS["dds"].default_format, "DDS pixel format.",
-                             choices=tuple(registry.CONTAINERS["dds"].pixel_formats))
-    formats: tuple[str, ...] = option(tuple(registry.CONTAINERS), "Containers to write, comma-separated.",
+                           choices=registry.CONTAINERS["exr"].choices)
+    dds_format: str = option(registry.CONTAINERS["dds"].default_format,
+                             "DDS pixel format (auto: float16, or float32 when --shininess needs it).",
+                             choices=registry.CONTAINERS["dds"].choices)
+    ktx2_format: str = option(registry.CONTAINERS["ktx2"].default_format,
+                              "KTX2 pixel format (auto: float16, or float32 when --shininess needs it).",
+                              choices=registry.CONTAINERS["ktx2"].choices)
+    formats: tuple[str, ...] = option(registry.DEFAULT_FORMATS, "Containers to write, comma-separated.",
                                       choices=tuple(registry.CONTAINERS), metavar="LIST", flag="--format")
     max_clamped: float = option(0.01, f"Fail when a larger fraction of texels is clamped to "
                                       f"n.z = {maths.NZ_MIN:g}.", metavar="FRACTION")
@@ -94,6 +98,9 @@ class BakeOptions:
                                           "manifest, for these shading languages, comma-separated: "
                                           f"{', '.join([*shaders_mod.LANGUAGES, *shaders_mod.ALIASES])}.",
                                       metavar="LIST")
+    engine: str | None = option(None, "Engine the maps are for: the manifest records what its importer "
+                                      "stores (engine_precision) and --shininess is checked against it.",
+                                choices=engines.ENGINES)
 
     def __post_init__(self) -> None:
         # shading languages: canonical names (glsl -> glsl330), unknown ones refused
@@ -141,14 +148,27 @@ class BakeOptions:
             "baked_roughness": None if self.bake_roughness is None else 1.0 / self.bake_roughness,
         }
 
-    def pixel_formats(self) -> dict[str, registry.PixelFormat]:
-        """container name -> the registry's pixel format, for each container written."""
-        return {c: registry.pixel_format(c, getattr(self, registry.CONTAINERS[c].option))
+    def pixel_formats(self, wide: bool = False) -> dict[str, registry.PixelFormat]:
+        """container name -> the registry's pixel format, for each container written.
+
+        ``wide``: an option set to ``auto`` picks its wide format (float32), else its narrow one.
+        """
+        return {c: registry.CONTAINERS[c].resolve(getattr(self, registry.CONTAINERS[c].option), wide)
                 for c in self.formats}
 
-    def labels(self) -> list[str]:
+    def labels(self, wide: bool = False) -> list[str]:
         """The pixel-format labels (``EXR half``, ``DDS unorm16``) of the containers written."""
-        return [pf.label for pf in self.pixel_formats().values()]
+        return [pf.label for pf in self.pixel_formats(wide).values()]
+
+    def has_auto(self) -> bool:
+        """Whether a written container's pixel format is ``auto`` (chosen by the shininess)."""
+        return any(getattr(self, registry.CONTAINERS[c].option) == registry.AUTO for c in self.formats)
+
+    def resolved(self, wide: bool) -> "BakeOptions":
+        """These options with every ``auto`` made concrete (float32 if ``wide``, else float16)."""
+        return self.replace(**{c.option: c.resolve(registry.AUTO, wide).name
+                               for c in registry.CONTAINERS.values()
+                               if c.auto and getattr(self, c.option) == registry.AUTO})
 
 
 #: Option name -> its dataclass field, in declaration order.

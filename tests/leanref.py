@@ -4,8 +4,8 @@ out again from LEAN-NOTES and the format specs, without using leanbake's own cod
 * Slopes, moments and box mip levels are computed here with plain numpy
   (``np.roll`` / ``np.pad`` differences, box averages by upsampling).
 * Output files are read with other readers: OpenImageIO for every EXR level,
-  the OpenEXR bindings for EXR level 0, and ``struct``/numpy at the documented
-  DDS offsets.
+  the OpenEXR bindings for EXR level 0, ``struct``/numpy at the documented
+  DDS offsets, and tests/ktx2ref.py (from the KTX 2.0 spec) for KTX2.
 * :func:`decode_manifest` decodes a bake using nothing but its manifest.
 """
 
@@ -194,6 +194,17 @@ def read_dds_raw(path) -> tuple[dict, list[np.ndarray]]:
 # Decoding from the manifest alone
 # --------------------------------------------------------------------------
 
+def read_stored(path, container: str) -> list[np.ndarray]:
+    """A texture file's stored levels through the independent readers: OpenImageIO (EXR),
+    documented offsets (DDS), tests/ktx2ref.py (KTX2, from the KTX 2.0 spec)."""
+    if container == "exr":
+        return read_exr_levels_oiio(path)
+    if container == "ktx2":
+        import ktx2ref
+        return ktx2ref.parse(Path(path).read_bytes())["levels"]
+    return read_dds_raw(path)[1]
+
+
 def sampler_value(stored: np.ndarray, encoding: str) -> np.ndarray:
     """What a GPU sampler returns: unorm q/65535, snorm max(q/32767, -1), floats raw."""
     s = stored.astype(np.float64)
@@ -217,7 +228,7 @@ def decode_manifest(manifest_path) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for tex in doc["textures"]:
         path = manifest_path.parent / tex["path"]
-        stored = read_exr_levels_oiio(path) if tex["container"] == "exr" else read_dds_raw(path)[1]
+        stored = read_stored(path, tex["container"])
         entry = out.setdefault(tex["container"], {"encoding": tex["encoding"], "levels": None, "error": {}})
         if entry["levels"] is None:
             entry["levels"] = [np.full(lv.shape[:2] + (8,), np.nan) for lv in stored]
@@ -241,7 +252,7 @@ def decode_semantics(manifest_path, container: str) -> tuple[list[dict[str, np.n
         if tex["container"] != container:
             continue
         path = manifest_path.parent / tex["path"]
-        stored = read_exr_levels_oiio(path) if container == "exr" else read_dds_raw(path)[1]
+        stored = read_stored(path, container)
         levels += [{} for _ in range(len(stored) - len(levels))]
         for ch in tex["channels"]:
             bounds[ch["semantic"]] = ch["max_error"]

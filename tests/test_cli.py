@@ -116,7 +116,7 @@ def test_info_on_every_output(heights, tmp_path):
         if container != "manifest":
             assert doc["mip_count"] == 5 and doc["level_sizes"][0] == [24, 20]
         assert run_cli("info", out / f).returncode == 0
-    assert_one_line_error(run_cli("info", heights), "rock.png", "not a DDS, EXR or leanbake manifest")
+    assert_one_line_error(run_cli("info", heights), "rock.png", "not a DDS, EXR, KTX2 or leanbake manifest")
 
 
 # --------------------------------------------------------------------------
@@ -124,14 +124,17 @@ def test_info_on_every_output(heights, tmp_path):
 # --------------------------------------------------------------------------
 
 def test_presets_select_containers_and_convention(heights, tmp_path):
-    """unreal: DDS only, -Y; godot: EXR only, +Y; explicit flags override the preset."""
+    """unreal: DDS only, -Y; godot: DDS only, +Y; explicit flags override the preset."""
     run_cli("bake", heights, "-o", tmp_path / "ue", "--preset", "unreal", "-q", check=True)
     run_cli("bake", heights, "-o", tmp_path / "gd", "--preset", "godot", "-q", check=True)
     run_cli("bake", heights, "-o", tmp_path / "ov", "--preset", "unreal", "--format", "exr,dds",
             "--normal-y", "gl", "-q", check=True)
     docs = {d: json.loads((tmp_path / d / "rock.lean.json").read_text()) for d in ("ue", "gd", "ov")}
     assert {t["container"] for t in docs["ue"]["textures"]} == {"dds"}
-    assert {t["container"] for t in docs["gd"]["textures"]} == {"exr"}
+    assert {t["container"] for t in docs["gd"]["textures"]} == {"dds"}
+    # no --shininess: "auto" writes float16 (DXGI 10), which both engines keep as it is
+    assert {t["pixel_format"]["dxgi_format"] for d in ("ue", "gd") for t in docs[d]["textures"]} == {10}
+    assert [docs[d]["engine_precision"]["engine"] for d in ("ue", "gd")] == ["unreal", "godot"]
     assert {t["container"] for t in docs["ov"]["textures"]} == {"exr", "dds"}
     assert [docs[d]["conventions"]["normal_y"] for d in ("ue", "gd", "ov")] == ["dx", "gl", "gl"]
     # -Y really flips B.y: unreal's B.y is the negative of the gl bake's

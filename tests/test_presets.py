@@ -11,13 +11,15 @@ from leanbake.errors import BadInput
 
 
 def test_shipped_presets():
-    """default, unreal (DDS, -Y), unity (DDS, +Y) and godot (EXR, +Y) all load."""
+    """default, unreal (DDS, -Y), unity (DDS, +Y) and godot (DDS, +Y) all load; the engine
+    presets write DDS float16/float32 ("auto") and name their engine."""
     assert {"default", "unreal", "unity", "godot"} <= set(presets.available())
-    expect = {"unreal": (("dds",), "dx"), "unity": (("dds",), "gl"), "godot": (("exr",), "gl"),
-              "default": (("exr", "dds"), "gl")}
-    for name, (formats, normal_y) in expect.items():
+    expect = {"unreal": (("dds",), "dx", "auto", "unreal"), "unity": (("dds",), "gl", "auto", "unity"),
+              "godot": (("dds",), "gl", "auto", "godot"), "default": (("exr", "dds"), "gl", "unorm16", None)}
+    for name, (formats, normal_y, dds_format, engine) in expect.items():
         opts, extra = presets.resolve(name, {})
-        assert (opts.formats, opts.normal_y, extra) == (formats, normal_y, {}), name
+        assert (opts.formats, opts.normal_y, opts.dds_format, opts.engine, extra) == \
+            (formats, normal_y, dds_format, engine, {}), name
 
 
 def test_default_preset_matches_the_library_defaults():

@@ -63,7 +63,9 @@ def test_registry_facts_are_consistent():
     assert len({pf.key for pf in registry.PIXEL_FORMATS}) == len(registry.PIXEL_FORMATS)
     assert all(pf.encoding in ENCODINGS for pf in registry.PIXEL_FORMATS)
     for c in registry.CONTAINERS.values():
-        assert OPTION_FIELDS[c.option].metadata["choices"] == tuple(c.pixel_formats)
+        assert OPTION_FIELDS[c.option].metadata["choices"] == c.choices
+        assert c.choices == tuple(c.pixel_formats) + ((registry.AUTO,) if c.auto else ())
+        assert c.auto is None or all(name in c.pixel_formats for name in c.auto)
         assert c.default_format in c.pixel_formats
     assert OPTION_FIELDS["formats"].metadata["choices"] == tuple(registry.CONTAINERS)
     assert manifest.SUFFIX in manifest.SUFFIXES

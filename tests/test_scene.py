@@ -76,12 +76,12 @@ def test_plan_decisions(tmp_path):
         assert ids[f"{t}/terrain/ground"].weights == [1.0, -0.5]
         assert {f"{t}/river_p", f"{t}/river_q"} <= set(ids) and f"{t}/river.mix" not in ids
         assert {f"{t}/cloth_warp", f"{t}/cloth_weft"} <= set(ids) and f"{t}/cloth.mix" not in ids
-    assert ids["godot/rock"].options.formats == ("exr",)
+    assert ids["godot/rock"].options.formats == ("dds",)
     assert ids["unreal/rock"].options.normal_y == "dx"
     reasons = [(x.target, x.material, x.reason) for x in p.left_out]
     assert ("godot", "river", "mixture left out: layers move relative to each other") in reasons
     assert ("godot", "ground", "per-layer LEAN maps left out: weights fixed, pre-combined") in reasons
-    assert ("godot", "*", "DDS left out: target godot uses EXR") in reasons
+    assert ("godot", "*", "EXR left out: target godot uses DDS") in reasons
     assert ("unreal", "*", "EXR left out: target unreal uses DDS") in reasons
     cloth = [r for t, m, r in reasons if m == "cloth" and "mixture" in r]
     assert cloth and all("below the 1% tolerance" in r for r in cloth)
@@ -162,4 +162,4 @@ def test_sample_scene_plans_every_case():
     assert "layers move relative to each other" in reasons
     assert "below the 1% tolerance" in reasons
     assert "weights fixed, pre-combined" in reasons
-    assert "DDS left out: target godot uses EXR" in reasons
+    assert "EXR left out: target godot uses DDS" in reasons

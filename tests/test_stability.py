@@ -110,7 +110,9 @@ def test_unsafe_shininess_fails_and_names_encodings(steep):
     assert f"EXR half holds s ≤ {precision.format_shininess(half)} for this map" in line
     for label in ("DDS unorm16 holds s ≤ ", "DDS snorm16 holds s ≤ ", "EXR float holds s ≤ "):
         assert label in line
-    assert "DDS unorm16, EXR float would hold it" in line or "EXR float would hold it" in line
+    would = line.split("; ")[-2]
+    assert would.endswith("would hold it") and "EXR float" in would and "DDS float32" in would
+    assert "EXR half" not in would and "KTX2" not in line  # KTX2 is named only when written
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 

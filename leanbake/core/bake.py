@@ -2,8 +2,8 @@
 
 Library entry point: :func:`bake`.  The output set for a source named NAME:
 
-* ``NAME.lean1.{exr,dds}`` = (N.x, N.y, N.z, M.xy)
-* ``NAME.lean2.{exr,dds}`` = (B.x, B.y, M.xx, M.yy)
+* ``NAME.lean1.{exr,dds,ktx2}`` = (N.x, N.y, N.z, M.xy)
+* ``NAME.lean2.{exr,dds,ktx2}`` = (B.x, B.y, M.xx, M.yy)
 * ``NAME.lean.json``, the manifest (see :mod:`leanbake.formats.manifest`).
 
 :func:`write_textures` is shared with the layer tools, which store other
@@ -196,15 +196,18 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     why = base_name_problem(name)
     if why:
         raise BadInput(f"output name {name!r} {why}")
+    precision.check_engine(options.resolved(False))  # before anything is read or made
     progress.step(f"{name}: reading {source}")
     src = loaded or load_source(source, options, outdir)
     outdir = ensure_dir(outdir)
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
-    shading = None if shininess is None else precision.check_shininess(
-        roles, b_max, options.labels(), shininess, allow_unsafe, str(source))
-    written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
+    shading, wide = (None, False) if shininess is None else precision.check_shininess(
+        roles, b_max, options, shininess, allow_unsafe, str(source))
+    written_options = options.resolved(wide)  # "auto" pixel formats made concrete
+    precision.check_engine(written_options)
+    written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, written_options, progress)
     doc = {
         **manifest.header("lean", name, build), "source": src.record,
         "options": options.record(), "conventions": options.conventions(),
@@ -214,6 +217,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         **({"shininess": shading} if shading is not None else {}),
     }
+    doc.update(precision.engine_entry(written_options, roles, b_max, doc["precision"]))
     shaders_mod.stage(out, outdir, doc, options.shaders)
     manifest.stage(out, manifest_path(outdir, name), doc)
     progress.step(f"{name}: done")

@@ -20,7 +20,7 @@ import numpy as np
 
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
 from leanbake.errors import BadInput
-from leanbake.formats import registry
+from leanbake.formats import engines, registry
 
 #: The Blinn-Phong exponent s assumed wherever a shading exponent is needed and none is given.
 DEFAULT_SHININESS = 1000.0
@@ -129,16 +129,17 @@ def shininess_message(shininess: float, table: dict[str, float | None], unsafe: 
             + (f"; {', '.join(enough)} would hold it" if enough else "; no encoding holds it"))
 
 
-def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, written: list[str],
-                    shininess: float, allow_unsafe: bool, where: str) -> dict:
+def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options, shininess: float,
+                    allow_unsafe: bool, where: str) -> tuple[dict, bool]:
     """The manifest's ``shininess`` record for a requested shading exponent.
 
     Parameters
     ----------
     roles, b_max
         As for :func:`safe_shininess`.
-    written : list of str
-        The pixel-format labels the bake writes (see ``BakeOptions.labels``).
+    options : BakeOptions
+        The containers and pixel formats written (``auto`` ones included) and
+        the engine, if any, whose stored form is checked too.
     shininess : float
         The Blinn-Phong exponent the map is meant for.
     allow_unsafe : bool
@@ -148,16 +149,85 @@ def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, written: l
 
     Returns
     -------
-    dict
-        ``requested``, ``allow_unsafe``, ``max_safe`` (label -> limit) and
-        ``unsafe`` (the written labels whose limit is below ``shininess``).
-        Raises BadInput when ``unsafe`` is not empty, unless ``allow_unsafe``.
+    (dict, bool)
+        The record: ``requested``, ``allow_unsafe``, ``max_safe`` (label ->
+        limit) and ``unsafe`` (the written labels, and the engine's import,
+        whose limit is below ``shininess``); and ``wide``: whether ``auto``
+        pixel formats become float32 (float16 does not hold ``shininess``, in
+        the file or in what the engine stores).  Raises BadInput when
+        ``unsafe`` is not empty, unless ``allow_unsafe``.
     """
     shininess = check_shininess_value(shininess)
-    table = safe_shininess(roles, b_max)
-    unsafe = [label for label in written if table[label] is not None and table[label] < shininess]
+    files = safe_shininess(roles, b_max)
+    for wide in ((False, True) if options.has_auto() else (False,)):
+        table = dict(files)
+        unsafe = [label for label in options.labels(wide) if table[label] is not None and table[label] < shininess]
+        if options.engine is not None:
+            engine = engine_record(options.resolved(wide), roles, b_max, table)
+            if engine["max_safe_shininess"] is not None and engine["max_safe_shininess"] < shininess:
+                label = f"{options.engine} import ({engine['engine_format']})"
+                table[label] = engine["max_safe_shininess"]
+                unsafe.append(label)
+        if not unsafe:
+            break
     if unsafe and not allow_unsafe:
-        raise BadInput(f"{where}: {shininess_message(shininess, table, unsafe)}; "
+        # The message names the default containers' formats and those written (the record has all).
+        box = {pf.label: registry.CONTAINERS[pf.container] for pf in registry.PIXEL_FORMATS}
+        shown = {label: s for label, s in table.items()
+                 if label not in box or box[label].written_by_default or box[label].name in options.formats}
+        raise BadInput(f"{where}: {shininess_message(shininess, shown, unsafe)}; "
                        "choose another encoding or pass --allow-unsafe")
-    return {"requested": float(shininess), "allow_unsafe": bool(allow_unsafe),
-            "max_safe": table, "unsafe": unsafe}
+    return ({"requested": float(shininess), "allow_unsafe": bool(allow_unsafe),
+             "max_safe": table, "unsafe": unsafe}, wide)
+
+
+def engine_record(options, roles: dict[str, list[np.ndarray]] | None, b_max: float,
+                  file_limits: dict[str, float | None]) -> dict:
+    """The manifest's ``engine_precision``: what ``options.engine`` stores and the s it holds.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        With an engine and concrete pixel formats (no ``auto``).
+    roles : dict or None
+        lean1/lean2 float64 mip chains, for an engine that converts on import;
+        None for a texture that is not a LEAN pair (its limit is the file's).
+    b_max : float
+        The largest |B.x|, |B.y|.
+    file_limits : dict
+        Pixel-format label -> max safe shininess of the file as written.
+
+    Returns
+    -------
+    dict
+        See :func:`leanbake.formats.engines.engine_precision`.
+    """
+    formats = options.pixel_formats()
+    container = engines.imported_container(options.engine, formats)
+    pf = formats[container]
+    return engines.engine_precision(options.engine, {c: p.name for c, p in formats.items()},
+                                    {c: p.encoding for c, p in formats.items()}, roles, b_max,
+                                    file_limits.get(pf.label), options.edge)
+
+
+def engine_entry(options, roles: dict[str, list[np.ndarray]] | None, b_max: float,
+                 precision: dict[str, dict]) -> dict:
+    """``{"engine_precision": record}`` for a manifest, or ``{}`` without an engine.
+
+    ``options``: concrete pixel formats; ``precision``: the manifest's
+    per-container precision of the files written.
+    """
+    if options.engine is None:
+        return {}
+    limits = {pf.label: precision[c]["max_safe_shininess"]
+              for c, pf in options.pixel_formats().items() if c in precision}
+    return {"engine_precision": engine_record(options, roles, b_max, limits)}
+
+
+def check_engine(options) -> None:
+    """BadInput, before anything is written, if ``options.engine`` does not import what is written."""
+    if options.engine is None:
+        return
+    formats = options.pixel_formats()
+    container = engines.imported_container(options.engine, formats)
+    engines.import_fact(options.engine, container, formats[container].name)

@@ -1,4 +1,4 @@
-"""``leanbake info``: what a leanbake EXR, DDS or manifest holds."""
+"""``leanbake info``: what a leanbake EXR, DDS, KTX2 or manifest holds."""
 
 from __future__ import annotations
 
@@ -53,6 +53,12 @@ def format_text(d: dict) -> str:
         for cont, p in m.get("precision", {}).items():
             s = p["max_safe_shininess"]
             lines.append(f"  {cont}: stored-variance error {p['variance_error']:.3g}; "
+                         f"max safe shininess {'unlimited' if s is None else f'{s:.4g}'}")
+        e = m.get("engine_precision")
+        if e:
+            s = e["max_safe_shininess"]
+            lines.append(f"  engine {e['engine']}: imports {e['container']} {e['file_format']} as "
+                         f"{e['engine_format']} (stored as {e['stored_as']}, mips {e['mips']}); "
                          f"max safe shininess {'unlimited' if s is None else f'{s:.4g}'}")
         return "\n".join(lines)
     keys = [k for k in d if k not in ("file", "level_sizes")]

@@ -21,11 +21,14 @@ from typing import Callable
 
 import numpy as np
 
-from leanbake.formats import dds, exr
+from leanbake.formats import dds, exr, ktx2
 from leanbake.errors import BadInput
 
 #: Texture channel names, in storage order.
 RGBA = ("R", "G", "B", "A")
+#: The value of a container's option that picks float16, or float32 when the
+#: shininess the bake is checked for is above what float16 holds for the map.
+AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,11 @@ class Container:
         from the header alone; ``check`` compares it with the manifest.
     pixel_record : callable
         ``pixel_record(pixel_format) -> dict``, the manifest's record.
+    written_by_default : bool
+        Whether a bake writes this container when ``--format`` is not given.
+    auto : tuple of str, optional
+        (narrow, wide) pixel formats that the option value :data:`AUTO`
+        chooses between, or None where the container has no such choice.
     """
     name: str
     title: str
@@ -111,11 +119,24 @@ class Container:
     describe: Callable
     header: Callable
     pixel_record: Callable
+    written_by_default: bool = True
+    auto: tuple[str, str] | None = None
 
     @property
     def pixel_formats(self) -> dict[str, PixelFormat]:
         """This container's pixel formats by option value, in registry order."""
         return {pf.name: pf for pf in PIXEL_FORMATS if pf.container == self.name}
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        """The values its option accepts: every pixel format, and :data:`AUTO` where it has one."""
+        return tuple(self.pixel_formats) + ((AUTO,) if self.auto else ())
+
+    def resolve(self, value: str, wide: bool = False) -> PixelFormat:
+        """The pixel format an option value stands for (:data:`AUTO`: narrow, or wide if ``wide``)."""
+        if value == AUTO and self.auto:
+            value = self.auto[1] if wide else self.auto[0]
+        return pixel_format(self.name, value)
 
 
 # --- EXR -------------------------------------------------------------------
@@ -156,6 +177,18 @@ def _dds_describe(path) -> dict:
     return dds.describe(dds.read_dds(path))
 
 
+# --- KTX2 ------------------------------------------------------------------
+
+def _ktx2_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
+    ktx2.write_ktx2(path, levels, pf.code)
+
+
+def _ktx2_header(path) -> tuple[str, int, int, int]:
+    img = ktx2.read_ktx2(path)
+    names = {pf.code: pf.name for pf in PIXEL_FORMATS if pf.container == "ktx2"}
+    return names.get(img.vk_format, f"VkFormat {img.vk_format}"), img.width, img.height, len(img.levels)
+
+
 CONTAINERS: dict[str, Container] = {c.name: c for c in (
     Container("exr", "EXR", ".exr", b"\x76\x2f\x31\x01", "exr_type", "half", None,
               write=_exr_write, read=lambda path: exr.read_exr(path).levels,
@@ -164,17 +197,31 @@ CONTAINERS: dict[str, Container] = {c.name: c for c in (
     Container("dds", "DDS", ".dds", b"DDS ", "dds_format", "unorm16", dds.MAX_SIDE,
               write=_dds_write, read=lambda path: dds.read_dds(path).levels,
               describe=_dds_describe, header=_dds_header,
-              pixel_record=lambda pf: {"dxgi_format": pf.code, "dxgi_name": dds.FORMAT_NAMES[pf.code]}),
+              pixel_record=lambda pf: {"dxgi_format": pf.code, "dxgi_name": dds.FORMAT_NAMES[pf.code]},
+              auto=("float16", "float32")),
+    Container("ktx2", "KTX2", ".ktx2", ktx2.IDENTIFIER, "ktx2_format", "float16", ktx2.MAX_SIDE,
+              write=_ktx2_write, read=lambda path: ktx2.read_ktx2(path).levels,
+              describe=lambda path: ktx2.describe(ktx2.read_ktx2(path)), header=_ktx2_header,
+              pixel_record=lambda pf: {"vk_format": pf.code, "vk_name": ktx2.FORMAT_NAMES[pf.code]},
+              written_by_default=False, auto=("float16", "float32")),
 )}
 
+#: The containers a bake writes when ``--format`` is not given.
+DEFAULT_FORMATS = tuple(c.name for c in CONTAINERS.values() if c.written_by_default)
+
 #: Every pixel format, ordered from the least to the most precise encoding.
-#: EXR half and DDS float16 are the same numbers (IEEE half) in two containers.
+#: EXR half, DDS float16 and KTX2 float16 are the same numbers (IEEE half) in three containers.
 PIXEL_FORMATS: tuple[PixelFormat, ...] = (
     PixelFormat("exr", "half", "half"),
     PixelFormat("dds", "float16", "half", dds.DXGI_FORMATS["R16G16B16A16_FLOAT"]),
+    PixelFormat("ktx2", "float16", "half", ktx2.VK_FORMATS["R16G16B16A16_SFLOAT"]),
     PixelFormat("dds", "unorm16", "unorm16", dds.DXGI_FORMATS["R16G16B16A16_UNORM"]),
+    PixelFormat("ktx2", "unorm16", "unorm16", ktx2.VK_FORMATS["R16G16B16A16_UNORM"]),
     PixelFormat("dds", "snorm16", "snorm16", dds.DXGI_FORMATS["R16G16B16A16_SNORM"]),
+    PixelFormat("ktx2", "snorm16", "snorm16", ktx2.VK_FORMATS["R16G16B16A16_SNORM"]),
     PixelFormat("exr", "float", "float"),
+    PixelFormat("dds", "float32", "float", dds.DXGI_FORMATS["R32G32B32A32_FLOAT"]),
+    PixelFormat("ktx2", "float32", "float", ktx2.VK_FORMATS["R32G32B32A32_SFLOAT"]),
 )
 
 #: Largest side any container accepts: inputs larger than this are refused.

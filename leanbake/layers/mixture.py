@@ -341,6 +341,8 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     why = base_name_problem(name)
     if why:
         raise BadInput(f"mixture name {name!r} {why}")
+    written_options = options.resolved(False)  # no shininess check here: "auto" pixel formats write float16
+    precision.check_engine(written_options)
     # Decode first so bad input fails before anything is written.
     loaded = [load_layer(layer, options, outdir) for layer in layers]
     _check_sizes(loaded)
@@ -357,7 +359,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             if not layers[i].is_manifest:
                 loaded[i].manifest_path = Path(layer.path)
                 loaded[i].layer = layer
-        written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, options, progress)
+        written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, written_options, progress)
         doc = manifest.header("mixture", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir, out=out) for ll in loaded],
@@ -368,6 +370,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             "recombine": RECOMBINE,
             "approximation": approx,
         })
+        doc.update(precision.engine_entry(written_options, None, 0.0, doc["precision"]))
         layer_docs = [manifest.load(ll.manifest_path) for ll in loaded] if options.shaders else None
         shaders_mod.stage(out, outdir, doc, options.shaders, layers=layer_docs)
         manifest.stage(out, path, doc)
@@ -413,6 +416,8 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     why = base_name_problem(name)
     if why:
         raise BadInput(f"output name {name!r} {why}")
+    written_options = options.resolved(False)  # no shininess check here: "auto" pixel formats write float16
+    precision.check_engine(written_options)
     loaded = [load_layer(layer, options.replace(bake_roughness=None), outdir) for layer in layers]
     _check_sizes(loaded)
     outdir = ensure_dir(outdir)
@@ -422,7 +427,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     path = bake_mod.manifest_path(outdir, name)
     with OutputSet() as out:
-        written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, options, progress)
+        written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, written_options, progress)
         doc = manifest.header("combined", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir, w) for ll, w in zip(loaded, weights)],
@@ -432,6 +437,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
             "textures": written.records,
             "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
         })
+        doc.update(precision.engine_entry(written_options, roles, b_max, doc["precision"]))
         shaders_mod.stage(out, outdir, doc, options.shaders)
         manifest.stage(out, path, doc)
     progress.step(f"{name}: done")

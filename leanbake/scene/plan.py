@@ -140,8 +140,8 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     for target in scene.targets:
         for mat in scene.materials:
             _plan_material(scene, target, mat, add, left, sha, cache)
-        for container in registry.CONTAINERS.values():
-            if container.name not in target.options.formats:
+        for container in registry.CONTAINERS.values():  # a default container a target leaves out
+            if container.written_by_default and container.name not in target.options.formats:
                 used = " and ".join(registry.CONTAINERS[c].title for c in target.options.formats)
                 left.append(LeftOut(target.name, "*", f"{container.title} textures",
                                     f"{container.title} left out: target {target.name} uses {used}"))
