@@ -42,6 +42,11 @@ class Import:
     note: str = ""
 
 
+#: Godot's texture importer for an EXR: Lossless (0), mips generated, normal-map handling Disabled (2).
+_GODOT_EXR = {"compress/mode": 0, "mipmaps/generate": True, "compress/normal_map": 2,
+              "process/hdr_as_srgb": False}
+_GODOT_DDS_NOTE = ("use power-of-two sizes: the Godot 4 DDS loader sums uncompressed mip sizes with "
+                   "(d + 1) >> 1 (texture_loader_dds.cpp)")
 _UE_KEEP = {"mip_gen_settings": "TMGS_LEAVE_EXISTING_MIPS", "srgb": False}
 _UE_EXR = {"mip_gen_settings": "TMGS_FROM_TEXTURE_GROUP", "srgb": False}
 
@@ -49,8 +54,8 @@ _UE_EXR = {"mip_gen_settings": "TMGS_FROM_TEXTURE_GROUP", "srgb": False}
 #: :meth:`leanbake.bake.BakeOptions.texel_formats` (half/float for EXR).
 IMPORTS: dict[str, dict[tuple[str, str], Import]] = {
     "godot": {
-        ("dds", "float16"): Import("file", "Image.FORMAT_RGBAH"),
-        ("dds", "float32"): Import("file", "Image.FORMAT_RGBAF"),
+        ("dds", "float16"): Import("file", "Image.FORMAT_RGBAH", note=_GODOT_DDS_NOTE),
+        ("dds", "float32"): Import("file", "Image.FORMAT_RGBAF", note=_GODOT_DDS_NOTE),
         ("dds", "unorm16"): Import(
             "file", "Image.FORMAT_RGBA16",
             note="only Godot builds whose DDS loader maps DXGI 11 (R16G16B16A16_UNORM) to FORMAT_RGBA16; "
@@ -58,15 +63,16 @@ IMPORTS: dict[str, dict[tuple[str, str], Import]] = {
         ("dds", "snorm16"): Import("rejected", "", note="Godot's DDS loader has no DXGI 13 (R16G16B16A16_SNORM)"),
         ("ktx2", "float16"): Import("file", "Image.FORMAT_RGBAH"),
         ("ktx2", "float32"): Import("file", "Image.FORMAT_RGBAF"),
-        ("ktx2", "unorm16"): Import("rejected", "", note="not among the KTX2 formats Godot's loader maps"),
+        ("ktx2", "unorm16"): Import(
+            "file", "Image.FORMAT_RGBA16",
+            note="only Godot builds whose KTX loader maps VK_FORMAT_R16G16B16A16_UNORM to FORMAT_RGBA16 "
+                 "(see docs/engines.md)"),
         ("ktx2", "snorm16"): Import("rejected", "", note="not among the KTX2 formats Godot's loader maps"),
         ("exr", "half"): Import("file", "Image.FORMAT_RGBAH", mips="regenerated",
-                                settings={"compress/mode": 0, "mipmaps/generate": True,
-                                          "compress/normal_map": 2},
+                                settings=_GODOT_EXR,
                                 note="the texture importer regenerates mips from level 0"),
         ("exr", "float"): Import("file", "Image.FORMAT_RGBAF", mips="regenerated",
-                                 settings={"compress/mode": 0, "mipmaps/generate": True,
-                                           "compress/normal_map": 2},
+                                 settings=_GODOT_EXR,
                                  note="the texture importer regenerates mips from level 0"),
     },
     "unreal": {
