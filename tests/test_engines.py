@@ -128,3 +128,19 @@ def test_every_engine_preset_records_engine_precision(steep, tmp_path):
         assert e["engine"] == engine and e["container"] == "dds" and e["file_format"] == "float16"
         assert e["settings"]["address"] == "wrap"
         assert e["max_safe_shininess"] == doc["precision"]["dds"]["max_safe_shininess"]
+
+
+def test_mix_and_combine_record_engine_precision(steep, tmp_path):
+    """Mixtures and combined bakes record the engine's stored form too; info names it."""
+    out = tmp_path / "layers"
+    run_cli("mix", steep, steep, "-o", out, "--preset", "unreal", "--name", "m", "-q", check=True)
+    run_cli("combine", steep, steep, "-o", out, "--preset", "unreal", "--weights", "1,0.5", "--name", "c",
+            "-q", check=True)
+    mix = json.loads((out / "m.mix.json").read_text())
+    comb = json.loads((out / "c.lean.json").read_text())
+    for doc in (mix, comb):
+        e = doc["engine_precision"]
+        assert (e["engine"], e["file_format"], e["settings"]["compression_settings"]) == ("unreal", "float16", "TC_HDR")
+        assert e["max_safe_shininess"] == doc["precision"]["dds"]["max_safe_shininess"]
+    text = run_cli("info", out / "c.lean.json", check=True).stdout
+    assert "engine unreal: imports dds float16 as TSF_RGBA16F / TC_HDR (PF_FloatRGBA)" in text
