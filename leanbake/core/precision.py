@@ -175,7 +175,10 @@ def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options, s
         box = {pf.label: registry.CONTAINERS[pf.container] for pf in registry.PIXEL_FORMATS}
         shown = {label: s for label, s in table.items()
                  if label not in box or box[label].written_by_default or box[label].name in options.formats}
-        raise BadInput(f"{where}: {shininess_message(shininess, shown, unsafe)}; "
+        hint = (f"; {options.engine} re-quantizes what it imports, so a file that holds s is not enough: "
+                "--dds-format auto writes the float32 it keeps" if options.engine is not None
+                and unsafe[-1].startswith(f"{options.engine} import") else "")
+        raise BadInput(f"{where}: {shininess_message(shininess, shown, unsafe)}{hint}; "
                        "choose another encoding or pass --allow-unsafe")
     return ({"requested": float(shininess), "allow_unsafe": bool(allow_unsafe),
              "max_safe": table, "unsafe": unsafe}, wide)
