@@ -132,6 +132,11 @@ class BakeOptions:
             d["shaders"] = list(self.shaders)
         else:
             del d["shaders"]
+        # Likewise the KTX2 pixel format (only when KTX2 is written) and the engine (only when named).
+        if "ktx2" not in self.formats:
+            del d["ktx2_format"]
+        if self.engine is None:
+            del d["engine"]
         d["nz_min"] = maths.NZ_MIN
         return d
 
