@@ -34,10 +34,11 @@ from leanbake.layers import mixture as layers_mod
 
 pytestmark = pytest.mark.gpu
 
-#: (pixel-format key, option changes) for every EXR and DDS pixel format the registry offers
-#: (read back here by leanref's own readers: OpenImageIO for EXR, offsets for DDS).
+#: (pixel-format key, option changes) for every pixel format the registry offers (read back
+#: here by leanref's own readers: OpenImageIO for EXR, offsets for DDS, the KTX 2.0 spec
+#: reader for KTX2, whose levels are uploaded as the file stores them).
 ENCODINGS = [(pf.key, {"formats": (pf.container,), registry.CONTAINERS[pf.container].option: pf.name})
-             for pf in registry.PIXEL_FORMATS if pf.container in ("exr", "dds")]
+             for pf in registry.PIXEL_FORMATS]
 TOLERANCE = 1e-3
 SCENES = ("quad", "plane", "magnified")
 N = 64
@@ -80,7 +81,7 @@ def device():
 def _stored(manifest_path, doc, role):
     tex = next(t for t in doc["textures"] if t["role"] == role)
     path = manifest_path.parent / tex["path"]
-    levels = leanref.read_exr_levels_oiio(path) if tex["container"] == "exr" else leanref.read_dds_raw(path)[1]
+    levels = leanref.read_stored(path, tex["container"])
     return tex, levels
 
 
