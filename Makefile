@@ -31,6 +31,7 @@ bench: $(STAMP)
 # The precision table of docs/numerics.md.
 stability: $(STAMP)
 	$(PY) tools/stability_table.py
+	$(PY) tools/texel_precision_table.py
 
 clean:
 	rm -rf build bench_out .pytest_cache .hypothesis

@@ -23,7 +23,7 @@ def test_footprint_weights_reproduce_the_mip_chain(size, mip_filter, edge, rng):
     chain = maths.mip_chain(maths.base_moments(b), mip_filter=mip_filter, edge=edge)
     for smp, wts, lv in zip(samples, weights, chain):
         r, c = smp.grid()
-        np.testing.assert_allclose(groundtruth.footprint_moments(b, wts), lv[r, c], atol=1e-12)
+        np.testing.assert_allclose(groundtruth.footprint_moments(b, smp, wts), lv[r, c], atol=1e-12)
         assert np.all(wts[0] >= 0) and np.all(wts[1] >= 0)
         np.testing.assert_allclose(wts[0].sum(1), 1)
         np.testing.assert_allclose(wts[1].sum(1), 1)
@@ -32,20 +32,40 @@ def test_footprint_weights_reproduce_the_mip_chain(size, mip_filter, edge, rng):
 def test_box_footprint_is_exactly_the_covered_texels():
     samples = groundtruth.select_texels(16, 16, max_texels=4)
     wr, wc = groundtruth.footprints(16, 16, samples)[2]      # level 2: 4x4 texels each
+    assert len(samples[2].rows) > 1
     for i, row in zip(samples[2].rows, wr):
         want = np.zeros(16)
         want[4 * i:4 * i + 4] = 0.25
         np.testing.assert_allclose(row, want)
 
 
-def test_texel_selection_is_deterministic_and_within_budget():
+def test_texel_selection_is_deterministic_within_budget_and_grows():
     a = groundtruth.select_texels(512, 256, max_texels=100, footprint_budget=5000)
     b = groundtruth.select_texels(512, 256, max_texels=100, footprint_budget=5000)
     for x, y in zip(a, b):
-        assert np.array_equal(x.rows, y.rows) and np.array_equal(x.cols, y.cols)
+        assert np.array_equal(x.flat(), y.flat())
         assert 1 <= x.texels <= 100
-        assert x.texels == 1 or x.texels * x.footprint <= 5000
+        assert x.texels <= 2 or x.texels * x.footprint <= 5000
+        assert len(set(x.flat())) == x.texels          # without replacement
         assert len(set(x.rows)) == len(x.rows)
+    grown = groundtruth.select_texels(512, 256, counts=[2 * x.texels for x in a], previous=a)
+    for x, g in zip(a, grown):
+        assert g.texels == min(2 * x.texels, x.population)
+        assert np.array_equal(g.flat()[:x.texels], x.flat())   # earlier texels kept, in order
+        assert len(set(g.flat())) == g.texels
+        r, c = g.grid()
+        assert np.all((r < g.height) & (c < g.width))
+
+
+def test_texel_selection_is_uniform():
+    # every texel of a 16 x 16 level equally likely: over many seeds the counts are flat
+    hits = np.zeros(256)
+    for seed in range(400):
+        smp = groundtruth.select_texels(16, 16, max_texels=16, seed=seed)[0]
+        hits[smp.flat()] += 1
+    expected = 400 * 16 / 256
+    chi2 = np.sum((hits - expected) ** 2 / expected)
+    assert chi2 < 255 + 4 * np.sqrt(2 * 255)                # chi-square, 255 dof, ~4 sigma
 
 
 @pytest.mark.parametrize("s", [64.0, 1e3, 1e6])
@@ -72,31 +92,52 @@ def test_level0_truth_is_the_base_lobe(rng):
     b = rng.normal(0, 0.3, (8, 8, 2))
     ev = evaluate.evaluate_surface(evaluate.Surface("r", b), [1e3, 1e5], evaluate.BakeOptions(),
                                    encodings=["exr-float"], max_texels=64)
-    for tr in ev.truths:
-        assert np.max(tr.floor[0]) < 1e-9          # one base texel = one Beckmann lobe
-        assert np.all(np.isfinite(tr.log_g[0]))
+    for si in range(2):
+        assert ev.floor[si]["lobe_levels"][0] < 1e-6      # one base texel = one Beckmann lobe
+        assert np.all(np.isfinite(ev.levels[0].den[si])) and np.all(ev.levels[0].den[si] > 0)
     plain0 = next(r for r in ev.results if r["technique"] == "plain")["lobe_levels"][0]
     assert plain0 < 1e-2                            # plain = exact at level 0, up to float32
 
 
-def test_lobe_error_metric():
-    g = np.log(np.array([[1.0, 2.0, 3.0]]))
-    assert evaluate.lobe_errors(g, g)[0] == 0
-    assert evaluate.lobe_errors(g + math.log(2), g)[0] == pytest.approx(1.0)
-    # scale-free and underflow-safe: the same at log values around -1e5
-    assert evaluate.lobe_errors(g - 1e5 + math.log(1.5), g - 1e5)[0] == pytest.approx(0.5)
+def test_lobe_error_estimate_and_its_variance():
+    # groups with a constant ratio: the estimate is that ratio, with no variance
+    den = np.array([[1.0, 2.0, 3.0, 4.0]])
+    est, var = evaluate.lobe_texel_estimates(0.25 * den, den)
+    assert est[0] == pytest.approx(0.25) and var[0] == pytest.approx(0.0, abs=1e-15)
+    # many groups of a noisy ratio: unbiased for the ratio of the means, and the
+    # jackknife variance matches the spread of independent repeats
+    r = np.random.default_rng(3)
+    est = []
+    for _ in range(400):
+        d = r.exponential(1.0, (1, 8))
+        n = 0.5 * d * r.exponential(1.0, (1, 8))
+        e, v = evaluate.lobe_texel_estimates(n, d)
+        est.append((e[0], v[0]))
+    est = np.array(est)
+    assert np.mean(est[:, 0]) == pytest.approx(0.5, abs=0.03)
+    assert np.mean(est[:, 1]) == pytest.approx(np.var(est[:, 0]), rel=0.35)
+
+
+def test_t_quantiles():
+    for dof, t in ((1, 12.706), (3, 3.182), (5, 2.571), (10, 2.228), (30, 2.042), (1e9, 1.960)):
+        assert evaluate.t95(dof) == pytest.approx(t, rel=3e-3)
 
 
 def test_evaluation_points_cover_ellipse_and_modes(rng):
-    z = groundtruth.unit_points(300)
-    r = np.hypot(z[:, 0], z[:, 1])
+    z = groundtruth.stratified_disc(np.random.default_rng(0), (2000,), 8)
+    r = np.hypot(z[..., 0], z[..., 1])
     assert r.max() <= groundtruth.RADIUS
-    # uniform by area: half the points inside radius R / sqrt(2)
+    # uniform by area: half the points inside radius R / sqrt(2), and stratified: exactly one
+    # point per equal-area annulus and per sector in every set
     assert np.mean(r < groundtruth.RADIUS / math.sqrt(2)) == pytest.approx(0.5, abs=0.01)
+    ring = np.floor((r / groundtruth.RADIUS) ** 2 * 8).astype(int)
+    sector = np.floor(np.mod(np.arctan2(z[..., 1], z[..., 0]), 2 * math.pi) / (2 * math.pi) * 8).astype(int)
+    assert np.all(np.sort(ring, axis=1) == np.arange(8)) and np.all(np.sort(sector, axis=1) == np.arange(8))
     b = rng.normal(0, 0.3, (16, 16, 2))
     samples = groundtruth.select_texels(16, 16, max_texels=4)
     wts = groundtruth.footprints(16, 16, samples)
-    modes = groundtruth.mode_slopes(b, samples[3], wts[3], 6)
+    q = (np.arange(6) + rng.random((samples[3].texels, 6))) / 6
+    modes = groundtruth.mode_slopes(b, samples[3], wts[3], q)
     rr, cc = samples[3].grid()
     for t, (i, j) in enumerate(zip(rr, cc)):
         patch = b[8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(-1, 2)

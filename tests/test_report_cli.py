@@ -10,7 +10,8 @@ import OpenImageIO as oiio
 
 from conftest import height_png, run_cli
 
-FAST = ["--max-texels", "16", "--footprint-budget", "1024", "--points", "12", "--shade-pixels", "4096"]
+FAST = ["--max-texels", "16", "--footprint-budget", "1024", "--points", "12", "--shade-pixels", "4096",
+        "--max-rounds", "0", "--repeats", "1"]
 
 
 def _maps(tmp_path, rng):
@@ -26,7 +27,9 @@ def test_report_writes_table_json_csv_and_plots(tmp_path, rng):
     p = run_cli("report", a, b, "--height-scales", "3,1", "--layer", a, b, "-s", "1000", "-s", "64",
                 "-o", out, "-q", *FAST)
     assert p.returncode == 0, p.stderr
-    assert p.stderr == ""
+    # with no growth round allowed, the only stderr lines are the warnings naming unconverged figures
+    assert all(line.startswith("leanbake: warning: ") and "_coarse = " in line and "at the cap" in line
+               for line in p.stderr.splitlines()), p.stderr
     assert "| LEAN |" in p.stdout and "| LEAN mixture exact |" in p.stdout
     assert "Single-Gaussian floor" in p.stdout
     doc = json.loads((out / "report.json").read_text())
@@ -36,7 +39,9 @@ def test_report_writes_table_json_csv_and_plots(tmp_path, rng):
     layered = {r["technique"] for r in doc["surfaces"][2]["results"]}
     assert {"per-frame", "mixture-exact", "mixture-approx"} <= layered
     for r in doc["surfaces"][0]["results"]:
-        assert len(r["lobe_levels"]) == 6 and r["bake_ms"] > 0 and r["shade_ms_per_mp"] > 0
+        assert len(r["lobe_levels"]) == 6 and r["shade_ms_per_mp"] > 0
+        assert len(r["lobe_levels_ci95"]) == 6 and r["lobe_coarse_ci95"] >= 0
+        assert r["pixel_costs"]["fetches"] >= 1 and r["pixel_costs"]["alu"] > 10
     lean = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "lean")
     plain = next(r for r in doc["surfaces"][0]["results"] if r["technique"] == "plain")
     assert lean["bytes_per_texel"] == 2 * plain["bytes_per_texel"]
@@ -44,7 +49,9 @@ def test_report_writes_table_json_csv_and_plots(tmp_path, rng):
     assert lean["bytes_per_texel"] == 16 * sum(4 ** -k for k in range(6))
     rows = list(csv.DictReader((out / "report.csv").open()))
     assert len(rows) == sum(len(s["results"]) for s in doc["surfaces"]) * (6 + 2)
-    for name in ("error_vs_time.png", "error_vs_level.png"):
+    assert all(row["lobe_rmse_ci95"] != "" for row in rows)
+    assert " ± " in (out / "report.md").read_text()
+    for name in ("error_vs_cost.png", "error_vs_level.png"):
         img = oiio.ImageInput.open(str(out / name))
         assert img is not None and img.spec().width > 300
         img.close()
@@ -67,9 +74,20 @@ def test_report_bad_input_is_one_line(tmp_path, rng):
         [a, b, "--height-scales", "1"],
         [a, "--layer", a, b],
         [a, "--layer", a, a, "--layer-weights", "1,x"],
+        [a, "--points", "0"],
+        [a, "--points", "-3"],
+        [a, "--max-points", "0"],
+        [a, "-s", "0"],
+        [a, "-s", "nan"],
+        [a, "-s", "inf"],
+        [a, "--ci-target", "0"],
+        [a, "--ci-target", "1"],
+        [a, "--ci-target", "1.5"],
+        [a, "--ci-target", "nan"],
+        [a, "--repeats", "0"],
     ]
     for args in cases:
-        p = run_cli("report", *args, "-q", *FAST)
+        p = run_cli("report", *FAST, "-q", *args)
         assert p.returncode == 1, (args, p.stderr)
         assert p.stderr.count("\n") == 1 and p.stderr.startswith("leanbake: error:"), p.stderr
         assert "Traceback" not in p.stderr

@@ -26,8 +26,10 @@ def results(name: str, encodings=("exr-float",), rho=None):
         surface = evaluate.layered(name, f, g, 1.0, 1.0)
     else:
         surface = evaluate.Surface(name, MAPS[name]())
+    # the properties tested here are far apart, so the first round's estimates suffice
+    # (test_report_convergence checks that converged figures are right)
     ev = evaluate.evaluate_surface(surface, list(S_VALUES), BakeOptions(), encodings=list(encodings),
-                                   max_texels=64, footprint_budget=1 << 13)
+                                   max_texels=64, footprint_budget=1 << 13, max_rounds=0)
     return ev
 
 
@@ -73,7 +75,7 @@ def test_lean_below_isotropic_methods_on_anisotropic_bumps(name, s):
 @pytest.mark.parametrize("s", S_VALUES)
 def test_isotropic_random_bumps_share_a_floor(name, s):
     ev = results(name)
-    floor = evaluate.summarize(ev.truths[S_VALUES.index(s)].floor, ev.samples, "lobe")["lobe_coarse"]
+    floor = ev.floor[S_VALUES.index(s)]["lobe_coarse"]
     assert floor > 0.1          # the truth is not a single Gaussian: there is a floor
     lean = row(ev, "lean", s)["lobe_coarse"]
     assert lean == pytest.approx(floor, rel=1e-3)   # float LEAN is the moment-matched Gaussian
@@ -104,7 +106,9 @@ def test_mixture_exact_matches_per_frame_generation():
     for s in S_VALUES:
         for enc, tol in (("exr-float", 1e-3), ("exr-half", 2e-2)):   # level 0: quantization only
             exact, frame = row(ev, "mixture-exact", s, enc), row(ev, "per-frame", s, enc)
-            np.testing.assert_allclose(exact["lobe_levels"], frame["lobe_levels"], atol=tol)
+            ci = np.add(exact["lobe_levels_ci95"], frame["lobe_levels_ci95"])
+            np.testing.assert_array_less(np.abs(np.subtract(exact["lobe_levels"], frame["lobe_levels"])),
+                                         tol + ci)
         # moments: exact up to float32 rounding
         assert row(ev, "mixture-exact", s)["cov_overall"] < 1e-5
         assert row(ev, "mixture-exact", s)["mean_overall"] < 1e-4

@@ -11,6 +11,7 @@ and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -23,9 +24,9 @@ from leanbake.cli import scene as cli_scene
 from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod
 from leanbake import fileio
-from leanbake.cli.util import (bake_options, check_name_option, emit_json, json_option, lock_wait_message,
+from leanbake.cli.util import (bake_options, check_name_option, emit_json, fail, json_option, lock_wait_message,
                                quiet_option, resolve_options, user_errors)
-from leanbake.errors import LeanbakeError
+from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
 
 
@@ -44,11 +45,32 @@ def main():
               help="Shading exponent the map is for: fail if a written encoding cannot hold it "
                    "(max safe shininess, see the manifest's precision) [the preset's, else none].")
 @click.option("--allow-unsafe", is_flag=True, help="With --shininess: warn instead of failing.")
+@click.option("--precision", "precision_mode", default="global", show_default=True, metavar="MODE",
+              help="What --shininess is checked against: global (Olano's eps_V), texel (the per-texel "
+                   "minimum) or texel:p001 / texel:p01 / texel:p50 (a quantile over texels: at most "
+                   "0.1% / 1% / 50% of texels may show quantization artifacts).")
+@click.option("--tau", type=float, default=1.0, show_default=True,
+              help="Tolerance of the per-texel criterion (manifest precision.<container>.tau).")
+@click.option("--precision-map", type=click.Path(dir_okay=False), metavar="FILE.exr",
+              help="Write s_max per texel of level 0 (safe in every written container; +inf: unbounded).")
+@click.option("--precision-map-levels", is_flag=True, help="With --precision-map: every level, as a mip chain.")
 @quiet_option
 @json_option
 @user_errors
-def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs):
+def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, precision_map,
+         precision_map_levels, quiet, as_json, **kwargs):
     """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
+    if precision_mode not in precision.PRECISION_MODES:  # a usage error: exit 2, one line
+        fail(f"--precision {precision_mode!r}: expected one of {', '.join(precision.PRECISION_MODES)}",
+             as_json, code=2)
+    if not (tau > 0 and math.isfinite(tau)):
+        raise BadInput(f"--tau {tau:g}: must be a positive number")
+    if precision_map:
+        precision.check_precision_map_path(precision_map)
+        if len(inputs) > 1:
+            raise BadInput("--precision-map needs a single input")
+    checks = {"precision_mode": precision_mode, "tau": tau, "precision_map": precision_map,
+              "precision_map_levels": precision_map_levels}
     options, extra = resolve_options(kwargs)
     if shininess is None:
         shininess = extra.get("shininess")
@@ -62,22 +84,28 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, quiet, as_json, **kwargs
                             "bake them into different directories or use --name")
     progress = Progress(quiet=quiet, total=len(inputs))
     with fileio.output_lock(outdir, on_wait=lock_wait_message):
-        results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe)
+        results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks)
                    for path, n in zip(inputs, names)]
     progress.finish()
     if as_json:
         emit_json({"ok": True, "results": results})
 
 
-def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe) -> dict:
-    """Bake one input of ``leanbake bake``; returns its --json record."""
+def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks: dict) -> dict:
+    """Bake one input of ``leanbake bake``; returns its --json record.
+
+    ``checks``: the precision keywords of :func:`leanbake.core.bake.bake`
+    (``precision_mode``, ``tau``, ``precision_map``, ``precision_map_levels``).
+    """
     doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
-                        shininess=shininess, allow_unsafe=allow_unsafe)
+                        shininess=shininess, allow_unsafe=allow_unsafe, **checks)
     progress.advance()
     shading = doc.get("shininess")
     if shading and shading["unsafe"]:  # a warning is shown even with --quiet
-        click.echo(f"leanbake: warning: {path}: " + precision.shininess_message(
-            shading["requested"], shading["max_safe"], shading["unsafe"]), err=True)
+        click.echo(f"leanbake: warning: {path}: " + (shading.get("message") or precision.shininess_message(
+            shading["requested"], shading["max_safe"], shading["unsafe"])), err=True)
+    elif shading and "message" in shading:
+        progress.message(f"leanbake: {path}: {shading['message']}")
     clamped = doc["stats"]["clamped_texels"]
     note = f"; {clamped} steep texels clamped to n.z = 0.01" if clamped else ""
     progress.message(f"leanbake: {path} ({doc['source']['kind']}{note}) -> "

@@ -58,42 +58,65 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
 @click.option("--shininess", "-s", type=float, multiple=True,
               help="Blinn-Phong exponent(s) to evaluate; repeat for several [preset's, else 1000 and 10000].")
 @click.option("-o", "--outdir", type=click.Path(file_okay=False),
-              help="Write report.json, report.csv, report.md, error_vs_time.png, error_vs_level.png here.")
+              help="Write report.json, report.csv, report.md, error_vs_cost.png, error_vs_level.png here.")
 @click.option("--height-scales", metavar="LIST", help="One height scale per INPUT (overrides --height-scale).")
 @click.option("--layer", "layer_pairs", nargs=2, multiple=True, metavar="A B",
               help="Also evaluate the layered surface t*A + u*B (A, B among the INPUTs); repeatable.")
 @click.option("--layer-weights", default="1,1", show_default=True, metavar="T,U", help="Layer weights t, u.")
-@click.option("--points", type=click.IntRange(4, 4096), default=48, show_default=True,
-              help="Half-vectors per texel.")
-@click.option("--max-texels", type=click.IntRange(1, 1 << 20), default=256, show_default=True,
-              help="Texels sampled per mip level (deterministic subsample).")
-@click.option("--footprint-budget", type=click.IntRange(1, 1 << 26), default=1 << 18, show_default=True,
-              help="Base texels covered per level at most (ground-truth work).")
-@click.option("--shade-pixels", type=click.IntRange(1024, 1 << 24), default=1 << 20, show_default=True,
+@click.option("--points", type=int, default=48, show_default=True,
+              help="Half-vectors per texel to start with (whole groups of 12, at least 2 groups).")
+@click.option("--max-points", type=int, default=1536, show_default=True,
+              help="Cap on half-vectors per texel while converging.")
+@click.option("--ci-target", type=float, default=0.03, show_default=True,
+              help="Grow the sample until every coarse figure's 95%% confidence half-width is at most "
+                   "this fraction of its value (or a cap is hit: a warning names the figure).")
+@click.option("--max-rounds", type=int, default=6, show_default=True,
+              help="Cap on growth rounds (each doubles texels or half-vectors of the levels behind "
+                   "an unconverged figure).")
+@click.option("--max-texels", type=int, default=256, show_default=True,
+              help="Texels drawn per mip level to start with (random, seeded).")
+@click.option("--footprint-budget", type=int, default=1 << 18, show_default=True,
+              help="Base texels covered per level to start with (ground-truth work).")
+@click.option("--shade-pixels", type=click.IntRange(1024, 1 << 24), default=1 << 18, show_default=True,
               help="(texel, half-vector) pairs timed for the shading cost.")
+@click.option("--repeats", type=int, default=7, show_default=True,
+              help="Timed runs of each reference shader after a warm-up (median and IQR reported).")
 @bake_options
 @quiet_option
 @json_option
 @user_errors
-def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights, points, max_texels,
-           footprint_budget, shade_pixels, quiet, as_json, **kwargs):
+def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights, points, max_points, ci_target,
+           max_rounds, max_texels, footprint_budget, shade_pixels, repeats, quiet, as_json, **kwargs):
     """Error of every technique and encoding against a supersampled ground truth.
 
     Techniques: plain normal map, Toksvig, vMF roughness, CLEAN, LEAN (and for
     --layer pairs: per-frame generation, mixture exact, mixture approximate).
-    Encodings: EXR half, EXR float, DDS unorm16, DDS float16.  The Markdown
-    table goes to stdout (the JSON document with --json).  The container and
-    pixel-format options of `bake` are ignored: every encoding is evaluated.
+    Encodings: EXR half, EXR float, DDS unorm16, DDS float16.  Every error
+    figure carries its 95% confidence half-width.  The Markdown table goes to
+    stdout (the JSON document with --json).  The container and pixel-format
+    options of `bake` are ignored: every encoding is evaluated.  Figures that
+    miss --ci-target at the caps are named in warnings on stderr (also with --quiet).
     """
     from leanbake.evaluation import report as report_mod
 
+    for value, name in ((points, "--points"), (max_points, "--max-points"), (max_texels, "--max-texels"),
+                        (footprint_budget, "--footprint-budget"), (repeats, "--repeats")):
+        if value <= 0:
+            raise BadInput(f"{name} {value}: must be a positive integer")
+    if max_rounds < 0:
+        raise BadInput(f"--max-rounds {max_rounds}: must be 0 or more")
+    if not (0 < ci_target < 1):
+        raise BadInput(f"--ci-target {ci_target:g}: must be a fraction in (0, 1)")
     options, extra = resolve_options(kwargs)
     svals = _shininess(shininess, extra)
     surfaces = load_surfaces(inputs, options, height_scales, layer_pairs, layer_weights)
     progress = Progress(quiet=quiet, total=len(surfaces))
-    doc = report_mod.run(surfaces, svals, options, points=points, max_texels=max_texels,
-                         footprint_budget=footprint_budget, shade_pixels=shade_pixels, progress=progress)
+    doc = report_mod.run(surfaces, svals, options, points=points, max_points=max_points, ci_target=ci_target,
+                         max_rounds=max_rounds, max_texels=max_texels, footprint_budget=footprint_budget,
+                         shade_pixels=shade_pixels, repeats=repeats, progress=progress)
     progress.finish()
+    for line in doc["warnings"]:  # shown even with --quiet
+        click.echo(f"leanbake: warning: {line}", err=True)
     if outdir:
         written = report_mod.write_outputs(doc, outdir)
         progress.message("leanbake: wrote " + ", ".join(written))
@@ -113,11 +136,14 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
               help="Ground truth: n x n sub-samples per pixel.")
 @click.option("--gpu", is_flag=True,
               help="Shade on the GPU (OpenGL on EGL) through the generated GLSL instead of numpy.")
+@click.option("--precision-map", type=click.Path(dir_okay=False), metavar="FILE.exr",
+              help="Overlay a `bake --precision-map` of INPUT: texels with s_max < s in red on the LEAN panel.")
 @bake_options
 @quiet_option
 @json_option
 @user_errors
-def preview(input_path, shininess, output, width, height, supersample, gpu, quiet, as_json, **kwargs):
+def preview(input_path, shininess, output, width, height, supersample, gpu, precision_map, quiet,
+            as_json, **kwargs):
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
     from leanbake.evaluation import evaluate
     from leanbake.evaluation import preview as preview_mod
@@ -131,7 +157,7 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, quie
     surface = evaluate.Surface(bake_mod.default_name(input_path), src.slopes.b)
     progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}{' on the GPU' if gpu else ''}")
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
-                                 supersample=supersample, gpu=gpu)
+                                 supersample=supersample, gpu=gpu, precision_map=precision_map)
     progress.finish()
     errs = ", ".join(f"{k} {v:.3f}" for k, v in result["rmse_vs_truth"].items())
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")

@@ -168,7 +168,9 @@ def manifest_path(outdir, name: str) -> Path:
 def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
          progress: Progress | None = None, build: dict | None = None,
          shininess: float | None = None, allow_unsafe: bool = False,
-         loaded: Source | None = None) -> dict:
+         loaded: Source | None = None, precision_mode: str = "global",
+         tau: float = precision.DEFAULT_TAU, precision_map=None,
+         precision_map_levels: bool = False) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
     Nothing in ``outdir`` changes unless every output was written completely,
@@ -180,16 +182,26 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     :func:`leanbake.core.precision.check_shininess`; the manifest's ``shininess`` entry records it).
     ``loaded``: ``source`` already decoded by :func:`load_source` with these
     options and ``outdir`` as base (saves decoding it again).
+    ``precision_mode``: what ``shininess`` is checked against: ``global``
+    (Olano's eps_V), ``texel`` (the per-texel minimum) or ``texel:p001`` /
+    ``p01`` / ``p50`` (a quantile over texels); ``tau``: the per-texel
+    criterion's tolerance (see :func:`leanbake.core.precision.texel_safe_shininess_of`).
+    ``precision_map``: an EXR path to write s_max per texel of level 0 to
+    (every level as a mip chain with ``precision_map_levels``).
     """
     with OutputSet() as out:
         return stage_bake(out, source, outdir, options, name=name, progress=progress, build=build,
-                          shininess=shininess, allow_unsafe=allow_unsafe, loaded=loaded)
+                          shininess=shininess, allow_unsafe=allow_unsafe, loaded=loaded,
+                          precision_mode=precision_mode, tau=tau, precision_map=precision_map,
+                          precision_map_levels=precision_map_levels)
 
 
 def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOptions(), *,
                name: str | None = None, progress: Progress | None = None, build: dict | None = None,
                shininess: float | None = None, allow_unsafe: bool = False,
-               loaded: Source | None = None) -> dict:
+               loaded: Source | None = None, precision_mode: str = "global",
+               tau: float = precision.DEFAULT_TAU, precision_map=None,
+               precision_map_levels: bool = False) -> dict:
     """:func:`bake`, staging every file in ``out`` (the caller commits it with the rest of its set)."""
     progress = progress or Progress(quiet=True)
     name = name or default_name(source)
@@ -202,8 +214,19 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
-    shading = None if shininess is None else precision.check_shininess(
-        roles, b_max, options.labels(), shininess, allow_unsafe, str(source))
+    precision_mode = precision.parse_precision_mode(precision_mode)
+    progress.step(f"{name}: per-texel precision")
+    texel, texel_levels = precision.texel_records(roles, options.pixel_formats(), tau)
+    if shininess is None:
+        shading = None
+    elif precision_mode == "global":
+        shading = precision.check_shininess(roles, b_max, options.labels(), shininess, allow_unsafe, str(source))
+    else:
+        shading = precision.check_texel_shininess(
+            {pf.label: texel[c] for c, pf in options.pixel_formats().items()}, shininess, precision_mode,
+            allow_unsafe, str(source))
+    if precision_map is not None:
+        precision.write_precision_map(out, precision_map, texel_levels, precision_map_levels)
     written = write_textures(out, outdir, name, roles, LEAN_LAYOUT, options, progress)
     doc = {
         **manifest.header("lean", name, build), "source": src.record,
@@ -211,7 +234,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         "stats": {"texels": src.slopes.texels, "clamped_texels": src.slopes.clamped,
                   "invalid_texels": src.slopes.invalid},
         "textures": written.records,
-        "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+        "precision": precision.manifest_precision(b_max, written.encoded, texel),
         **({"shininess": shading} if shading is not None else {}),
     }
     shaders_mod.stage(out, outdir, doc, options.shaders)

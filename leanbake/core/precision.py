@@ -18,7 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
+from leanbake.core.encoding import ENCODINGS, EncodedTexture, channel_extremes, encode_levels
 from leanbake.errors import BadInput
 from leanbake.formats import registry
 
@@ -161,3 +161,248 @@ def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, written: l
                        "choose another encoding or pass --allow-unsafe")
     return {"requested": float(shininess), "allow_unsafe": bool(allow_unsafe),
             "max_safe": table, "unsafe": unsafe}
+
+
+# --------------------------------------------------------------------------
+# The per-texel criterion
+# --------------------------------------------------------------------------
+
+#: Default tolerance tau of the per-texel criterion.
+DEFAULT_TAU = 1.0
+#: Quantiles of the per-texel safe shininess recorded in the manifest: key -> fraction.
+TEXEL_QUANTILES = {"p001": 0.001, "p01": 0.01, "p50": 0.5}
+#: ``--precision`` modes: Olano's global figure, or a per-texel figure (min or a quantile).
+PRECISION_MODES = ("global", "texel", *(f"texel:{q}" for q in TEXEL_QUANTILES))
+
+
+def texel_safe_shininess_of(exact: dict[str, np.ndarray], decoded: dict[str, np.ndarray],
+                            tau: float = DEFAULT_TAU) -> np.ndarray:
+    """Per-texel safe shininess s_max of LEAN texels, (...) from lean1/lean2 arrays (..., 4).
+
+    Parameters
+    ----------
+    exact, decoded : dict
+        ``lean1`` = (N.x, N.y, N.z, M.xy) and ``lean2`` = (B.x, B.y, M.xx,
+        M.yy) per texel: the float64 values and what the written encoding
+        decodes to.
+    tau : float
+        Tolerance (> 0).
+
+    Returns
+    -------
+    numpy.ndarray
+        s_max per texel (inf where unbounded).  With Sigma = M - B B^T,
+        dSigma = Sigma_decoded - Sigma_exact, dB = B_decoded - B_exact and
+        lam = max(0, lambda_min(Sigma_exact)), a texel is artifact-free at s when
+        ||dSigma||_2 <= tau (lam + 1/s) and |dB|^2 <= tau^2 (lam + 1/s), so
+        s_max = 1 / max(||dSigma||_2 / tau - lam, |dB|^2 / tau^2 - lam),
+        unbounded when both terms are <= 0.
+    """
+    def sigma(v1, v2):
+        bx, by = v2[..., 0], v2[..., 1]
+        return bx, by, v2[..., 2] - bx * bx, v1[..., 3] - bx * by, v2[..., 3] - by * by
+
+    bx, by, sxx, sxy, syy = sigma(exact["lean1"], exact["lean2"])
+    qx, qy, qxx, qxy, qyy = sigma(decoded["lean1"], decoded["lean2"])
+    dxx, dxy, dyy = qxx - sxx, qxy - sxy, qyy - syy
+    # 2x2 symmetric: eigenvalues m +- r; spectral norm |m| + r
+    norm = np.abs(0.5 * (dxx + dyy)) + np.hypot(0.5 * (dxx - dyy), dxy)
+    lam = np.maximum(0.5 * (sxx + syy) - np.hypot(0.5 * (sxx - syy), sxy), 0.0)
+    db2 = (qx - bx) ** 2 + (qy - by) ** 2
+    worst = np.maximum(norm / tau - lam, db2 / tau ** 2 - lam)
+    with np.errstate(divide="ignore"):
+        return np.where(worst > 0, 1.0 / np.where(worst > 0, worst, 1.0), np.inf)
+
+
+def texel_safe_shininess(roles: dict[str, list[np.ndarray]], encoding: str,
+                         tau: float = DEFAULT_TAU, rows: int = 256) -> list[np.ndarray]:
+    """s_max per texel of every level of a LEAN pair stored in ``encoding``.
+
+    Parameters
+    ----------
+    roles : dict
+        ``lean1``/``lean2`` -> float64 mip chains, (h, w, 4) per level.
+    encoding : str
+        An :data:`leanbake.core.encoding.ENCODINGS` name; the range is chosen
+        over the whole chain exactly as the written texture's.
+    tau : float
+        Tolerance (> 0).
+    rows : int
+        Rows quantized at a time (bounds the temporaries).
+
+    Returns
+    -------
+    list of numpy.ndarray
+        Per level, (h, w) float64 s_max (inf: unbounded); see
+        :func:`texel_safe_shininess_of`.
+    """
+    if not (tau > 0 and math.isfinite(tau)):
+        raise BadInput(f"tau = {tau}: must be a positive number")
+    enc = ENCODINGS[encoding]
+    # only M.xy of lean1 enters the criterion; lean2 = (B.x, B.y, M.xx, M.yy) all of it
+    used = {"lean1": [3], "lean2": [0, 1, 2, 3]}
+    ranges = {}
+    for role, ch in used.items():
+        scale, offset = enc.range_for(*channel_extremes(roles[role]))
+        ranges[role] = (scale[ch], offset[ch])
+    out = []
+    for L in range(len(roles["lean1"])):
+        h, w = roles["lean1"][L].shape[:2]
+        level = np.empty((h, w))
+        for r0 in range(0, h, rows):
+            exact = {role: roles[role][L][r0:r0 + rows][..., ch] for role, ch in used.items()}
+            decoded = {role: enc.decode(enc.quantize(v, *ranges[role]), *ranges[role])
+                       for role, v in exact.items()}
+            # lean1 as (.., .., .., M.xy): texel_safe_shininess_of reads its channel 3 only
+            pad = lambda v: np.concatenate([np.zeros(v.shape[:-1] + (3,)), v], axis=-1)
+            level[r0:r0 + rows] = texel_safe_shininess_of(
+                {"lean1": pad(exact["lean1"]), "lean2": exact["lean2"]},
+                {"lean1": pad(decoded["lean1"]), "lean2": decoded["lean2"]}, tau)
+        out.append(level)
+    return out
+
+
+def texel_summary(levels: list[np.ndarray]) -> dict:
+    """{"min", "p001", "p01", "p50"} of s_max over all texels of all levels (None: unbounded).
+
+    A quantile q is the k-th smallest value with k = floor(q n) (0-based, no
+    interpolation), so at most a fraction q of the texels have a smaller s_max:
+    shading at s <= p001, at most 0.1% of texels may show quantization artifacts.
+    """
+    flat = np.concatenate([lv.ravel() for lv in levels])
+    n = len(flat)
+    ks = {"min": 0, **{key: min(n - 1, int(math.floor(q * n))) for key, q in TEXEL_QUANTILES.items()}}
+    part = np.partition(flat, sorted(set(ks.values())))
+    return {key: (float(part[k]) if math.isfinite(part[k]) else None) for key, k in ks.items()}
+
+
+def texel_precision(roles: dict[str, list[np.ndarray]], encoding: str,
+                    tau: float = DEFAULT_TAU) -> tuple[dict, list[np.ndarray]]:
+    """The manifest's per-texel record of one container and the s_max levels.
+
+    Returns
+    -------
+    (dict, list)
+        ``{"tau", "texel_safe_shininess": {"min", "p001", "p01", "p50"}}`` and
+        the per-level s_max arrays of :func:`texel_safe_shininess`.
+    """
+    levels = texel_safe_shininess(roles, encoding, tau)
+    return {"tau": float(tau), "texel_safe_shininess": texel_summary(levels)}, levels
+
+
+def parse_precision_mode(mode: str) -> str:
+    """``mode`` if it is one of :data:`PRECISION_MODES`, else BadInput."""
+    if mode not in PRECISION_MODES:
+        raise BadInput(f"--precision {mode!r}: expected one of {', '.join(PRECISION_MODES)}")
+    return mode
+
+
+def texel_limit(record: dict, mode: str) -> float | None:
+    """The per-texel safe shininess a ``texel`` or ``texel:QUANTILE`` mode checks against."""
+    key = "min" if mode == "texel" else mode.split(":", 1)[1]
+    return record["texel_safe_shininess"][key]
+
+
+def texel_mode_phrase(mode: str) -> str:
+    """What passing a ``--precision`` texel mode promises, for messages."""
+    if mode == "texel":
+        return "no texel shows quantization artifacts"
+    q = TEXEL_QUANTILES[mode.split(":", 1)[1]]
+    return f"at most {100 * q:g}% of texels may show quantization artifacts"
+
+
+def check_texel_shininess(texel: dict[str, dict], shininess: float, mode: str, allow_unsafe: bool,
+                          where: str) -> dict:
+    """The manifest's ``shininess`` record for a per-texel ``--precision`` mode.
+
+    Parameters
+    ----------
+    texel : dict
+        Written pixel-format label -> :func:`texel_precision` record.
+    shininess : float
+        The requested exponent.
+    mode : str
+        ``texel`` (the minimum over texels) or ``texel:p001`` / ``p01`` / ``p50``.
+    allow_unsafe, where
+        As for :func:`check_shininess`.
+
+    Returns
+    -------
+    dict
+        ``requested``, ``allow_unsafe``, ``precision`` (the mode), ``max_safe``
+        (label -> the per-texel limit), ``unsafe`` and ``message``.  Raises
+        BadInput when a written label's limit is below ``shininess``, unless
+        ``allow_unsafe``.
+    """
+    shininess = check_shininess_value(shininess)
+    mode = parse_precision_mode(mode)
+    table = {label: texel_limit(rec, mode) for label, rec in texel.items()}
+    unsafe = [label for label, lim in table.items() if lim is not None and lim < shininess]
+    what = "minimum over texels" if mode == "texel" else f"{mode.split(':')[1]} quantile over texels"
+    holds = "; ".join(f"{label} holds s ≤ {format_shininess(lim)} ({what})" for label, lim in table.items())
+    if unsafe:
+        message = (f"shininess {shininess:g} is above the per-texel safe limit of {', '.join(unsafe)}: "
+                   f"{holds}; below it {texel_mode_phrase(mode)}")
+        if not allow_unsafe:
+            raise BadInput(f"{where}: {message}; choose another encoding or pass --allow-unsafe")
+    else:
+        message = f"shininess {shininess:g}: {texel_mode_phrase(mode)} ({holds})"
+    return {"requested": float(shininess), "allow_unsafe": bool(allow_unsafe), "precision": mode,
+            "max_safe": table, "unsafe": unsafe, "message": message}
+
+
+def precision_map_levels(texel_levels: dict[str, list[np.ndarray]]) -> list[np.ndarray]:
+    """Per level, s_max per texel safe in every written container: the minimum over them."""
+    chains = list(texel_levels.values())
+    return [np.minimum.reduce([chain[L] for chain in chains]) for L in range(len(chains[0]))]
+
+
+def check_precision_map_path(path) -> None:
+    """BadInput unless ``path`` names an ``.exr`` file (the precision map's container)."""
+    if not str(path).lower().endswith(".exr"):
+        raise BadInput(f"--precision-map {path}: must be an .exr file")
+
+
+def write_precision_map(out, path, texel_levels: dict[str, list[np.ndarray]], all_levels: bool = False) -> None:
+    """Stage an EXR of s_max per texel (float, channel ``Y``; +inf where unbounded).
+
+    Parameters
+    ----------
+    out : leanbake.fileio.OutputSet
+        The bake's staged outputs (the file appears only if the bake succeeds).
+    path : str or Path
+        The ``.exr`` to write.
+    texel_levels : dict
+        container -> per-level s_max arrays (:func:`texel_safe_shininess`); the
+        map holds their minimum, the limit every written file meets.
+    all_levels : bool
+        Write every level as a mip chain, not just level 0.
+    """
+    from leanbake.formats import exr
+
+    check_precision_map_path(path)
+    levels = precision_map_levels(texel_levels)
+    levels = levels if all_levels else levels[:1]
+    tmp = out.stage(path)
+    exr.write_exr(tmp, [lv.astype(np.float32)[..., None] for lv in levels], ("Y",), "float",
+                  attributes={"leanbake:semantics": "texel_safe_shininess"})
+
+
+def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: float = DEFAULT_TAU
+                  ) -> tuple[dict[str, dict], dict[str, list[np.ndarray]]]:
+    """:func:`texel_precision` of every written container: (container -> record, container -> levels).
+
+    ``pixel_formats``: container -> :class:`leanbake.formats.registry.PixelFormat`
+    (``BakeOptions.pixel_formats()``).
+    """
+    items = list(pixel_formats.items())
+    with ThreadPoolExecutor(max_workers=2) as pool:   # numpy releases the GIL
+        done = list(pool.map(lambda item: texel_precision(roles, item[1].encoding, tau), items))
+    return ({c: d[0] for (c, _), d in zip(items, done)}, {c: d[1] for (c, _), d in zip(items, done)})
+
+
+def manifest_precision(b_max: float, encoded: dict[str, dict[str, EncodedTexture]],
+                       texel: dict[str, dict]) -> dict:
+    """The manifest's ``precision``: per container Olano's record (:func:`lean_precision`)
+    and the per-texel one (:func:`texel_precision`)."""
+    return {c: {**lean_precision(b_max, coded), **texel[c]} for c, coded in encoded.items()}

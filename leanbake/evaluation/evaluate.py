@@ -8,14 +8,14 @@ texture), which are quantized with a real encoding
 texel the decoded values are turned into a slope-space lobe (centre,
 Sigma) and shaded with :func:`leanbake.evaluation.shading.log_ndf`.
 
-Metrics (all dimensionless; see README "Reading the report")
-------------------------------------------------------------
-Per texel t, with the K evaluation half-vectors of :mod:`leanbake.evaluation.groundtruth`,
+Metrics (all dimensionless; see docs/evaluation.md)
+---------------------------------------------------
+Per texel t, over the random half-vector groups of :mod:`leanbake.evaluation.groundtruth`,
 technique lobe D and truth G:
 
-* ``lobe``: relative L2 error ``||D - G|| / ||G||`` over the K points
-  (what a point light sees).  Per level: ``lobe_rmse`` = RMS over the sampled
-  texels, ``lobe_worst`` = the largest, with its texel.
+* ``lobe``: relative L2 error ``||D - G|| / ||G||`` (what a point light
+  sees), a jackknife over the groups.  Per level: the RMS over the level's
+  texels (estimated from a random sample), the worst sampled texel.
 * ``mean``: error of the first moment, the Mahalanobis distance
   ``sqrt(dB^T S^-1 dB)`` of the lobe centre from the footprint's mean slope,
   in units of the true lobe's standard deviation (S = Sigma + I/s true).
@@ -25,11 +25,15 @@ Summaries: ``overall`` = mean over levels 1..last of the per-level RMS;
 ``coarse`` = the same over levels whose footprint is at least
 :data:`COARSE_FOOTPRINT` base texels.  ``floor`` = the lobe error of the
 exactly moment-matched single Gaussian (float64 LEAN, no quantization): what
-no single-lobe technique is guaranteed to beat.
+no single-lobe technique is guaranteed to beat.  Every figure has a ``_ci95``:
+the 95% confidence half-width from the sampling of texels and half-vectors
+(:func:`level_figure`, :func:`summarize_figures`); :func:`evaluate_surface`
+grows the sample until the coarse figures reach a target.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -239,18 +243,6 @@ def technique_lobe(tech: Technique, texels: Texels, s, surface: Surface):
 # Errors
 # --------------------------------------------------------------------------
 
-def lobe_errors(log_d: np.ndarray, log_g: np.ndarray) -> np.ndarray:
-    """Per-texel relative L2 error ``||D - G|| / ||G||`` over the last axis.
-
-    Both in log space, (T, K); rescaled by each texel's max log G so that
-    neither underflows.
-    """
-    m = log_g.max(axis=-1, keepdims=True)
-    g = np.exp(log_g - m)
-    d = np.exp(np.minimum(log_d - m, 700.0))
-    return np.sqrt(np.sum((d - g) ** 2, axis=-1) / np.sum(g * g, axis=-1))
-
-
 def moment_errors(center, sigma, B, sigma_true, s) -> tuple[np.ndarray, np.ndarray]:
     """(mean error, covariance error) per texel; see the module docstring."""
     S = shading.total_covariance(sigma_true, s)
@@ -264,29 +256,177 @@ def moment_errors(center, sigma, B, sigma_true, s) -> tuple[np.ndarray, np.ndarr
 
 
 # --------------------------------------------------------------------------
+# Estimates with confidence intervals
+# --------------------------------------------------------------------------
+
+Z95 = 1.959963984540054
+#: Default relative target for the ci95 of every coarse figure, and the absolute
+#: floor under which a figure counts as converged whatever its relative ci95.
+CI_TARGET = 0.03
+CI_FLOOR = 1e-4
+DEFAULT_MAX_POINTS = 1536
+DEFAULT_MAX_ROUNDS = 6
+#: Texels per level may grow to this many times the initial draw.
+TEXEL_GROWTH = 16
+#: Degrees of freedom a level's half-vector variance rests on at least (groups x texels).
+MIN_DOF = 24
+#: Ground-truth terms (texel x half-vector x base texel) per level and shininess, at most.
+TRUTH_TERMS = 1 << 28
+
+
+def lobe_texel_estimates(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Jackknife estimate and variance of each texel's squared lobe error.
+
+    ``num``, ``den``: (T, J) per-group sums of (D - G)^2 and G^2 over the
+    group's half-vectors (J >= 2 independent groups).  The ratio
+    ``sum num / sum den`` is biased by O(1/points); the leave-one-group-out
+    jackknife removes that term.  Returns (estimate (T,), variance (T,)).
+    """
+    J = num.shape[1]
+    N, D = num.sum(1), den.sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        R = N / D
+        loo = (N[:, None] - num) / (D[:, None] - den)
+    loo = np.where(np.isfinite(loo), loo, R[:, None])
+    mean = loo.mean(1)
+    est = J * R - (J - 1) * mean
+    var = (J - 1) / J * np.sum((loo - mean[:, None]) ** 2, axis=1)
+    return est, var
+
+
+def level_figure(values: np.ndarray, variances: np.ndarray, population: int,
+                 groups_per_texel: int = 2) -> dict:
+    """RMS over a level from per-texel squared values, with its sampling variance.
+
+    ``values``: (T,) unbiased estimates of a per-texel squared error at T
+    texels drawn without replacement from ``population``; ``variances``:
+    (T,) the variance of each estimate (0 when exact).  The level's mean
+    square Y is estimated by the sample mean, whose variance is
+    ``((1 - f) S^2 + m) / T`` with f = T / population, S^2 the spread of the
+    true values over texels (sample variance minus m) and m the mean
+    estimate variance.  The RMS sqrt(Y) gets the delta-method variance
+    V / (4 Y).  Returns value, var, its texel and half-vector parts, and the
+    degrees of freedom of var (``groups_per_texel``: J of the estimates).
+    """
+    T = len(values)
+    f = T / population
+    Y = float(np.mean(values))
+    m = float(np.mean(variances))
+    s2 = float(np.var(values, ddof=1)) if T > 1 else 0.0
+    v_tex = (1 - f) * max(s2 - m, 0.0) / T
+    v_pts = m / T
+    rms = math.sqrt(max(Y, 0.0))
+    scale = 1.0 / (4.0 * Y) if Y > 0 else 0.0
+    var = (v_tex + v_pts) * scale if Y > 0 else math.sqrt(v_tex + v_pts)
+    # degrees of freedom of the variance estimate (Welch-Satterthwaite over the two parts)
+    groups = max(int(np.asarray(groups_per_texel)), 2)
+    nu_t, nu_p = max(T - 1, 1), max(T * (groups - 1), 1)
+    denom = v_tex ** 2 / nu_t + v_pts ** 2 / nu_p
+    dof = (v_tex + v_pts) ** 2 / denom if denom > 0 else float(nu_p)
+    return {"value": rms, "var": var, "var_texels": v_tex * scale, "var_points": v_pts * scale,
+            "dof": dof}
+
+
+def t95(dof: float) -> float:
+    """Two-sided 95% quantile of Student's t with ``dof`` degrees of freedom (Cornish-Fisher
+    expansion in 1/dof; within 0.3% of the exact value for dof >= 3, 1.96 for dof -> inf)."""
+    if not math.isfinite(dof):
+        return Z95
+    nu = max(dof, 1.0)
+    if nu < 3:   # the expansion is poor here: exact values at 1 and 2, linear between
+        return float(np.interp(nu, [1.0, 2.0, 3.0], [12.706, 4.303, 3.182]))
+    z = Z95
+    g1 = (z ** 3 + z) / 4
+    g2 = (5 * z ** 5 + 16 * z ** 3 + 3 * z) / 96
+    g3 = (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / 384
+    g4 = (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z) / 92160
+    return z + g1 / nu + g2 / nu ** 2 + g3 / nu ** 3 + g4 / nu ** 4
+
+
+def combine(levels: list[dict]) -> tuple[float, float, float]:
+    """(mean value, its ci95, dof) of the mean of independent level figures."""
+    n = len(levels)
+    value = float(np.mean([lv["value"] for lv in levels]))
+    var = sum(lv["var"] for lv in levels) / n ** 2
+    denom = sum((lv["var"] / n ** 2) ** 2 / lv["dof"] for lv in levels)
+    dof = var ** 2 / denom if denom > 0 else math.inf
+    return value, t95(dof) * math.sqrt(max(var, 0.0)), dof
+
+
+def ci95(level: dict) -> float:
+    return t95(level["dof"]) * math.sqrt(max(level["var"], 0.0))
+
+
+def summarize_figures(levels: list[dict], samples, key: str) -> dict:
+    """Per-level figures and their ci95; ``overall`` and ``coarse`` means (module doc).
+
+    ``levels``: one :func:`level_figure` per level.  Levels are sampled
+    independently, so the variance of a mean of n levels is sum(var) / n^2.
+    """
+    out = {f"{key}_levels": [lv["value"] for lv in levels],
+           f"{key}_levels_ci95": [ci95(lv) for lv in levels]}
+    for name, pick in (("overall", lambda smp: smp.level >= 1),
+                       ("coarse", lambda smp: smp.footprint >= COARSE_FOOTPRINT)):
+        sel = [lv for lv, smp in zip(levels, samples) if pick(smp)]
+        if name == "overall" and not sel:
+            sel = levels[:1]
+        if sel:
+            out[f"{key}_{name}"], out[f"{key}_{name}_ci95"], _ = combine(sel)
+        else:
+            out[f"{key}_{name}"] = out[f"{key}_{name}_ci95"] = None
+    return out
+
+
+def coarse_levels(samples) -> list[int]:
+    return [smp.level for smp in samples if smp.footprint >= COARSE_FOOTPRINT]
+
+
+# --------------------------------------------------------------------------
 # The evaluation of one surface
 # --------------------------------------------------------------------------
 
 @dataclass
-class Truth:
-    """Evaluation points and ground truth of one surface at one shininess, per level."""
-    s: float
-    x: list[np.ndarray]         # (T, K, 2) slopes
-    h: list[np.ndarray]         # (T, K, 3) half-vectors
-    log_g: list[np.ndarray]     # (T, K)
-    B: list[np.ndarray]         # (T, 2) exact footprint mean slope
-    sigma: list[np.ndarray]     # (T, 3) exact footprint covariance
-    floor: list[np.ndarray]     # (T,) lobe error of the exact moment-matched Gaussian
+class LevelState:
+    """What is accumulated at one level: the texel sample and per-texel, per-group sums.
+
+    Arrays are (T, J): T sampled texels, J groups of GROUP_POINTS half-vectors.
+    ``den[si]`` = sum G^2; ``floor[si]`` = sum (D - G)^2 of the exact
+    moment-matched Gaussian; ``num[(si, tech, enc)]`` = sum (D - G)^2 of a
+    technique; ``moments[(si, tech, enc)]`` = (mean error, cov error) per texel (T,).
+    """
+    sample: groundtruth.LevelSample
+    weights: tuple
+    exact: np.ndarray
+    groups: int = 0
+    den: dict = field(default_factory=dict)
+    floor: dict = field(default_factory=dict)
+    num: dict = field(default_factory=dict)
+    moments: dict = field(default_factory=dict)
+    worst: dict = field(default_factory=dict)
 
 
 @dataclass
 class Evaluation:
-    """Everything measured on one surface."""
+    """Everything measured on one surface.
+
+    ``levels``: the per-level accumulators; ``floor``: per shininess the
+    :func:`summarize_figures` of the single-Gaussian floor; ``results``: one
+    dict per (shininess, technique, encoding); ``convergence``: rounds,
+    points and texels per level, the figures that missed the target;
+    ``precision_check``: the report's :func:`quantization_check` records.
+    """
     surface: Surface
-    samples: list[groundtruth.LevelSample]
-    truths: list[Truth]
-    results: list[dict] = field(default_factory=list)   # one per (s, technique, encoding)
+    shininess: list[float]
+    levels: list[LevelState]
+    floor: list[dict] = field(default_factory=list)
+    results: list[dict] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    convergence: dict = field(default_factory=dict)
+    precision_check: list | None = None
+
+    @property
+    def samples(self) -> list[groundtruth.LevelSample]:
+        return [lv.sample for lv in self.levels]
 
 
 def _at_texels(levels: list[np.ndarray], samples) -> list[np.ndarray]:
@@ -305,28 +445,305 @@ def decoded_texels(levels: list[np.ndarray], encoding, samples) -> list[np.ndarr
             for v in _at_texels(levels, samples)]
 
 
-def build_truth(surface: Surface, samples, weights, exact_levels, s: float, points: int) -> Truth:
-    """Ground truth, evaluation points and the floor at every sampled level."""
-    tr = Truth(s, [], [], [], [], [], [])
-    for smp, w, m8 in zip(samples, weights, exact_levels):
-        B, sig = shading.lean_lobe(m8[:, 3:5], m8[:, 5:8])
-        x = groundtruth.evaluation_slopes(surface.b, smp, w, B, sig, s, points)
-        h = shading.direction_of(x)
-        log_g = groundtruth.ground_truth(surface.b, smp, w, x, s)
-        floor = lobe_errors(shading.log_ndf(h, B[:, None], sig[:, None], s), log_g)
-        for lst, v in zip((tr.x, tr.h, tr.log_g, tr.B, tr.sigma, tr.floor), (x, h, log_g, B, sig, floor)):
-            lst.append(v)
-    return tr
+def _group_sums(log_d: np.ndarray, log_g: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group sums of (D - G)^2 and G^2, (T, J) each, from log values (T, J, k).
+
+    Both lobes are at most (s / 2 pi) (1 + |ht|^2)^2 (the covariance is at least
+    I/s), so scaling by s / 2 pi keeps every term finite without underflow
+    where it matters.
+    """
+    ref = math.log(s / (2 * math.pi))
+    g = np.exp(log_g - ref)
+    d = np.exp(np.minimum(log_d - ref, 300.0))
+    return np.sum((d - g) ** 2, axis=-1), np.sum(g * g, axis=-1)
 
 
-def summarize(values: list[np.ndarray], samples, key: str) -> dict:
-    """Per-level RMS of per-texel values and the overall/coarse means (see module doc)."""
-    per = [float(np.sqrt(np.mean(v ** 2))) for v in values]
-    fine = [p for p, smp in zip(per, samples) if smp.level >= 1]
-    coarse = [p for p, smp in zip(per, samples) if smp.footprint >= COARSE_FOOTPRINT]
-    return {f"{key}_levels": per,
-            f"{key}_overall": float(np.mean(fine)) if fine else per[0],
-            f"{key}_coarse": float(np.mean(coarse)) if coarse else None}
+def _stack(old, new, axis):
+    return new if old is None else np.concatenate([old, new], axis=axis)
+
+
+class _Accumulator:
+    """Runs the rounds of one surface's evaluation (see :func:`evaluate_surface`)."""
+
+    def __init__(self, surface, shininess, options, encodings, seed, progress):
+        self.surface, self.shininess, self.opt = surface, list(shininess), options
+        self.encodings, self.seed = encodings, seed
+        self.say = progress.step if progress else (lambda _t: None)
+        self.levels: list[LevelState] = []
+        self.round = 0
+        self.textures: dict[str, int] = {}
+        self.timings = {"footprints_s": 0.0, "truth_s": 0.0, "bake_s": 0.0, "encode_s": 0.0, "shade_s": 0.0}
+
+    def advance(self, texels: list[int], groups: list[int]) -> None:
+        """Bring every level to ``texels[L]`` texels with ``groups[L]`` groups each."""
+        w, h = self.surface.size
+        t0 = time.perf_counter()
+        old = self.samples() if self.levels else None
+        samples = groundtruth.select_texels(w, h, counts=texels, previous=old, seed=self.seed)
+        weights = groundtruth.footprints(w, h, samples, mip_filter=self.opt.mip_filter, edge=self.opt.edge)
+        n_old = [lv.sample.texels for lv in self.levels] or [0] * len(samples)
+        if any(smp.texels > n for smp, n in zip(samples, n_old)):
+            exact = _at_texels(bake_mod.lean_levels(self.surface.b, self.opt), samples)
+        else:
+            exact = [lv.exact for lv in self.levels]
+        if not self.levels:
+            self.levels = [LevelState(smp, wt, ex) for smp, wt, ex in zip(samples, weights, exact)]
+        else:
+            for lv, smp, wt, ex in zip(self.levels, samples, weights, exact):
+                lv.sample, lv.weights, lv.exact = smp, wt, ex
+        self.timings["footprints_s"] += time.perf_counter() - t0
+        # blocks of new work per level: (texel indices, first group, last group)
+        blocks = []
+        for L, lv in enumerate(self.levels):
+            jold, jnew = lv.groups, max(lv.groups, groups[L])
+            b = []
+            if jnew > jold and n_old[L]:
+                b.append((np.arange(n_old[L]), jold, jnew))
+            if lv.sample.texels > n_old[L]:
+                b.append((np.arange(n_old[L], lv.sample.texels), 0, jnew))
+            blocks.append(b)
+        work = self._truth(blocks)
+        self._techniques(blocks, work, n_old)
+        for lv, g in zip(self.levels, groups):
+            lv.groups = max(lv.groups, g)
+        self.round += 1
+
+    def samples(self):
+        return [lv.sample for lv in self.levels]
+
+    def _truth(self, blocks):
+        """Evaluation points and ground truth of every new block; den and floor sums."""
+        t0 = time.perf_counter()
+        work = {}
+        for L, lv in enumerate(self.levels):
+            for bi, (tex, j0, j1) in enumerate(blocks[L]):
+                B, sig = shading.lean_lobe(lv.exact[tex, 3:5], lv.exact[tex, 5:8])
+                for si, s in enumerate(self.shininess):
+                    self.say(f"{self.surface.name}: ground truth at s = {s:g}, level {L}")
+                    rng = np.random.default_rng([self.seed, L, self.round, bi, si])
+                    x = groundtruth.evaluation_slopes(self.surface.b, lv.sample, lv.weights, B, sig, s,
+                                                      j1 - j0, rng, tex)
+                    T, J, k, _ = x.shape
+                    h = shading.direction_of(x)
+                    log_g = groundtruth.ground_truth(self.surface.b, lv.sample, lv.weights,
+                                                     x.reshape(T, J * k, 2), s, texels=tex).reshape(T, J, k)
+                    log_f = shading.log_ndf(h, B[:, None, None], sig[:, None, None], s)
+                    fl, den = _group_sums(log_f, log_g, s)
+                    work[(L, bi, si)] = (h, log_g)
+                    self._put(lv.den, si, den, bi, blocks[L])
+                    self._put(lv.floor, si, fl, bi, blocks[L])
+        self.timings["truth_s"] += time.perf_counter() - t0
+        return work
+
+    @staticmethod
+    def _put(store: dict, key, value: np.ndarray, bi: int, blocks) -> None:
+        """Append a block's (T', J') sums: new groups of old texels as columns, new texels as rows."""
+        _, j0, _ = blocks[bi]   # j0 > 0: new groups of the old texels; else new texels
+        store[key] = _stack(store.get(key), value, 1 if j0 > 0 else 0)
+
+    def _techniques(self, blocks, work, n_old):
+        for tech in techniques_for(self.surface):
+            self.say(f"{self.surface.name}: {tech.name}")
+            t0 = time.perf_counter()
+            roles = tech.bake(self.surface, self.opt)
+            self.timings["bake_s"] += time.perf_counter() - t0
+            self.textures[tech.name] = len(roles)
+            coded = {}
+            for enc_key in self.encodings:
+                enc_name = registry.by_key(enc_key).encoding
+                if enc_name not in coded:
+                    t0 = time.perf_counter()
+                    coded[enc_name] = {role: decoded_texels(levels, ENCODINGS[enc_name], self.samples())
+                                       for role, levels in roles.items()}
+                    self.timings["encode_s"] += time.perf_counter() - t0
+                texels = coded[enc_name]
+                t0 = time.perf_counter()
+                for L, lv in enumerate(self.levels):
+                    at_level = {k: v[L] for k, v in texels.items()}
+                    for si, s in enumerate(self.shininess):
+                        key = (si, tech.name, enc_key)
+                        for bi, (tex, _, _) in enumerate(blocks[L]):
+                            center, sigma = technique_lobe(tech, {k: v[tex] for k, v in at_level.items()},
+                                                           s, self.surface)
+                            h, log_g = work[(L, bi, si)]
+                            log_d = shading.log_ndf(h, center[:, None, None], sigma[:, None, None], s)
+                            self._put(lv.num, key, _group_sums(log_d, log_g, s)[0], bi, blocks[L])
+                        if lv.sample.texels > n_old[L]:
+                            new = np.arange(n_old[L], lv.sample.texels)
+                            center, sigma = technique_lobe(tech, {k: v[new] for k, v in at_level.items()},
+                                                           s, self.surface)
+                            B, sig = shading.lean_lobe(lv.exact[new, 3:5], lv.exact[new, 5:8])
+                            me, ce = moment_errors(center, sigma, B, sig, s)
+                            prev = lv.moments.get(key)
+                            lv.moments[key] = (_stack(None if prev is None else prev[0], me, 0),
+                                               _stack(None if prev is None else prev[1], ce, 0))
+                self.timings["shade_s"] += time.perf_counter() - t0
+            del roles
+
+    # -- figures ------------------------------------------------------------
+
+    def figures(self, si: int, key) -> dict:
+        """Per-level :func:`level_figure` of lobe, mean and cov for one result key
+        (None: the floor), plus the worst texel per level."""
+        out = {"lobe": [], "mean": [], "cov": [], "worst": []}
+        for lv in self.levels:
+            num = lv.floor[si] if key is None else lv.num[key]
+            est, var = lobe_texel_estimates(num, lv.den[si])
+            out["lobe"].append(level_figure(est, var, lv.sample.population, num.shape[1]))
+            e = np.sqrt(np.maximum(est, 0.0))
+            k = int(np.argmax(e))
+            r, c = lv.sample.grid()
+            out["worst"].append({"error": float(e[k]), "ci95": float(
+                                     t95(num.shape[1] - 1) * math.sqrt(var[k]) / (2 * e[k])) if e[k] > 0 else 0.0,
+                                 "x": int(c[k]), "y": int(r[k])})
+            if key is not None:
+                me, ce = lv.moments[key]
+                zero = np.zeros_like(me)
+                out["mean"].append(level_figure(me ** 2, zero, lv.sample.population, num.shape[1]))
+                out["cov"].append(level_figure(ce ** 2, zero, lv.sample.population, num.shape[1]))
+        return out
+
+    def all_figures(self):
+        """{(si, key or None): figures} for every result and every floor."""
+        keys = [(si, None) for si in range(len(self.shininess))]
+        keys += [(si, (si, t.name, e)) for si in range(len(self.shininess))
+                 for t in techniques_for(self.surface) for e in self.encodings]
+        return {k: self.figures(*k) for k in keys}
+
+
+def _figure_name(surface: Surface, s: float, key, metric: str) -> str:
+    what = "single-Gaussian floor" if key is None else f"{key[1]} {registry.by_key(key[2]).label}"
+    return f"{surface.name} s={s:g} {what} {metric}_coarse"
+
+
+def _unconverged(acc: _Accumulator, figs: dict, target: float) -> list[dict]:
+    """Coarse figures whose ci95 exceeds ``target`` x value (and :data:`CI_FLOOR`)."""
+    coarse = set(coarse_levels(acc.samples()))
+    bad = []
+    for (si, key), f in figs.items():
+        for metric in ("lobe",) if key is None else ("lobe", "mean", "cov"):
+            sel = [lv for lv, smp in zip(f[metric], acc.samples()) if smp.level in coarse]
+            if not sel:
+                continue
+            value, ci, dof = combine(sel)
+            if ci > max(target * value, CI_FLOOR):
+                bad.append({"figure": _figure_name(acc.surface, acc.shininess[si], key, metric),
+                            "value": value, "ci95": ci, "levels": sel, "target_var": (
+                                max(target * value, CI_FLOOR) / t95(dof)) ** 2})
+    return bad
+
+
+def _grow(acc: _Accumulator, bad: list[dict], max_points: int, texel_cap: list[int]) -> tuple[list, list, list]:
+    """Next (texels, groups) per level for the failing figures, and the caps that were hit.
+
+    A coarse level whose share of a failing figure's variance is above its
+    fair share doubles whichever of its texel count or half-vector count
+    dominates that share (the other one when the first is capped).
+    """
+    samples = acc.samples()
+    coarse = [smp.level for smp in samples if smp.footprint >= COARSE_FOOTPRINT]
+    texels = [smp.texels for smp in samples]
+    groups = [lv.groups for lv in acc.levels]
+    max_groups = max(2, max_points // groundtruth.GROUP_POINTS)
+    hit = set()
+    for fig in bad:
+        n = len(fig["levels"])
+        for lv, L in zip(fig["levels"], coarse):
+            if lv["var"] / n ** 2 <= fig["target_var"] / n:
+                continue
+            smp = samples[L]
+            can_t = texels[L] < min(smp.population, texel_cap[L])
+            can_j = groups[L] < max_groups and \
+                texels[L] * 2 * groups[L] * groundtruth.GROUP_POINTS * smp.footprint <= TRUTH_TERMS
+            if lv["var_points"] >= lv["var_texels"] and can_j or (can_j and not can_t):
+                groups[L] = max(groups[L], min(max_groups, acc.levels[L].groups * 2))
+            elif can_t:
+                texels[L] = max(texels[L], min(smp.population, texel_cap[L], 2 * smp.texels))
+            else:
+                hit.add(L)
+    return texels, groups, sorted(hit)
+
+
+def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOptions, *,
+                     encodings: list[str] | None = None, points: int = DEFAULT_POINTS,
+                     max_texels: int = 256, footprint_budget: int = 1 << 18,
+                     ci_target: float = CI_TARGET, max_points: int = DEFAULT_MAX_POINTS,
+                     max_rounds: int = DEFAULT_MAX_ROUNDS, seed: int = 0,
+                     progress=None) -> Evaluation:
+    """Bake, quantize and shade every technique on ``surface``; compare with the truth.
+
+    Converged estimates: texels are drawn at random per level (initially at
+    most ``max_texels``, about ``footprint_budget`` base texels covered) and
+    each gets ``points`` half-vectors (rounded up to whole groups of
+    :data:`leanbake.groundtruth.GROUP_POINTS`, at least two groups), drawn at
+    random per texel.  Then, for up to ``max_rounds`` rounds, the levels
+    behind every coarse figure whose ci95 is above ``ci_target`` x its value
+    double their texels or their half-vectors, whichever dominates the
+    variance, up to ``max_points`` half-vectors per texel, TEXEL_GROWTH x
+    the initial texels and TRUTH_TERMS ground-truth terms per level.
+
+    ``options``: the bake options (edge, mip filter); roughness is never baked.
+    Returns an :class:`Evaluation` whose ``results`` hold one dict per
+    (shininess, technique, encoding) with the figures, their ci95 and costs;
+    ``convergence`` lists the figures that missed the target at the cap.
+    """
+    if not (0 < ci_target < 1):
+        raise BadInput(f"ci target {ci_target:g}: must be a fraction in (0, 1)")
+    if points <= 0 or max_points <= 0:
+        raise BadInput(f"points = {points}, max points = {max_points}: must be positive")
+    shininess = [precision.check_shininess_value(s) for s in shininess]
+    opt = options.replace(bake_roughness=None)
+    encodings = encodings or list(REPORT_FORMATS)
+    w, h = surface.size
+    acc = _Accumulator(surface, shininess, opt, encodings, seed, progress)
+    texels = groundtruth.initial_texels(w, h, max_texels=max_texels, footprint_budget=footprint_budget)
+    cap = [min(n * TEXEL_GROWTH, smp_pop) for n, smp_pop in
+           zip(texels, (lw * lh for lw, lh in maths.level_sizes(w, h)))]
+    g0 = max(2, -(-points // groundtruth.GROUP_POINTS))
+    # levels of few texels get more groups, so that their ci95 rests on MIN_DOF degrees of freedom
+    groups = [max(g0, min(max(2, max_points // groundtruth.GROUP_POINTS), 1 + -(-MIN_DOF // n)))
+              for n in texels]
+    acc.advance(texels, groups)
+    figs = acc.all_figures()
+    bad = _unconverged(acc, figs, ci_target)
+    capped: list[int] = []
+    while bad and acc.round <= max_rounds:
+        texels, groups, capped = _grow(acc, bad, max_points, cap)
+        if texels == [lv.sample.texels for lv in acc.levels] and groups == [lv.groups for lv in acc.levels]:
+            break
+        acc.advance(texels, groups)
+        figs = acc.all_figures()
+        bad = _unconverged(acc, figs, ci_target)
+    ev = Evaluation(surface, list(shininess), acc.levels, timings=acc.timings)
+    samples = ev.samples
+    factor = chain_factor(samples)
+    for si, s in enumerate(shininess):
+        ev.floor.append({"shininess": float(s), **summarize_figures(figs[(si, None)]["lobe"], samples, "lobe")})
+    for si, s in enumerate(shininess):
+        for tech in techniques_for(surface):
+            roles = acc.textures[tech.name]
+            for enc_key in encodings:
+                f = figs[(si, (si, tech.name, enc_key))]
+                enc_name = registry.by_key(enc_key).encoding
+                res = {"surface": surface.name, "shininess": float(s), "technique": tech.name,
+                       "label": tech.label, "encoding": enc_key,
+                       "bytes_per_texel": roles * 4 * BYTES[enc_name] * factor, "textures": roles}
+                for metric in ("lobe", "mean", "cov"):
+                    res.update(summarize_figures(f[metric], samples, metric))
+                res["lobe_worst_levels"] = f["worst"]
+                fine = [i for i in range(len(samples)) if samples[i].level >= 1] or [0]
+                wl = max(fine, key=lambda i: f["worst"][i]["error"])
+                res["lobe_worst"] = {"level": wl, **f["worst"][wl]}
+                ev.results.append(res)
+    ev.convergence = {
+        "ci_target": ci_target, "rounds": acc.round,
+        "half_vectors_per_texel": [lv.groups * groundtruth.GROUP_POINTS for lv in acc.levels],
+        "texels_sampled": [lv.sample.texels for lv in acc.levels],
+        "converged": not bad,
+        "unconverged": [{"figure": b["figure"], "value": b["value"], "ci95": b["ci95"]} for b in bad],
+        "capped_levels": capped,
+    }
+    return ev
 
 
 def chain_factor(samples) -> float:
@@ -335,92 +752,25 @@ def chain_factor(samples) -> float:
     return sum(smp.width * smp.height for smp in samples) / base
 
 
-def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOptions, *,
-                     encodings: list[str] | None = None, points: int = DEFAULT_POINTS,
-                     max_texels: int = 256, footprint_budget: int = 1 << 18,
-                     progress=None) -> Evaluation:
-    """Bake, quantize and shade every technique on ``surface``; compare with the truth.
-
-    ``options``: the bake options (edge, mip filter); roughness is never baked.
-    Returns an :class:`Evaluation` whose ``results`` hold one dict per
-    (shininess, technique, encoding) with the metrics and costs.
-    """
-    say = progress.step if progress else (lambda _t: None)
-    opt = options.replace(bake_roughness=None)
-    encodings = encodings or list(REPORT_FORMATS)
-    w, h = surface.size
-    samples = groundtruth.select_texels(w, h, max_texels=max_texels, footprint_budget=footprint_budget)
-    t0 = time.perf_counter()
-    weights = groundtruth.footprints(w, h, samples, mip_filter=opt.mip_filter, edge=opt.edge)
-    exact = _at_texels(bake_mod.lean_levels(surface.b, opt), samples)
-    timings = {"footprints_s": time.perf_counter() - t0, "truth_s": 0.0, "bake_s": 0.0,
-               "encode_s": 0.0, "shade_s": 0.0}
-    truths = []
-    for s in shininess:
-        say(f"{surface.name}: ground truth at s = {s:g}")
-        t0 = time.perf_counter()
-        truths.append(build_truth(surface, samples, weights, exact, s, points))
-        timings["truth_s"] += time.perf_counter() - t0
-    ev = Evaluation(surface, samples, truths, timings=timings)
-    factor = chain_factor(samples)
-    for tech in techniques_for(surface):
-        say(f"{surface.name}: {tech.name}")
-        t0 = time.perf_counter()
-        roles = tech.bake(surface, opt)
-        bake_s = time.perf_counter() - t0
-        timings["bake_s"] += bake_s
-        coded_cache: dict[str, tuple[Texels, float]] = {}
-        for enc_key in encodings:
-            enc_name = registry.by_key(enc_key).encoding
-            if enc_name not in coded_cache:
-                t0 = time.perf_counter()
-                texels = {role: decoded_texels(levels, ENCODINGS[enc_name], samples)
-                          for role, levels in roles.items()}
-                coded_cache[enc_name] = (texels, time.perf_counter() - t0)
-                timings["encode_s"] += coded_cache[enc_name][1]
-            texels, enc_s = coded_cache[enc_name]
-            for tr in truths:
-                t0 = time.perf_counter()
-                lobe_e, mean_e, cov_e, worst = [], [], [], []
-                for L, smp in enumerate(samples):
-                    center, sigma = technique_lobe(tech, {k: v[L] for k, v in texels.items()}, tr.s, surface)
-                    log_d = shading.log_ndf(tr.h[L], center[:, None], sigma[:, None], tr.s)
-                    e = lobe_errors(log_d, tr.log_g[L])
-                    me, ce = moment_errors(center, sigma, tr.B[L], tr.sigma[L], tr.s)
-                    lobe_e.append(e)
-                    mean_e.append(me)
-                    cov_e.append(ce)
-                    k = int(np.argmax(e))
-                    r, c = smp.grid()
-                    worst.append({"error": float(e[k]), "x": int(c[k]), "y": int(r[k])})
-                timings["shade_s"] += time.perf_counter() - t0
-                res = {"surface": surface.name, "shininess": tr.s, "technique": tech.name,
-                       "label": tech.label, "encoding": enc_key,
-                       "bake_ms": 1e3 * (bake_s + enc_s),
-                       "bytes_per_texel": len(roles) * 4 * BYTES[enc_name] * factor,
-                       "textures": len(roles)}
-                res.update(summarize(lobe_e, samples, "lobe"))
-                res["lobe_worst_levels"] = worst
-                wl = max(range(len(worst)), key=lambda i: worst[i]["error"] if samples[i].level >= 1 else -1)
-                res["lobe_worst"] = {"level": wl, **worst[wl]}
-                res.update(summarize(mean_e, samples, "mean"))
-                res.update(summarize(cov_e, samples, "cov"))
-                ev.results.append(res)
-        del roles
-    return ev
-
-
 # --------------------------------------------------------------------------
 # Shading cost
 # --------------------------------------------------------------------------
 
-def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 20, encoding: str = "half",
-                 seed: int = 5) -> float:
-    """Seconds per megapixel of the reference shader for ``tech``.
+SHADE_REPEATS = 7
 
-    Times decode-to-lobe plus :func:`leanbake.evaluation.shading.log_ndf` at ``pixels``
-    (texel, half-vector) pairs drawn from level-1 texels of a 256 x 256 crop.
+
+def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encoding: str = "half",
+                 repeats: int = SHADE_REPEATS, seed: int = 5) -> dict:
+    """Milliseconds per megapixel of the reference shader for ``tech``: median and IQR.
+
+    Times decode (stored texels -> values), decode-to-lobe and
+    :func:`leanbake.evaluation.shading.log_ndf` at ``pixels`` (texel,
+    half-vector) pairs drawn from level-1 texels of a 256 x 256 crop, once to
+    warm up and then ``repeats`` times.  Returns {"median", "q1", "q3",
+    "iqr", "repeats"} in ms per 10^6 pixels: this machine, under its load.
     """
+    if repeats < 1:
+        raise BadInput(f"repeats = {repeats}: must be at least 1")
     opt = BakeOptions()
     # the cost does not depend on the texture size: bake a crop of at most 256 x 256
     crop = lambda a: a[:256, :256]
@@ -430,14 +780,91 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 20, encodin
                                                         *full.layers[2:]))
     roles = tech.bake(surface, opt)
     rng = np.random.default_rng(seed)
-    texels = {}
+    enc = ENCODINGS[encoding]
+    stored, ranges = {}, {}
     for role, levels in roles.items():
-        lv = encode_levels(levels, ENCODINGS[encoding]).decoded[1]
+        coded = encode_levels(levels, enc, keep_decoded=False)
+        lv = coded.stored[1]
         flat = lv.reshape(-1, lv.shape[-1])
-        texels[role] = flat[rng.integers(0, len(flat), pixels)]
+        stored[role] = flat[rng.integers(0, len(flat), pixels)]
+        ranges[role] = (coded.scale, coded.offset)
     hv = shading.normalize(np.concatenate([rng.normal(0, 0.2, (pixels, 2)), np.ones((pixels, 1))], axis=1))
     s = precision.DEFAULT_SHININESS
-    t0 = time.perf_counter()
-    center, sigma = technique_lobe(tech, texels, s, surface)
-    shading.log_ndf(hv, center, sigma, s)
-    return (time.perf_counter() - t0) * 1e6 / pixels
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        texels = {role: enc.decode(v, *ranges[role]) for role, v in stored.items()}
+        center, sigma = technique_lobe(tech, texels, s, surface)
+        shading.log_ndf(hv, center, sigma, s)
+        times.append((time.perf_counter() - t0) * 1e9 / pixels)
+    q1, med, q3 = np.percentile(times[1:], [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "iqr": float(q3 - q1),
+            "repeats": repeats}
+
+
+# --------------------------------------------------------------------------
+# Level 0 against the per-texel precision criterion
+# --------------------------------------------------------------------------
+
+def quantization_check(surface: Surface, options: BakeOptions, encoding: str = "half",
+                       tau: float = precision.DEFAULT_TAU, groups: int = 4, max_texels: int = 1 << 16,
+                       seed: int = 0) -> dict:
+    """Does the per-texel criterion flag the level-0 texels where quantization hurts the lobe?
+
+    At level 0 the truth is the texel's own lobe N(b, I/s), so any LEAN lobe
+    error there is quantization.  For s = the per-texel minimum, the 0.1%
+    quantile and twice Olano's global figure (``encoding`` of the LEAN pair),
+    the level-0 lobe error of the decoded LEAN texels is measured at up to
+    ``max_texels`` random texels (``groups`` x 12 half-vectors each, as in
+    :func:`evaluate_surface`) and split into the texels the criterion flags
+    (s_max < s) and the others.
+
+    Returns
+    -------
+    dict
+        ``texel_safe_shininess`` and ``global`` figures, and per s: the
+        fraction of texels flagged, the RMS and largest lobe error of the
+        flagged and of the unflagged texels, and the fraction of the total
+        squared error that sits on flagged texels.
+    """
+    opt = options.replace(bake_roughness=None)
+    roles = bake_mod.lean_roles(surface.b, opt)
+    rec, levels = precision.texel_precision(roles, encoding, tau)
+    smax0 = levels[0].ravel()
+    coded = {role: encode_levels(chain, ENCODINGS[encoding]) for role, chain in roles.items()}
+    b_max = float(np.abs(surface.b).max())
+    glob = precision.lean_precision(b_max, coded)["max_safe_shininess"]
+    rng = np.random.default_rng([seed, 7])
+    n = smax0.size
+    pick = np.sort(rng.choice(n, min(n, max_texels), replace=False))
+    b = surface.b.reshape(-1, 2)[pick]
+    dec = {role: c.decoded[0].reshape(-1, 4)[pick] for role, c in coded.items()}
+    center, sigma = lobe_lean(dec, None)
+    out = {"encoding": encoding, "tau": tau, "texels": int(len(pick)), "global": glob,
+           "texel_safe_shininess": rec["texel_safe_shininess"], "checks": []}
+    targets = [("texel min", rec["texel_safe_shininess"]["min"]),
+               ("texel p001", rec["texel_safe_shininess"]["p001"]),
+               ("2x global", None if glob is None else 2 * glob)]
+    for what, s in targets:
+        if s is None:
+            continue
+        ke, km = groundtruth.GROUP_ELLIPSE, groundtruth.GROUP_POINTS - groundtruth.GROUP_ELLIPSE
+        z = groundtruth.stratified_disc(rng, (len(b), groups), ke) / math.sqrt(s)
+        x = np.concatenate([b[:, None, None, :] + z, np.broadcast_to(b[:, None, None, :], (len(b), groups, km, 2))],
+                           axis=2)
+        h = shading.direction_of(x)
+        log_g = shading.log_ndf(h, b[:, None, None], np.zeros(3), s)
+        log_d = shading.log_ndf(h, center[:, None, None], sigma[:, None, None], s)
+        num, den = _group_sums(log_d, log_g, s)
+        est, _ = lobe_texel_estimates(num, den)
+        e = np.sqrt(np.maximum(est, 0.0))
+        flagged = smax0[pick] < s
+        rms = lambda v: float(np.sqrt(np.mean(v ** 2))) if v.size else None
+        out["checks"].append({
+            "what": what, "shininess": float(s), "flagged_fraction": float(np.mean(smax0 < s)),
+            "lobe_rms_flagged": rms(e[flagged]), "lobe_rms_unflagged": rms(e[~flagged]),
+            "lobe_max_flagged": float(e[flagged].max()) if flagged.any() else None,
+            "lobe_max_unflagged": float(e[~flagged].max()) if (~flagged).any() else None,
+            "error_share_flagged": float(np.sum(e[flagged] ** 2) / max(np.sum(e ** 2), 1e-300)),
+        })
+    return out

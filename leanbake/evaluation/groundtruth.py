@@ -13,21 +13,27 @@ a time), so for the box filter and power-of-two sizes they are the exact-area
 box footprint, and for any size or filter they are consistent with the
 baked moments (``sum_i w_i b_i`` is the level-L B, and so on).
 
-Evaluation points: per texel a fixed set of K half-vectors, in two parts
-that depend only on the source, never on a technique:
+Evaluation points: per texel, independent random *groups* of
+:data:`GROUP_POINTS` half-vectors, drawn from a measure that depends only on
+the source, never on a technique:
 
-* ``K - K//3`` *ellipse points* ``ht_k = B + A z_k``: ``B`` and
+* two thirds *ellipse points* ``ht = B + A z``: ``B`` and
   ``A A^T = Sigma + I/s`` are the texel's exact (float64) footprint mean and
-  covariance, ``z_k`` a Fibonacci (sunflower) set uniform by area in the disc
-  of radius :data:`RADIUS`: where a single-lobe fit puts its energy;
-* ``K//3`` *mode points*: the slopes of base texels of the footprint, picked
-  by stratified sampling of the cumulative filter weight: where the truth
-  has its peaks (at high s a footprint of a few texels is a set of glints
-  that ellipse points alone would miss).
+  covariance, ``z`` uniform by area in the disc of radius :data:`RADIUS`,
+  stratified in both r^2 and angle (a Latin hypercube of the two): where a
+  single-lobe fit puts its energy;
+* one third *mode points*: slopes of base texels of the footprint, drawn by
+  jittered stratified sampling of the cumulative filter weight: where the
+  truth has its peaks (at high s a footprint of a few texels is a set of
+  glints that ellipse points alone would miss).
 
-Texels are subsampled deterministically (seeded, jittered rows and columns,
-which do not alias with periodic content) under a per-level texel budget and
-a budget of base texels covered, see :func:`select_texels`.
+Every group of every texel is drawn afresh (seeded by level, round and
+block, so a run is reproducible), so errors average out over texels and
+groups, and the spread between groups measures the sampling error.
+
+Texels are drawn uniformly at random without replacement (seeded) under a
+per-level texel budget and a budget of base texels covered, see
+:func:`select_texels`; later rounds add texels, keeping the earlier ones.
 """
 
 from __future__ import annotations
@@ -42,14 +48,9 @@ from leanbake.evaluation import shading
 
 RADIUS = 3.0
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
-
-
-def unit_points(k: int, radius: float = RADIUS) -> np.ndarray:
-    """(k, 2) sunflower points, uniform by area in the disc of ``radius``."""
-    i = np.arange(k) + 0.5
-    r = radius * np.sqrt(i / k)
-    a = i * GOLDEN_ANGLE
-    return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+#: Half-vectors per group: :data:`GROUP_ELLIPSE` ellipse points, then mode points.
+GROUP_POINTS = 12
+GROUP_ELLIPSE = 8
 
 
 def sqrt_cov(cov: np.ndarray) -> np.ndarray:
@@ -63,36 +64,69 @@ def sqrt_cov(cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, k: int) -> np.ndarray:
-    """(T, k, 2) ellipse points per texel from exact footprint moments.
+def stratified_disc(rng: np.random.Generator, shape: tuple, k: int, radius: float = RADIUS) -> np.ndarray:
+    """(*shape, k, 2) points uniform by area in the disc of ``radius``, stratified.
 
-    ``B``: (T, 2); ``sigma``: (T, 3) surface covariance (1/s is added here).
+    Each set of k points is a Latin hypercube in (r^2, angle): one point in
+    each of k equal-area annuli and one in each of k equal sectors, matched
+    by a random permutation, jittered uniformly inside its cell.  Independent
+    for every index of ``shape``.
+    """
+    u = rng.random(shape + (k, 2))
+    perm = np.argsort(rng.random(shape + (k,)), axis=-1)
+    r2 = (perm + u[..., 0]) / k
+    ang = 2.0 * math.pi * (np.arange(k) + u[..., 1]) / k
+    r = radius * np.sqrt(r2)
+    return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=-1)
+
+
+def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, z: np.ndarray) -> np.ndarray:
+    """Ellipse points (T, ..., 2) per texel from exact footprint moments.
+
+    ``B``: (T, 2); ``sigma``: (T, 3) surface covariance (1/s is added here);
+    ``z``: (T, ..., 2) points of the unit disc scaled to :data:`RADIUS`.
     """
     A = sqrt_cov(shading.total_covariance(sigma, s))
-    z = unit_points(k)
-    return B[:, None, :] + np.einsum("tij,kj->tki", A, z)
+    zz = z.reshape(len(B), -1, 2)
+    return (B[:, None, :] + np.einsum("tij,tkj->tki", A, zz)).reshape(z.shape)
 
 
-def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, k: int) -> np.ndarray:
-    """(T, k, 2) mode points: base slopes at the quantiles (j + 0.5)/k of each
-    texel's cumulative footprint weight (row-major over the footprint)."""
+def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
+                texels: np.ndarray | None = None) -> np.ndarray:
+    """Mode points (T', ..., 2): base slopes at quantiles ``q`` of each texel's
+    cumulative footprint weight (row-major over the footprint).
+
+    ``q``: (T', ...) in [0, 1); ``texels``: (T',) indices into the sample's
+    texels (all of them in order when None).
+    """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
-    q = (np.arange(k) + 0.5) / k
-    out = np.empty((len(r), k, 2))
+    if texels is not None:
+        r, c = r[texels], c[texels]
+    out = np.empty(q.shape + (2,))
     for t, (i, j) in enumerate(zip(r, c)):
         w = (rval[i][:, None] * cval[j][None, :]).ravel()
         cum = np.cumsum(w)
-        pick = np.minimum(np.searchsorted(cum, q * cum[-1]), len(w) - 1)
+        pick = np.minimum(np.searchsorted(cum, q[t] * cum[-1], side="right"), len(w) - 1)
         fr, fc = np.divmod(pick, cidx.shape[1])
         out[t] = b0[ridx[i][fr], cidx[j][fc]]
     return out
 
 
 def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndarray,
-                      sigma: np.ndarray, s: float, k: int) -> np.ndarray:
-    """(T, k, 2) evaluation slopes of one level: ellipse points, then mode points."""
-    km = k // 3
-    return np.concatenate([ellipse_slopes(B, sigma, s, k - km), mode_slopes(b0, sample, weights, km)], axis=1)
+                      sigma: np.ndarray, s: float, groups: int, rng: np.random.Generator,
+                      texels: np.ndarray | None = None) -> np.ndarray:
+    """(T', groups, GROUP_POINTS, 2) random evaluation slopes of texels of one level.
+
+    ``B``, ``sigma``: (T', ...) exact moments of those texels; ``texels``: their
+    indices into the sample (None: all, in order).  Per group: the
+    :data:`GROUP_ELLIPSE` stratified ellipse points, then stratified mode points.
+    """
+    T = len(B)
+    ke, km = GROUP_ELLIPSE, GROUP_POINTS - GROUP_ELLIPSE
+    z = stratified_disc(rng, (T, groups), ke)
+    q = (np.arange(km) + rng.random((T, groups, km))) / km
+    return np.concatenate([ellipse_slopes(B, sigma, s, z), mode_slopes(b0, sample, weights, q, texels)],
+                          axis=2)
 
 
 # --------------------------------------------------------------------------
@@ -121,49 +155,93 @@ def axis_weights(n: int, levels: int, rows: list[np.ndarray], *, mip_filter: str
     return out
 
 
-def _pick(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    """``k`` distinct sorted indices of ``range(n)`` (all of them when k >= n)."""
-    if k >= n:
-        return np.arange(n)
-    return np.sort(rng.choice(n, size=k, replace=False))
+def _extend(old: np.ndarray, n: int, population: int, rng: np.random.Generator) -> np.ndarray:
+    """``old`` (distinct flat indices) followed by new distinct indices of
+    ``range(population)``, uniformly at random, ``n`` in all (at most ``population``)."""
+    n = min(n, population)
+    need = n - len(old)
+    if need <= 0:
+        return old
+    if n * 2 > population:
+        rest = np.setdiff1d(np.arange(population), old)
+        return np.concatenate([old, rng.permutation(rest)[:need]])
+    out = old
+    while len(out) < n:
+        cand = rng.integers(0, population, 2 * (n - len(out)) + 16)
+        _, first = np.unique(cand, return_index=True)
+        cand = cand[np.sort(first)]
+        cand = cand[~np.isin(cand, out)]
+        out = np.concatenate([out, cand[:n - len(out)]])
+    return out
 
 
 @dataclass
 class LevelSample:
-    """The texels evaluated at one level: the grid rows x cols (level-L indices)."""
+    """The texels evaluated at one level (level-L indices).
+
+    ``rows``, ``cols``: the distinct rows and columns used, sorted (the
+    footprint weights are per row and per column); ``ri``, ``ci``: per
+    sampled texel, its index into ``rows`` and ``cols``.  Texels are in the
+    order they were drawn (later rounds append).
+    """
     level: int
     width: int
     height: int
     rows: np.ndarray
     cols: np.ndarray
+    ri: np.ndarray
+    ci: np.ndarray
     footprint: float            # base texels per level-L texel, (W H) / (w h)
 
     @property
     def texels(self) -> int:
-        return len(self.rows) * len(self.cols)
+        return len(self.ri)
+
+    @property
+    def population(self) -> int:
+        """Texels of the level."""
+        return self.width * self.height
 
     def grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """Row and column index (T,) of every sampled texel, row-major."""
-        r, c = np.meshgrid(self.rows, self.cols, indexing="ij")
-        return r.ravel(), c.ravel()
+        """Row and column index (T,) of every sampled texel, in sample order."""
+        return self.rows[self.ri], self.cols[self.ci]
+
+    def flat(self) -> np.ndarray:
+        r, c = self.grid()
+        return r * self.width + c
+
+
+def initial_texels(width: int, height: int, *, max_texels: int = 256,
+                   footprint_budget: int = 1 << 18) -> list[int]:
+    """Texels to draw per level: at most ``max_texels`` and about ``footprint_budget`` base
+    texels covered, at least 2 (all of a level of fewer)."""
+    out = []
+    for w, h in maths.level_sizes(width, height):
+        foot = (width * height) // (w * h)
+        out.append(int(min(w * h, max(2, min(max_texels, footprint_budget // max(1, foot))))))
+    return out
 
 
 def select_texels(width: int, height: int, *, max_texels: int = 256,
-                  footprint_budget: int = 1 << 18, seed: int = 0) -> list[LevelSample]:
-    """Deterministic texel subsample of every level of a ``width`` x ``height`` chain.
+                  footprint_budget: int = 1 << 18, seed: int = 0, counts: list[int] | None = None,
+                  previous: list[LevelSample] | None = None) -> list[LevelSample]:
+    """Random texel subsample of every level of a ``width`` x ``height`` chain.
 
-    Per level at most ``max_texels`` texels and at most ``footprint_budget``
-    base texels covered in total (at least one texel).  Rows and columns are
-    drawn without replacement by a generator seeded with ``seed`` and the level.
+    ``counts``: texels per level (default :func:`initial_texels`).  Texels
+    are drawn uniformly without replacement by a generator seeded with
+    ``seed``, the level and the number already drawn; ``previous`` samples
+    are kept and extended, so a sample only ever grows.
     """
+    counts = counts or initial_texels(width, height, max_texels=max_texels, footprint_budget=footprint_budget)
     out = []
     for L, (w, h) in enumerate(maths.level_sizes(width, height)):
-        foot = (width * height) / (w * h)
-        n = int(min(w * h, max_texels, max(1, footprint_budget // max(1, int(foot)))))
-        rng = np.random.default_rng([seed, L])
-        kr = int(min(h, max(1, round(math.sqrt(n * h / w)))))
-        kc = int(min(w, max(1, n // kr)))
-        out.append(LevelSample(L, w, h, _pick(h, kr, rng), _pick(w, kc, rng), foot))
+        old = previous[L].flat() if previous else np.zeros(0, dtype=np.int64)
+        rng = np.random.default_rng([seed, L, len(old)])
+        flat = _extend(old.astype(np.int64), counts[L], w * h, rng)
+        r, c = np.divmod(flat, w)
+        rows, ri = np.unique(r, return_inverse=True)
+        cols, ci = np.unique(c, return_inverse=True)
+        out.append(LevelSample(L, w, h, rows, cols, ri.ravel(), ci.ravel(), (width * height) / (w * h)))
     return out
 
 
@@ -178,11 +256,10 @@ def footprints(width: int, height: int, samples: list[LevelSample], *, mip_filte
 
 def _texel_support(sample: LevelSample, weights):
     """Row and column supports (:func:`_support`) of a level's weights, and the row and
-    column index into them of every sampled texel, row-major: (ridx, rval, cidx, cval, r, c)."""
+    column index into them of every sampled texel: (ridx, rval, cidx, cval, r, c)."""
     ridx, rval = _support(weights[0])
     cidx, cval = _support(weights[1])
-    r, c = np.meshgrid(np.arange(len(sample.rows)), np.arange(len(sample.cols)), indexing="ij")
-    return ridx, rval, cidx, cval, r.ravel(), c.ravel()
+    return ridx, rval, cidx, cval, sample.ri, sample.ci
 
 
 def _support(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -234,14 +311,18 @@ def mixture_log_ndf(x: np.ndarray, b: np.ndarray, weight: np.ndarray, s: float, 
 
 
 def ground_truth(b0: np.ndarray, sample: LevelSample, weights: tuple[np.ndarray, np.ndarray],
-                 x: np.ndarray, s: float, *, budget: int = 1 << 22) -> np.ndarray:
-    """log G (T, K) at the sampled texels of one level, at slopes ``x`` (T, K, 2).
+                 x: np.ndarray, s: float, *, texels: np.ndarray | None = None,
+                 budget: int = 1 << 22) -> np.ndarray:
+    """log G (T', K) at sampled texels of one level, at slopes ``x`` (T', K, 2).
 
     ``b0``: (H, W, 2) level-0 slopes; ``weights``: this level's (row, column)
-    weights from :func:`footprints`.  Texels are processed in batches so that
-    no more than ``budget`` (texel, point, base texel) terms exist at once.
+    weights from :func:`footprints`; ``texels``: (T',) indices into the
+    sample's texels (None: all, in order).  Texels are processed in batches so
+    that no more than ``budget`` (texel, point, base texel) terms exist at once.
     """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
+    if texels is not None:
+        r, c = r[texels], c[texels]
     F = ridx.shape[1] * cidx.shape[1]
     K = x.shape[1]
     batch = max(1, budget // max(1, K * F))
@@ -254,7 +335,8 @@ def ground_truth(b0: np.ndarray, sample: LevelSample, weights: tuple[np.ndarray,
     return out
 
 
-def footprint_moments(b0: np.ndarray, weights: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+def footprint_moments(b0: np.ndarray, sample: LevelSample,
+                      weights: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Exact LEAN moments (T, 8) of the sampled texels from the footprint weights.
 
     Independent of the mip chain's own arithmetic; equal to it up to rounding.
@@ -262,4 +344,4 @@ def footprint_moments(b0: np.ndarray, weights: tuple[np.ndarray, np.ndarray]) ->
     m = maths.base_moments(b0)
     rows = np.einsum("rh,hwc->rwc", weights[0], m)
     grid = np.einsum("cw,rwk->rck", weights[1], rows)
-    return grid.reshape(-1, m.shape[-1])
+    return grid[sample.ri, sample.ci]

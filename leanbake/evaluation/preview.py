@@ -167,8 +167,40 @@ def _label(text: str, width: int) -> np.ndarray:
     return rgba.mean(axis=-1) / 255.0
 
 
+def read_precision_map(path, size: tuple[int, int]) -> np.ndarray:
+    """Level 0 of a ``bake --precision-map`` EXR: s_max per texel (H, W), for a map of ``size`` (w, h)."""
+    from pathlib import Path
+    from leanbake.formats import exr
+
+    if not Path(path).is_file():
+        raise BadInput(f"{path}: not a regular file")
+    img = exr.read_exr(str(path))
+    if img.attributes.get("leanbake:semantics") != "texel_safe_shininess" or img.levels[0].shape[2] != 1:
+        raise BadInput(f"{path}: not a leanbake precision map (bake --precision-map)")
+    if (img.width, img.height) != tuple(size):
+        raise BadInput(f"{path}: precision map is {img.width}x{img.height}, the input {size[0]}x{size[1]}")
+    return np.asarray(img.levels[0][..., 0], dtype=np.float64)
+
+
+def flagged_pixels(smax: np.ndarray, s: float, width: int, height: int) -> np.ndarray:
+    """(height, width) mask of plane pixels whose level-0 texel (nearest, wrap) has s_max < s."""
+    rays = camera_rays(width, height)
+    col, row = plane_hit(rays)
+    ground = np.isfinite(col)
+    h, w = smax.shape
+    out = np.zeros((height, width), dtype=bool)
+    c = np.floor(col[ground]).astype(np.int64) % w
+    r = np.floor(row[ground]).astype(np.int64) % h
+    out[ground] = smax[r, c] < s
+    return out
+
+
 def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
-    """Panels side by side with labels above, tone-mapped: (H, W, 3) float in [0, 1]."""
+    """Panels side by side with labels above, tone-mapped: (H, W, 3) float in [0, 1].
+
+    ``images["flagged"]`` (optional): a mask drawn in red over the LEAN panel
+    (texels the per-texel precision criterion flags at this s).
+    """
     truth = images["truth"]
     white = float(np.percentile(truth[truth > 0], 99.5)) if np.any(truth > 0) else 1.0
     cols = []
@@ -177,6 +209,9 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
         if "ground" in images:       # a faint plane, the same in every panel, for context
             img = np.maximum(img, np.where(images["ground"], GROUND_GREY, 0.0))
         rgb = np.repeat(img[..., None], 3, axis=-1)
+        if key == "lean" and "flagged" in images:
+            m = images["flagged"]
+            rgb[m] = 0.5 * rgb[m] + 0.5 * np.array([1.0, 0.0, 0.0])
         if labels:
             lab = np.repeat(_label(text, img.shape[1])[..., None], 3, axis=-1)
             rgb = np.concatenate([lab, rgb], axis=0)
@@ -203,7 +238,7 @@ def write_png(path, rgb: np.ndarray) -> None:
 
 
 def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
-            supersample: int = 8, gpu: bool = False) -> dict:
+            supersample: int = 8, gpu: bool = False, precision_map=None) -> dict:
     """Render, compose and write the preview; returns a summary with panel errors.
 
     ``gpu``: shade the panels on the GPU through the generated GLSL
@@ -211,17 +246,24 @@ def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 
 
     ``rmse_vs_truth``: per technique, the RMS radiance difference from the
     ground truth panel divided by the truth's RMS (linear, before tone mapping).
+    ``precision_map``: a ``bake --precision-map`` EXR of this input; pixels
+    whose level-0 texel has s_max < s are tinted red in the LEAN panel
+    (``flagged_pixels`` in the summary counts them).
     """
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
+    smax = None if precision_map is None else read_precision_map(precision_map, surface.size)
     if gpu:
         from leanbake.evaluation import preview_gpu
         images = preview_gpu.render(surface, s, options, width, height, supersample)
     else:
         images = render(surface, s, options, width, height, supersample)
+    if smax is not None:
+        images["flagged"] = flagged_pixels(smax, s, width, height)
     write_png(path, compose(images))
     truth = images["truth"]
     norm = float(np.sqrt(np.mean(truth ** 2))) or 1.0
     errs = {k: float(np.sqrt(np.mean((images[k] - truth) ** 2)) / norm) for k, _ in PANELS[:3]}
     return {"path": str(path), "shininess": s, "panel_width": width, "panel_height": height,
-            "renderer": "gpu" if gpu else "numpy", "rmse_vs_truth": errs}
+            "renderer": "gpu" if gpu else "numpy", "rmse_vs_truth": errs,
+            **({"flagged_pixels": int(images["flagged"].sum())} if "flagged" in images else {})}

@@ -1,8 +1,10 @@
-"""``leanbake report``: error against run time for every technique and encoding.
+"""``leanbake report``: error against cost for every technique and encoding.
 
 :func:`run` evaluates surfaces (see :mod:`leanbake.evaluation.evaluate`) and returns a
 JSON-ready document; :func:`markdown`, :func:`write_csv` and
 :func:`write_plots` render it.  Metric definitions: :mod:`leanbake.evaluation.evaluate`.
+Every error figure ``X`` comes with ``X_ci95``, the half-width of its 95%
+confidence interval from the random sampling of texels and half-vectors.
 """
 
 from __future__ import annotations
@@ -15,16 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import __version__
-from leanbake.evaluation import evaluate
+from leanbake.evaluation import costs, evaluate
 from leanbake.evaluation.evaluate import REPORT_FORMATS
 from leanbake.formats import registry
 
 METRICS = {
     "lobe": "relative L2 error ||D - G|| / ||G|| of the specular lobe D (1/sr, with the 1/h.z^4 "
-            "Jacobian) against the ground truth G over a fixed set of K half-vectors per texel "
-            "(two thirds uniform by area over the 3-sigma ellipse of the footprint's exact slope distribution, one "
-            "third at base-texel slopes of the footprint, picked by its filter weight); "
-            "lobe_rmse = RMS over sampled texels of a level, lobe_worst = the largest",
+            "Jacobian) against the ground truth G, over half-vectors drawn at random per texel in groups of "
+            "12: 8 uniform by area over the 3-sigma ellipse of the footprint's exact slope distribution "
+            "(stratified in r^2 and angle), 4 at base-texel slopes of the footprint (stratified by its "
+            "filter weight); per texel a jackknife over the groups; lobe_rmse = RMS over the texels of a "
+            "level (drawn at random), lobe_worst = the largest",
     "mean": "first-moment error: Mahalanobis distance of the lobe centre from the footprint's exact mean "
             "slope, in units of the true lobe's standard deviation (true S = Sigma + I/s); RMS per level",
     "cov": "second-moment error: ||S' - S||_F / ||S||_F, technique's shading covariance S' vs the "
@@ -33,52 +36,113 @@ METRICS = {
     "coarse": f"mean over levels whose texels cover >= {evaluate.COARSE_FOOTPRINT} base texels (16x16)",
     "floor": "lobe error of the exactly moment-matched single Gaussian (float64 LEAN): the error every "
              "single-lobe method shares against the multi-lobe ground truth",
-    "bake_ms": "time to build the technique's float64 mip chains and quantize them (in memory, this machine)",
-    "shade_ms_per_mp": "reference numpy shader: decoded texels -> lobe -> log D, per 10^6 (texel, h) pairs",
+    "ci95": "half-width of the 95% confidence interval of a figure, from the sampling of texels (finite "
+            "population) and of half-vectors (between-group jackknife), delta method through the RMS",
+    "shade_ms_per_mp": "reference numpy shader: stored texels -> decode -> lobe -> log D, ms per 10^6 "
+                       "(texel, h) pairs: median of `repeats` runs after a warm-up, with q1, q3 and IQR",
+    "fetches": "texture samples per pixel in the technique's compiled shader (SPIR-V)",
+    "bytes_fetched": "bytes read per pixel: fetches x 4 channels x bytes per channel x 8 (trilinear), uncached",
+    "alu": "ALU instructions per pixel of the technique's optimized SPIR-V (glslangValidator, spirv-opt -O, "
+           "spirv-dis; memory, control flow and moves not counted; a vector instruction counts once)",
     "bytes_per_texel": "texture memory per base texel incl. the mip chain: textures x 4 channels x "
                        "bytes per channel x (chain texels / base texels)",
 }
 
 
+#: Encodings of the level-0 check of the per-texel precision criterion.
+PRECISION_CHECK = ("half", "unorm16")
+
+
+def gpu_timing_status() -> dict:
+    """Whether real-GPU timing (GL timer queries) applies here: only on an EGL device that
+    is not llvmpipe.  Returns {"available": bool, "reason": str}."""
+    try:
+        import moderngl  # noqa: F401 - optional
+    except ImportError:
+        return {"available": False, "reason": "moderngl not installed: no GL timer queries"}
+    try:
+        ctx = moderngl.create_standalone_context(backend="egl")
+        renderer = ctx.info.get("GL_RENDERER", "")
+        ctx.release()
+    except Exception as e:  # no EGL device at all
+        return {"available": False, "reason": f"no EGL device ({type(e).__name__})"}
+    if "llvmpipe" in renderer.lower():
+        return {"available": False, "reason": f"EGL renderer is {renderer} (software): not timed"}
+    return {"available": False, "reason": f"GPU {renderer} present; GL timer queries not implemented yet"}
+
+
 def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
         points: int = evaluate.DEFAULT_POINTS, max_texels: int = 256,
-        footprint_budget: int = 1 << 18, shade_pixels: int = 1 << 20,
-        encodings: list[str] | None = None, progress=None) -> dict:
-    """Evaluate every surface at every shininess; returns the report document."""
+        footprint_budget: int = 1 << 18, shade_pixels: int = 1 << 18,
+        repeats: int = evaluate.SHADE_REPEATS, ci_target: float = evaluate.CI_TARGET,
+        max_points: int = evaluate.DEFAULT_MAX_POINTS, max_rounds: int = evaluate.DEFAULT_MAX_ROUNDS,
+        encodings: list[str] | None = None, costs_needed: bool = True, progress=None) -> dict:
+    """Evaluate every surface at every shininess; returns the report document.
+
+    ``warnings`` in the document: one line per coarse figure that missed
+    ``ci_target`` at the caps (the CLI prints them).
+    """
     encodings = encodings or list(REPORT_FORMATS)
-    evaluations, shade = [], {}
+    evaluations, shade, pixel = [], {}, {}
+    missing = costs.missing_tools() if costs_needed else []
     for surface in surfaces:
         ev = evaluate.evaluate_surface(surface, shininess, options, encodings=encodings, points=points,
                                        max_texels=max_texels, footprint_budget=footprint_budget,
+                                       ci_target=ci_target, max_points=max_points, max_rounds=max_rounds,
                                        progress=progress)
         for tech in evaluate.techniques_for(surface):
-            if tech.name not in shade:
-                if progress:
-                    progress.step(f"shading time: {tech.name}")
-                shade[tech.name] = evaluate.shading_time(tech, ev, shade_pixels) * 1e3
+            for enc_key in encodings:
+                enc = registry.by_key(enc_key).encoding
+                if (tech.name, enc) not in shade:
+                    if progress:
+                        progress.step(f"shading time: {tech.name}, {enc}")
+                    shade[(tech.name, enc)] = evaluate.shading_time(tech, ev, shade_pixels, enc, repeats)
+                    pixel[(tech.name, enc)] = (costs.pixel_costs(tech.name, enc)
+                                               if costs_needed and not missing else None)
+        if surface.layers is None:
+            if progress:
+                progress.step(f"{surface.name}: level-0 check of the per-texel precision criterion")
+            ev.precision_check = [evaluate.quantization_check(surface, options, enc) for enc in PRECISION_CHECK]
         evaluations.append(ev)
         if progress:
             progress.advance()
     out_surfaces = []
+    warnings = [f"no shader costs: {', '.join(missing)} not found (Debian packages glslang-tools, "
+                "spirv-tools)"] if missing else []
     for ev in evaluations:
         w, h = ev.surface.size
         for r in ev.results:
-            r["shade_ms_per_mp"] = shade[r["technique"]]
+            enc = registry.by_key(r["encoding"]).encoding
+            t = shade[(r["technique"], enc)]
+            r["shade_ms_per_mp"] = t["median"]
+            r["shade_time"] = t
+            r["pixel_costs"] = pixel[(r["technique"], enc)]
+        conv = ev.convergence
+        for u in conv["unconverged"]:
+            warnings.append(f"{u['figure']} = {u['value']:.3g} ± {u['ci95']:.2g}: ci95 above "
+                            f"{100 * conv['ci_target']:g}% at the cap (--max-points {max_points}, "
+                            f"--max-rounds {max_rounds}, {evaluate.TEXEL_GROWTH}x the initial texels)")
         out_surfaces.append({
             "name": ev.surface.name, "width": w, "height": h, "layered": ev.surface.layers is not None,
             "weights": list(ev.surface.layers[2:]) if ev.surface.layers else None,
             "levels": [{"level": smp.level, "width": smp.width, "height": smp.height,
-                        "footprint": smp.footprint, "texels_sampled": smp.texels} for smp in ev.samples],
-            "floor": [{"shininess": tr.s,
-                       **evaluate.summarize(tr.floor, ev.samples, "lobe")} for tr in ev.truths],
+                        "footprint": smp.footprint, "texels_sampled": smp.texels,
+                        "half_vectors_per_texel": k}
+                       for smp, k in zip(ev.samples, conv["half_vectors_per_texel"])],
+            "convergence": conv,
+            "precision_check": ev.precision_check,
+            "floor": ev.floor,
             "results": ev.results,
             "timings_s": ev.timings,
         })
     return {"tool": {"name": "leanbake", "version": __version__}, "metrics": METRICS,
             "settings": {"shininess": list(map(float, shininess)), "half_vectors_per_texel": points,
+                         "max_points": max_points, "max_rounds": max_rounds, "ci_target": ci_target,
                          "max_texels_per_level": max_texels, "footprint_budget": footprint_budget,
-                         "shade_pixels": shade_pixels, "encodings": encodings,
+                         "shade_pixels": shade_pixels, "shade_repeats": repeats, "encodings": encodings,
                          "mip_filter": options.mip_filter, "edge": options.edge},
+            "gpu_timing": gpu_timing_status(),
+            "warnings": warnings,
             "surfaces": out_surfaces}
 
 
@@ -94,9 +158,26 @@ def _f(x, digits=3) -> str:
     return f"{x:.{digits}f}"
 
 
+def pm(value, ci) -> str:
+    """``value ± ci``, both rounded to the ci's first significant digit (two when it is a 1):
+    0.62 ± 0.01, 2.07 ± 0.06, 0.946 ± 0.0012."""
+    if value is None:
+        return "-"
+    if ci is None or not math.isfinite(ci):
+        return _f(value)
+    if ci <= 0:
+        return f"{_f(value)} ± 0"
+    e = int(math.floor(math.log10(ci)))
+    digits = 2 if ci / 10.0 ** e < 2 else 1
+    d = max(0, digits - 1 - e)
+    if d > 5:   # tiny figures (quantization-level errors): scientific notation
+        return f"{value:.2g} ± {ci:.1g}"
+    return f"{value:.{d}f} ± {ci:.{d}f}"
+
+
 def _coarse_or_overall(r: dict, key: str = "lobe"):
     v = r[f"{key}_coarse"]
-    return v if v is not None else r[f"{key}_overall"]
+    return (v, r[f"{key}_coarse_ci95"]) if v is not None else (r[f"{key}_overall"], r[f"{key}_overall_ci95"])
 
 
 def markdown(doc: dict) -> str:
@@ -111,115 +192,171 @@ def markdown(doc: dict) -> str:
             lines += [title, "",
                       "| technique | " + " | ".join(f"lobe coarse {registry.by_key(e).label}" for e in encs)
                       + " | lobe overall | worst texel (level: x,y) | mean err | cov err "
-                      "| bake ms | shade ms/MP | bytes/texel |",
-                      "|---|" + "---:|" * len(encs) + "---:|---|---:|---:|---:|---:|---:|"]
+                      "| shade ms/MP (median, IQR) | fetches | bytes/pixel | ALU | bytes/texel |",
+                      "|---|" + "---:|" * len(encs) + "---:|---|---:|---:|---:|---:|---:|---:|---:|"]
             first = encs[0]
             for tech in dict.fromkeys(r["technique"] for r in rows):
                 by_enc = {r["encoding"]: r for r in rows if r["technique"] == tech}
                 r0 = by_enc[first]
                 wst = r0["lobe_worst"]
-                bpt = "/".join(_f(by_enc[e]["bytes_per_texel"], 2) for e in encs)
+                per_enc = lambda fn: "/".join(fn(by_enc[e]) for e in encs)
+                pc = lambda r, k: "-" if r["pixel_costs"] is None else str(r["pixel_costs"][k])
+                st = r0["shade_time"]
                 lines.append(
-                    f"| {r0['label']} | " + " | ".join(_f(_coarse_or_overall(by_enc[e])) for e in encs)
-                    + f" | {_f(r0['lobe_overall'])} | {_f(wst['error'])} (L{wst['level']}: {wst['x']},{wst['y']})"
-                    f" | {_f(r0['mean_overall'])} | {_f(r0['cov_overall'])} | {_f(r0['bake_ms'], 2)}"
-                    f" | {_f(r0['shade_ms_per_mp'], 2)} | {bpt} |")
-            lines += ["", f"Single-Gaussian floor (exact moments): coarse {_f(fl['lobe_coarse'])}, "
-                      f"overall {_f(fl['lobe_overall'])}; per level "
-                      + ", ".join(_f(v) for v in fl["lobe_levels"]) + ".",
+                    f"| {r0['label']} | " + " | ".join(pm(*_coarse_or_overall(by_enc[e])) for e in encs)
+                    + f" | {pm(r0['lobe_overall'], r0['lobe_overall_ci95'])}"
+                    f" | {pm(wst['error'], wst['ci95'])} (L{wst['level']}: {wst['x']},{wst['y']})"
+                    f" | {pm(r0['mean_overall'], r0['mean_overall_ci95'])}"
+                    f" | {pm(r0['cov_overall'], r0['cov_overall_ci95'])}"
+                    f" | {_f(st['median'], 2)} ({_f(st['iqr'], 2)})"
+                    f" | {pc(r0, 'fetches')} | {per_enc(lambda r: pc(r, 'bytes'))}"
+                    f" | {per_enc(lambda r: pc(r, 'alu'))}"
+                    f" | {per_enc(lambda r: _f(r['bytes_per_texel'], 2))} |")
+            conv = srf["convergence"]
+            lines += ["", f"Single-Gaussian floor (exact moments): coarse {pm(fl['lobe_coarse'], fl['lobe_coarse_ci95'])}, "
+                      f"overall {pm(fl['lobe_overall'], fl['lobe_overall_ci95'])}; per level "
+                      + ", ".join(pm(v, c) for v, c in zip(fl["lobe_levels"], fl["lobe_levels_ci95"])) + ".",
+                      f"Sampling: texels per level {conv['texels_sampled']}, half-vectors per texel "
+                      f"{conv['half_vectors_per_texel']}, {conv['rounds']} round(s); "
+                      + ("every coarse figure's ci95 is within "
+                         f"{100 * conv['ci_target']:g}% of its value." if conv["converged"] else
+                         f"{len(conv['unconverged'])} coarse figure(s) missed the {100 * conv['ci_target']:g}% "
+                         "target at the cap (see the warnings)."),
                       f"Per-level lobe error ({registry.by_key(first).label}), levels 0..{len(srf['levels']) - 1}:", ""]
             for tech in dict.fromkeys(r["technique"] for r in rows):
                 r0 = next(r for r in rows if r["technique"] == tech and r["encoding"] == first)
-                lines.append(f"- {r0['label']}: " + ", ".join(_f(v) for v in r0["lobe_levels"]))
+                lines.append(f"- {r0['label']}: " + ", ".join(
+                    pm(v, c) for v, c in zip(r0["lobe_levels"], r0["lobe_levels_ci95"])))
             lines.append("")
     lines.append("Columns: lobe = relative L2 error of the lobe vs the supersampled truth (coarse levels: "
-                 f"footprint >= {evaluate.COARSE_FOOTPRINT} base texels); mean/cov = first/second-moment "
-                 "errors; bytes/texel per encoding in the order of the lobe columns. "
-                 "Definitions: `leanbake report --json` → metrics.")
+                 f"footprint >= {evaluate.COARSE_FOOTPRINT} base texels), ± the 95% confidence half-width; "
+                 "mean/cov = first/second-moment errors; shade = reference numpy shader on this machine "
+                 f"(median of {doc['settings']['shade_repeats']} runs, IQR); fetches, bytes/pixel and ALU "
+                 "= per-pixel costs of the compiled SPIR-V shader; per-encoding columns in the order of "
+                 "the lobe columns. Definitions: `leanbake report --json` → metrics.")
+    for srf in doc["surfaces"]:
+        if not srf.get("precision_check"):
+            continue
+        lines += ["", f"### {srf['name']}: level 0 against the per-texel precision criterion (LEAN)", "",
+                  "| encoding | global (Olano) | texel min | p001 | check at s = | s | texels flagged "
+                  "| lobe RMS flagged | lobe RMS unflagged | max flagged | max unflagged | error share flagged |",
+                  "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for pc in srf["precision_check"]:
+            t = pc["texel_safe_shininess"]
+            for c in pc["checks"]:
+                lines.append(f"| {pc['encoding']} | {_f(pc['global'])} | {_f(t['min'])} | {_f(t['p001'])} "
+                             f"| {c['what']} | {_f(c['shininess'])} | {100 * c['flagged_fraction']:.3g}% "
+                             f"| {_f(c['lobe_rms_flagged'])} | {_f(c['lobe_rms_unflagged'])} "
+                             f"| {_f(c['lobe_max_flagged'])} | {_f(c['lobe_max_unflagged'])} "
+                             f"| {100 * c['error_share_flagged']:.3g}% |")
+    for w in doc.get("warnings", []):
+        lines.append(f"\nWarning: {w}")
     return "\n".join(lines) + "\n"
 
 
-CSV_FIELDS = ["surface", "shininess", "technique", "encoding", "level", "lobe_rmse", "lobe_worst",
-              "worst_x", "worst_y", "mean_rms", "cov_rms", "bake_ms", "shade_ms_per_mp", "bytes_per_texel"]
+CSV_FIELDS = ["surface", "shininess", "technique", "encoding", "level", "lobe_rmse", "lobe_rmse_ci95",
+              "lobe_worst", "lobe_worst_ci95", "worst_x", "worst_y", "mean_rms", "mean_rms_ci95", "cov_rms",
+              "cov_rms_ci95", "texels_sampled", "half_vectors_per_texel", "shade_ms_per_mp",
+              "shade_iqr", "fetches", "bytes_fetched", "alu", "bytes_per_texel"]
 
 
 def write_csv(doc: dict, path) -> None:
     """One row per (surface, shininess, technique, encoding, level); level 'overall' and 'coarse' rows too."""
+    g = lambda v: "" if v is None else f"{v:.6g}"
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(CSV_FIELDS)
         for srf in doc["surfaces"]:
+            conv = srf["convergence"]
             for r in srf["results"]:
                 common = [r["surface"], r["shininess"], r["technique"], r["encoding"]]
-                costs = [f"{r['bake_ms']:.4g}", f"{r['shade_ms_per_mp']:.4g}", f"{r['bytes_per_texel']:.4g}"]
-                for L, (e, wst, m, c) in enumerate(zip(r["lobe_levels"], r["lobe_worst_levels"],
-                                                       r["mean_levels"], r["cov_levels"])):
-                    w.writerow(common + [L, f"{e:.6g}", f"{wst['error']:.6g}", wst["x"], wst["y"],
-                                         f"{m:.6g}", f"{c:.6g}"] + costs)
+                pc = r["pixel_costs"] or {}
+                costs_ = [f"{r['shade_ms_per_mp']:.4g}", f"{r['shade_time']['iqr']:.4g}", pc.get("fetches", ""),
+                          pc.get("bytes", ""), pc.get("alu", ""), f"{r['bytes_per_texel']:.4g}"]
+                for L, wst in enumerate(r["lobe_worst_levels"]):
+                    w.writerow(common + [L] + [g(r[k][L]) for k in ("lobe_levels", "lobe_levels_ci95")]
+                               + [g(wst["error"]), g(wst["ci95"]), wst["x"], wst["y"]]
+                               + [g(r[k][L]) for k in ("mean_levels", "mean_levels_ci95", "cov_levels",
+                                                       "cov_levels_ci95")]
+                               + [conv["texels_sampled"][L], conv["half_vectors_per_texel"][L]] + costs_)
                 for key in ("overall", "coarse"):
                     if r[f"lobe_{key}"] is None:
                         continue
-                    w.writerow(common + [key, f"{r[f'lobe_{key}']:.6g}", "", "", "",
-                                         f"{r[f'mean_{key}']:.6g}", f"{r[f'cov_{key}']:.6g}"] + costs)
+                    w.writerow(common + [key, g(r[f"lobe_{key}"]), g(r[f"lobe_{key}_ci95"]), "", "", "", ""]
+                               + [g(r[f"{m}_{key}{c}"]) for m in ("mean", "cov") for c in ("", "_ci95")]
+                               + ["", ""] + costs_)
 
 
 def _panels(doc):
     return [(srf, fl["shininess"]) for srf in doc["surfaces"] for fl in srf["floor"]]
 
 
+COST_AXES = [("time", lambda r: r["shade_ms_per_mp"], "reference shader ms / megapixel (median)"),
+             ("bytes", lambda r: (r["pixel_costs"] or {}).get("bytes"), "bytes fetched / pixel"),
+             ("alu", lambda r: (r["pixel_costs"] or {}).get("alu"), "ALU instructions / pixel (SPIR-V)")]
+
+
 def write_plots(doc: dict, outdir) -> list[str]:
-    """error_vs_time.png and error_vs_level.png in ``outdir``; returns their paths."""
+    """error_vs_cost.png (one row per surface and shininess, one column per cost kind) and
+    error_vs_level.png in ``outdir``; returns their paths."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     panels = _panels(doc)
-    cols = min(3, len(panels))
-    rows = math.ceil(len(panels) / cols)
     techs = list(dict.fromkeys(r["technique"] for srf in doc["surfaces"] for r in srf["results"]))
     colors = {t: plt.cm.tab10(i % 10) for i, t in enumerate(techs)}
     markers = dict(zip(REPORT_FORMATS, "osD^"))
     paths = []
 
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.2 * rows), squeeze=False)
-    for ax, (srf, s) in zip(axes.flat, panels):
-        for r in srf["results"]:
-            if r["shininess"] != s:
-                continue
-            ax.scatter(r["shade_ms_per_mp"], max(_coarse_or_overall(r), 1e-6), color=colors[r["technique"]],
-                       marker=markers[r["encoding"]], s=36, alpha=0.8)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_title(f"{srf['name']}, s = {s:g}", fontsize=9)
-        ax.set_xlabel("reference shading ms / megapixel")
-        ax.set_ylabel("lobe rel. L2 error (coarse levels)")
-        ax.grid(True, which="both", alpha=0.3)
-    for ax in axes.flat[len(panels):]:
-        ax.axis("off")
+    fig, axes = plt.subplots(len(panels), len(COST_AXES), figsize=(5.0 * len(COST_AXES), 3.8 * len(panels)),
+                             squeeze=False)
+    for row, (srf, s) in zip(axes, panels):
+        for ax, (kind, cost, label) in zip(row, COST_AXES):
+            for r in srf["results"]:
+                x = cost(r) if r["shininess"] == s else None
+                if x is None:
+                    continue
+                y, ci = _coarse_or_overall(r)
+                ax.errorbar(x, max(y, 1e-6), yerr=ci, color=colors[r["technique"]],
+                            marker=markers[r["encoding"]], ms=6, alpha=0.8, ls="", capsize=2)
+                if r["encoding"] == doc["settings"]["encodings"][0] or kind == "bytes":
+                    ax.annotate(f"{r['technique']} {registry.by_key(r['encoding']).label}" if kind == "bytes"
+                                else r["technique"], (x, max(y, 1e-6)), fontsize=6,
+                                xytext=(3, 3), textcoords="offset points")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_title(f"{srf['name']}, s = {s:g}: error vs {kind}", fontsize=9)
+            ax.set_xlabel(label)
+            ax.set_ylabel("lobe rel. L2 error, coarse levels (±ci95)")
+            ax.grid(True, which="both", alpha=0.3)
     handles = [plt.Line2D([], [], color=colors[t], marker="o", ls="", label=t) for t in techs]
     handles += [plt.Line2D([], [], color="k", marker=m, ls="", label=registry.by_key(e).label)
                 for e, m in markers.items() if e in doc["settings"]["encodings"]]
-    fig.legend(handles=handles, loc="lower center", ncol=min(6, len(handles)), fontsize=8)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
-    p = Path(outdir) / "error_vs_time.png"
-    fig.savefig(p, dpi=110)
+    fig.legend(handles=handles, loc="lower center", ncol=min(7, len(handles)), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    p = Path(outdir) / "error_vs_cost.png"
+    fig.savefig(p, dpi=100)
     plt.close(fig)
     paths.append(str(p))
 
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
     first = doc["settings"]["encodings"][0]
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.2 * rows), squeeze=False)
     for ax, (srf, s) in zip(axes.flat, panels):
         for r in srf["results"]:
             if r["shininess"] == s and r["encoding"] == first:
-                ax.plot(range(len(r["lobe_levels"])), np.maximum(r["lobe_levels"], 1e-6), marker="o", ms=3,
-                        color=colors[r["technique"]], label=r["technique"])
+                ax.errorbar(range(len(r["lobe_levels"])), np.maximum(r["lobe_levels"], 1e-6),
+                            yerr=r["lobe_levels_ci95"], marker="o", ms=3, capsize=2,
+                            color=colors[r["technique"]], label=r["technique"])
         fl = next(f for f in srf["floor"] if f["shininess"] == s)
         ax.plot(range(len(fl["lobe_levels"])), np.maximum(fl["lobe_levels"], 1e-6), "k--", lw=1,
                 label="single-Gaussian floor")
         ax.set_yscale("log")
         ax.set_title(f"{srf['name']}, s = {s:g} ({registry.by_key(first).label})", fontsize=9)
         ax.set_xlabel("mip level")
-        ax.set_ylabel("lobe rel. L2 error (RMS over texels)")
+        ax.set_ylabel("lobe rel. L2 error (RMS over texels, ±ci95)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     for ax in axes.flat[len(panels):]:

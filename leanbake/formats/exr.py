@@ -71,6 +71,9 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     try:
         for i, level in enumerate(levels):
             spec = _spec(level, channel_names, pixel_type, wrap)
+            if len(levels) == 1 and max(level.shape[:2]) > 1:
+                # a lone level of a larger image is no mip chain (a MIPMAP file would lack levels)
+                spec.attribute("openexr:levelmode", 0)
             for key, value in (attributes or {}).items():
                 spec.attribute(key, str(value))
             mode = "Create" if i == 0 else "AppendMIPLevel"

@@ -53,7 +53,12 @@ def format_text(d: dict) -> str:
         for cont, p in m.get("precision", {}).items():
             s = p["max_safe_shininess"]
             lines.append(f"  {cont}: stored-variance error {p['variance_error']:.3g}; "
-                         f"max safe shininess {'unlimited' if s is None else f'{s:.4g}'}")
+                         f"max safe shininess {'unlimited' if s is None else f'{s:.4g}'} (global, Olano)")
+            if "texel_safe_shininess" in p:
+                t = p["texel_safe_shininess"]
+                g = lambda v: "unbounded" if v is None else f"{v:.4g}"
+                lines.append(f"  {cont}: per-texel safe shininess (tau {p['tau']:g}): min {g(t['min'])}, "
+                             f"0.1% {g(t['p001'])}, 1% {g(t['p01'])}, median {g(t['p50'])}")
         return "\n".join(lines)
     keys = [k for k in d if k not in ("file", "level_sizes")]
     lines = [f"{d['file']}:"] + [f"  {k}: {d[k]}" for k in keys]

@@ -420,6 +420,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     b, clamped = combined_slopes(loaded, weights)
     roles = bake_mod.lean_roles(b, options)
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
+    texel, _ = precision.texel_records(roles, options.pixel_formats())
     path = bake_mod.manifest_path(outdir, name)
     with OutputSet() as out:
         written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, options, progress)
@@ -430,7 +431,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
             "stats": {"texels": int(b.shape[0] * b.shape[1]), "clamped_texels": clamped,
                       "invalid_texels": sum(ll.source.slopes.invalid for ll in loaded)},
             "textures": written.records,
-            "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+            "precision": precision.manifest_precision(b_max, written.encoded, texel),
         })
         shaders_mod.stage(out, outdir, doc, options.shaders)
         manifest.stage(out, path, doc)

@@ -1,0 +1,211 @@
+"""The report's error figures are converged and their ci95 is honest.
+
+Two checks against references that do not use leanbake's estimator:
+
+* a two-slope sawtooth, whose every coarse footprint is exactly two lobes
+  (weights 3/4 and 1/4): the exact lobe error of each technique is computed
+  here by quadrature (polar Gauss-Legendre over the 3-sigma ellipse, exact
+  point masses at the two modes);
+* the anisotropic wave field h = 0.5 + 0.3 sin(2 pi x / 16) + 0.004 noise
+  (height scale 4, s = 1000; 128 x 128 here, the 256 x 256 field's coarse
+  footprints are the same waves and their reference takes minutes): a Monte
+  Carlo estimate re-derived here from the metric's definition, with 10x the
+  half-vectors per texel the report ended with, at every texel of the
+  coarse levels.
+
+The metric (leanbake.evaluation.evaluate): per texel
+e^2 = int (D - G)^2 dmu / int G^2 dmu, with mu = 2/3 uniform over the ellipse
+B + A z, |z| <= 3, A A^T = Sigma + I/s, plus 1/3 the footprint's base slopes
+by filter weight; per level the RMS over texels; coarse = mean over levels
+with footprint >= 256.  Slopes and moments here come from tests/leanref.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import leanref
+from leanbake.options import BakeOptions
+from leanbake.evaluation import evaluate
+
+S = 1000.0
+RADIUS = 3.0
+
+
+# --------------------------------------------------------------------------
+# The metric, re-derived
+# --------------------------------------------------------------------------
+
+def unit_normals(b):
+    n = np.concatenate([b, np.ones(b.shape[:-1] + (1,))], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def technique_lobe(name, patch, store=np.float64):
+    """(centre (2,), Sigma (2, 2)) of a technique for one footprint's base slopes (F, 2)."""
+    if name == "lean":
+        B = patch.mean(0).astype(store).astype(np.float64)
+        M = (patch[:, :, None] * patch[:, None, :]).mean(0).astype(store).astype(np.float64)
+        sig = M - np.outer(B, B)
+        lam, vec = np.linalg.eigh(sig)
+        return B, (vec * np.maximum(lam, 0)) @ vec.T
+    N = unit_normals(patch).mean(0).astype(store).astype(np.float64)
+    r = np.linalg.norm(N)
+    n = N / r
+    var = 0.0 if name == "plain" else (1 - r) / r
+    return n[:2] / n[2], var * np.eye(2)
+
+
+def log_gauss(x, c, cov):
+    """log of the 2-D normal density N(x; c, cov) times the Jacobian (1 + |x|^2)^2."""
+    inv = np.linalg.inv(cov)
+    d = x - c
+    q = np.einsum("...i,ij,...j->...", d, inv, d)
+    r2 = np.sum(x * x, -1)
+    return -0.5 * q - math.log(2 * math.pi) - 0.5 * math.log(np.linalg.det(cov)) + 2 * np.log1p(r2)
+
+
+def log_truth(x, patch, w):
+    """log G(x): the weighted mixture of base lobes N(x; b_i, I/s) (1 + |x|^2)^2, x (..., 2)."""
+    d2 = np.sum((x[..., None, :] - patch) ** 2, -1)            # (..., F)
+    lg = np.log(w) - 0.5 * S * d2
+    m = lg.max(-1)
+    return m + np.log(np.exp(lg - m[..., None]).sum(-1)) + math.log(S / (2 * math.pi)) \
+        + 2 * np.log1p(np.sum(x * x, -1))
+
+
+def ellipse_frame(patch, w):
+    B = w @ patch
+    cov = (patch - B).T @ ((patch - B) * w[:, None]) + np.eye(2) / S
+    lam, vec = np.linalg.eigh(cov)
+    return B, (vec * np.sqrt(lam)) @ vec.T, cov
+
+
+# --------------------------------------------------------------------------
+# Sawtooth: the exact value by quadrature
+# --------------------------------------------------------------------------
+
+B1, B2, RUN = 0.1, -0.3, 12          # 12 texels at slope 0.1, 4 at -0.3: period 16, mean 0
+
+
+def sawtooth(n=128):
+    x = np.arange(n) % 16
+    b = np.zeros((n, n, 2))
+    b[..., 0] = np.where(x < RUN, B1, B2)[None, :]
+    return b
+
+
+def exact_sawtooth_error(name, nr=160, nt=320):
+    patch = np.array([[B1, 0.0], [B2, 0.0]])
+    w = np.array([RUN / 16, 1 - RUN / 16])
+    B, A, _ = ellipse_frame(patch, w)
+    c, cov = technique_lobe(name, sawtooth(16).reshape(-1, 2))
+    cov = cov + np.eye(2) / S
+    # ellipse part: uniform over the disc |z| <= 3, polar Gauss-Legendre in r, uniform in angle
+    g, gw = np.polynomial.legendre.leggauss(nr)
+    r = 0.5 * RADIUS * (g + 1)
+    wr = 0.5 * RADIUS * gw * r
+    t = 2 * math.pi * np.arange(nt) / nt
+    z = np.stack([r[:, None] * np.cos(t), r[:, None] * np.sin(t)], -1)
+    x = B + z @ A.T
+    area = math.pi * RADIUS ** 2
+    wgt = wr[:, None] * (2 * math.pi / nt) / area
+    G = np.exp(log_truth(x, patch, w) - math.log(S))
+    D = np.exp(log_gauss(x, c, cov) - math.log(S))
+    num_e, den_e = np.sum(wgt * (D - G) ** 2), np.sum(wgt * G * G)
+    # mode part: point masses at the two slopes with their weights
+    G2 = np.exp(log_truth(patch, patch, w) - math.log(S))
+    D2 = np.exp(log_gauss(patch, c, cov) - math.log(S))
+    num_m, den_m = np.sum(w * (D2 - G2) ** 2), np.sum(w * G2 * G2)
+    return math.sqrt((2 / 3 * num_e + 1 / 3 * num_m) / (2 / 3 * den_e + 1 / 3 * den_m))
+
+
+def test_sawtooth_quadrature_is_converged():
+    for name in ("plain", "lean"):
+        assert exact_sawtooth_error(name) == pytest.approx(exact_sawtooth_error(name, 320, 640), rel=1e-6)
+
+
+def test_sawtooth_figures_lie_within_their_ci95_of_the_exact_error():
+    ev = evaluate.evaluate_surface(evaluate.Surface("saw", sawtooth()), [S], BakeOptions(),
+                                   encodings=["exr-float"])
+    assert ev.convergence["converged"], ev.convergence["unconverged"]
+    coarse = evaluate.coarse_levels(ev.samples)
+    for name in ("plain", "toksvig", "lean"):
+        exact = exact_sawtooth_error(name)
+        r = next(r for r in ev.results if r["technique"] == name)
+        assert abs(r["lobe_coarse"] - exact) <= r["lobe_coarse_ci95"], (name, r["lobe_coarse"], exact)
+        assert r["lobe_coarse_ci95"] <= 0.03 * r["lobe_coarse"]
+        # every coarse level on its own, too: 12 figures, each at 1.5 ci95 (2.9 sigma, p = 0.003)
+        # so that the family of checks keeps about 95% confidence
+        for L in coarse:
+            assert abs(r["lobe_levels"][L] - exact) <= r["lobe_levels_ci95"][L] * 1.5, (name, L)
+    # the single-Gaussian floor is float LEAN, and the two lobes are far from one Gaussian
+    assert ev.floor[0]["lobe_coarse"] == pytest.approx(exact_sawtooth_error("lean"),
+                                                       abs=ev.floor[0]["lobe_coarse_ci95"])
+    assert exact_sawtooth_error("lean") > 0.3
+
+
+# --------------------------------------------------------------------------
+# The wave field: a 10x denser Monte Carlo reference
+# --------------------------------------------------------------------------
+
+def wave_slopes(n=128):
+    x = np.arange(n)[None, :] * np.ones((n, 1))
+    h = 0.5 + 0.3 * np.sin(2 * np.pi * x / 16) + 0.004 * np.random.default_rng(0).random((n, n))
+    return leanref.ref_slopes(h, 4.0)
+
+
+def reference_level(b, level, points, rng, names):
+    """RMS over every texel of a box level of the per-texel lobe error, ``points`` random
+    half-vectors per texel (two thirds ellipse, one third base slopes); per technique."""
+    f = 2 ** level
+    H, W, _ = b.shape
+    acc = {n: [] for n in names}
+    ke = 2 * points // 3
+    km = points - ke
+    for i in range(H // f):
+        for j in range(W // f):
+            patch = b[i * f:(i + 1) * f, j * f:(j + 1) * f].reshape(-1, 2)
+            w = np.full(len(patch), 1.0 / len(patch))
+            B, A, _ = ellipse_frame(patch, w)
+            rad = RADIUS * np.sqrt(rng.random(ke))
+            ang = 2 * math.pi * rng.random(ke)
+            z = np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+            x = np.concatenate([B + z @ A.T, patch[rng.integers(0, len(patch), km)]])
+            lg = np.concatenate([log_truth(x[k:k + 64], patch, w) for k in range(0, len(x), 64)])
+            G = np.exp(lg - math.log(S))
+            for n in names:
+                c, cov = technique_lobe(n, patch, np.float16)
+                D = np.exp(log_gauss(x, c, cov + np.eye(2) / S) - math.log(S))
+                acc[n].append(np.sum((D - G) ** 2) / np.sum(G * G))
+    return {n: math.sqrt(np.mean(v)) for n, v in acc.items()}
+
+
+def test_wave_field_figures_lie_within_their_ci95_of_a_10x_denser_reference():
+    b = wave_slopes()
+    names = ("plain", "toksvig", "lean")
+    # 5%: the 128 x 128 field has a quarter of the 256 x 256 field's coarse texels
+    ev = evaluate.evaluate_surface(evaluate.Surface("wave", b), [S], BakeOptions(), encodings=["exr-half"],
+                                   ci_target=0.05)
+    assert ev.convergence["converged"], ev.convergence["unconverged"]
+    coarse = evaluate.coarse_levels(ev.samples)
+    assert coarse == [4, 5, 6, 7]
+    rng = np.random.default_rng(2024)
+    ref = {n: [] for n in names}
+    for L in coarse:
+        points = 10 * ev.convergence["half_vectors_per_texel"][L]
+        assert ev.samples[L].texels == ev.samples[L].population     # every texel: only h is sampled
+        for n, v in reference_level(b, L, points, rng, names).items():
+            ref[n].append(v)
+    for n in names:
+        r = next(r for r in ev.results if r["technique"] == n)
+        want = float(np.mean(ref[n]))
+        assert abs(r["lobe_coarse"] - want) <= r["lobe_coarse_ci95"], (n, r["lobe_coarse"], want,
+                                                                       r["lobe_coarse_ci95"])
+        assert r["lobe_coarse_ci95"] <= 0.05 * r["lobe_coarse"]
+    # the ordering the deterministic pattern got wrong: plain is far worse than Toksvig
+    plain, toksvig, lean = (np.mean(ref[n]) for n in names)
+    assert plain > 1.8 * toksvig and lean < 0.72 * toksvig
