@@ -23,9 +23,10 @@ optimized disassembly of the entry point:
   any cache.
 
 These are what a GPU pays per pixel, and they do not move with machine load.
-The LEAN shader used here is this module's own; once the generated shader
-(``leanbake.shaders.generate``) is on main it replaces it, see
-:func:`shader_source`.
+LEAN (and per-frame generation) is costed with the shader leanbake generates
+for a bake (:func:`leanbake.shaders.generate`, GLSL 450, decode constants as
+literals, ``leanbake_ndf``); plain, Toksvig, vMF, CLEAN and the two mixture
+techniques with this module's shaders (:data:`SOURCES` says which).
 """
 
 from __future__ import annotations
@@ -115,8 +116,50 @@ _BODIES = {
 }
 _BODIES["per-frame"] = _BODIES["lean"]
 
+#: Techniques costed with the generated shader of a real bake.
+GENERATED = ("lean", "per-frame")
 #: Where each technique's shader comes from (reported next to the costs).
-SOURCES = {name: "leanbake.evaluation.costs" for name in _BODIES}
+SOURCES = {name: ("leanbake.shaders.generate (glsl450)" if name in GENERATED else "leanbake.evaluation.costs")
+           for name in _BODIES}
+#: Encoding -> the bake options whose single container stores it.
+_CONTAINER_OF = {"half": {"formats": ("exr",), "exr_type": "half"},
+                 "float": {"formats": ("exr",), "exr_type": "float"},
+                 "unorm16": {"formats": ("dds",), "dds_format": "unorm16"},
+                 "snorm16": {"formats": ("dds",), "dds_format": "snorm16"}}
+
+
+def generated_source(encoding: str) -> str:
+    """The fragment shader costed for LEAN in ``encoding``: a 16 x 16 bake's generated GLSL 450
+    include (:func:`leanbake.shaders.generate`) and a ``main`` that calls ``leanbake_ndf``."""
+    import numpy as np
+    import OpenImageIO as oiio
+
+    from leanbake import shaders
+    from leanbake.core import bake as bake_mod
+    from leanbake.options import BakeOptions
+
+    with tempfile.TemporaryDirectory(prefix="leanbake-cost-") as tmp:
+        src = Path(tmp) / "h.png"
+        y, x = np.mgrid[0:16, 0:16]
+        h = np.rint((0.5 + 0.25 * np.sin(x / 2.5) * np.cos(y / 3.5)) * 65535).astype(np.uint16)[..., None]
+        out = oiio.ImageOutput.create(str(src))
+        out.open(str(src), oiio.ImageSpec(16, 16, 1, oiio.UINT16))
+        out.write_image(h)
+        out.close()
+        opt = BakeOptions(**_CONTAINER_OF[encoding])
+        doc = bake_mod.bake(src, Path(tmp) / "out", opt, name="cost")
+        include = shaders.generate(doc, "glsl450", container=opt.formats[0])
+    return ("#version 450\n" + include + """
+layout(location = 0) in vec2 uv;
+layout(location = 1) in vec3 h_in;
+layout(location = 0) out vec4 frag;
+layout(binding = 0) uniform sampler2D lean1;
+layout(binding = 1) uniform sampler2D lean2;
+layout(binding = 5) uniform Params { float s; } P;
+void main() {
+    frag = vec4(leanbake_ndf(lean1, lean2, uv, normalize(h_in), P.s));
+}
+""")
 
 _NOT_ALU = {
     "OpLoad", "OpStore", "OpAccessChain", "OpInBoundsAccessChain", "OpVariable", "OpCopyMemory",
@@ -171,15 +214,17 @@ def _run(cmd: list[str]) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def compiled_counts(technique: str, unorm: bool) -> dict:
+def compiled_counts(technique: str, encoding: str) -> dict:
     """Fetches and ALU instructions of the technique's optimized SPIR-V (module doc)."""
     missing = missing_tools()
     if missing:
         raise LeanbakeError(f"shader costs need {', '.join(missing)} (Debian packages glslang-tools, "
                             "spirv-tools)")
+    unorm = not ENCODINGS[encoding].is_float
+    code = generated_source(encoding) if technique in GENERATED else shader_source(technique)
     with tempfile.TemporaryDirectory(prefix="leanbake-spirv-") as tmp:
         src = Path(tmp) / "shader.frag"
-        src.write_text(shader_source(technique), encoding="utf-8")
+        src.write_text(code, encoding="utf-8")
         spv, opt = Path(tmp) / "shader.spv", Path(tmp) / "opt.spv"
         _run(["glslangValidator", "-V", "-S", "frag", *(["-DUNORM"] if unorm else []), str(src),
               "-o", str(spv)])
@@ -195,7 +240,7 @@ def pixel_costs(technique: str, encoding: str) -> dict:
     """
     import numpy as np
 
-    counts = compiled_counts(technique, ENCODINGS[encoding].name in ("unorm16", "snorm16"))
+    counts = compiled_counts(technique, encoding)
     per_texel = 4 * np.dtype(ENCODINGS[encoding].dtype).itemsize
     return {"fetches": counts["fetches"], "bytes": counts["fetches"] * per_texel * TRILINEAR_TEXELS,
             "alu": counts["alu"], "shader": SOURCES[technique]}
