@@ -34,20 +34,17 @@ def load_unreal_script(monkeypatch, recorder):
 
 @pytest.fixture
 def bakes(tmp_path, rng):
-    """Two unreal-preset bakes (DDS float16, and float32 for a high --shininess), a mixture,
-    and a file that is not a leanbake manifest."""
+    """Two unreal-preset bakes (DDS float16 with its HLSL includes, and float32 for a high
+    --shininess), a mixture, and a file that is not a leanbake manifest."""
     src = height_png(tmp_path / "rock.png", rng.random((16, 16)))
     out = tmp_path / "out"
-    run_cli("bake", src, "-o", out, "--preset", "unreal", "--height-scale", "4", "-q", check=True)
+    run_cli("bake", src, "-o", out, "--preset", "unreal", "--height-scale", "4", "--shaders", "hlsl", "-q",
+            check=True)
     run_cli("bake", src, "-o", out, "--preset", "unreal", "--height-scale", "4", "--name", "wide",
             "--shininess", "100000", "-q", check=True)
-    run_cli("mix", src, src, "-o", out, "--preset", "unreal", "--name", "self", "-q", check=True)
-    # A bake made with the HLSL include beside it (what `bake --shaders hlsl` records).
-    m = out / "rock.lean.json"
-    doc = json.loads(m.read_text())
-    doc["shaders"] = [{"path": "rock.leanbake.ush", "lang": "hlsl"}]
-    m.write_text(json.dumps(doc))
-    (out / "rock.leanbake.ush").write_text("// generated include\n")
+    run_cli("mix", out / "rock.lean.json", out / "wide.lean.json", "-o", out, "--preset", "unreal",
+            "--name", "self", "-q", check=True)
+    assert (out / "rock.leanbake.ush").is_file()  # the HLSL include the material's Custom node uses
     (out / "other.lean.json").write_text('{"format": "something-else"}')
     return out
 
