@@ -140,9 +140,9 @@ def base_name_problem(name: str) -> str | None:
 
 
 def sha256_file(path) -> str:
-    """Hex sha256 of a file's bytes."""
+    """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()

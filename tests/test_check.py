@@ -151,4 +151,4 @@ def test_outputs_not_matching_plan(built, tmp_path):
 
 def test_check_bad_target(tmp_path):
     p = check(tmp_path / "nothing")
-    assert p.returncode == 1 and "no such file or directory" in p.stderr
+    assert p.returncode == 3 and "no such file or directory" in p.stderr  # the check could not run

@@ -1,13 +1,15 @@
 """`leanbake plan`, `build` and `check`: scenes and asset checks.
 
-Exit codes: 0 success (check: no problems); 1 bad input, failed build or
-(check) at least one problem found; 2 usage error; 75 (build --no-wait)
-another process holds the output directory's lock; 130 interrupted.
+Exit codes of plan and build: 0 success; 1 bad input or failed build; 2 usage
+error; 75 (build --no-wait) another process holds the output directory's lock;
+130 interrupted.  Of check: 0 no problems; 1 problems found; 2 usage error;
+3 unreadable input or a failed run; 130 interrupted.
 """
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
@@ -73,6 +75,9 @@ def build(scene, outdir, jobs, prune, no_wait, shaders, quiet, as_json):
                          f"in {res['seconds']:.2f}s with {res['jobs']} jobs")
     for f in res["prunable"]:
         progress.message(f"leanbake: not in the plan: {f} (remove with --prune)")
+    for r in res["refused"]:  # a warning is shown even with --quiet
+        click.echo(f"leanbake: warning: path refused, not touched: {r['path']} (in {r['in']}): {r['reason']}",
+                   err=True)
     for f in res["pruned"]:
         progress.message(f"leanbake: pruned {f}")
     for f in res["stale_temps_removed"]:
@@ -81,15 +86,27 @@ def build(scene, outdir, jobs, prune, no_wait, shaders, quiet, as_json):
         emit_json(res)
 
 
+#: ``leanbake check`` exit statuses.
+CHECK_CLEAN, CHECK_PROBLEMS, CHECK_USAGE, CHECK_FAILED = 0, 1, 2, 3
+
+
 @click.command()
 @click.argument("target", type=click.Path())
 @click.option("--scene", type=click.Path(dir_okay=False), help="Also check OUTDIR against this scene's plan.")
 @click.option("--shaders", metavar="LIST",
               help="Shading languages with --scene: the ones `build --shaders` was given (see docs/shaders.md).")
 @json_option
-@user_errors
+@user_errors(code=CHECK_FAILED, internal=True)
 def check(target, scene, shaders, as_json):
-    """Check OUTDIR_OR_MANIFEST: hashes, readability, staleness, levels, NaN/Inf, PSD, mixtures, plan."""
+    """Check OUTDIR_OR_MANIFEST: paths, hashes, headers, readability, staleness, levels, NaN/Inf, PSD,
+    mixtures, shaders, plan.
+
+    Exit status: 0 no problems; 1 problems found (one line each, then a
+    summary); 2 usage error; 3 the check could not run (a missing or
+    unreadable target or scene file, or an internal failure).
+    """
+    if scene is not None and not Path(target).is_dir():
+        raise click.UsageError("--scene needs an output directory, not a single manifest")
     report = check_mod.check(target, scene, _langs(shaders))
     if as_json:
         emit_json(report.record())
@@ -98,7 +115,7 @@ def check(target, scene, shaders, as_json):
             click.echo(p.line())
         click.echo(report.summary())
     if not report.ok:
-        sys.exit(1)
+        sys.exit(CHECK_PROBLEMS)
 
 
 COMMANDS: list = [plan, build, check]

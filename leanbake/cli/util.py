@@ -60,13 +60,19 @@ def _interrupted(as_json: bool):
     os._exit(130)  # not sys.exit: interpreter shutdown must not wait on anything
 
 
-def user_errors(fn):
+def user_errors(fn=None, *, code: int = 1, internal: bool = False):
     """Turn user-facing failures into one stderr line and their exit status.
 
-    Exit status: 1 for a :class:`LeanbakeError` (or its ``exit_code``, e.g. 75
-    when the output directory is locked and the command must not wait), 130
-    for SIGINT or SIGTERM.
+    Exit status: ``code`` (1) for a :class:`LeanbakeError` (or its
+    ``exit_code``, e.g. 75 when the output directory is locked and the command
+    must not wait) or an OSError, 130 for SIGINT or SIGTERM.  ``internal=True``
+    also turns an unexpected exception into one line with status ``code``, for
+    commands (``check``) whose exit status must keep its documented meaning
+    whatever happens.
     """
+    if fn is None:
+        return functools.partial(user_errors, code=code, internal=internal)
+
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         signal.signal(signal.SIGINT, signal.default_int_handler)  # unwind: staged files are removed
@@ -77,10 +83,16 @@ def user_errors(fn):
         except KeyboardInterrupt:
             _interrupted(as_json)
         except LeanbakeError as e:
-            fail(str(e), as_json, getattr(e, "exit_code", 1))
+            fail(str(e), as_json, getattr(e, "exit_code", code))
         except OSError as e:
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
-            fail(f"{where}{e.strerror or e}", as_json)
+            fail(f"{where}{e.strerror or e}", as_json, code)
+        except (click.exceptions.Exit, click.ClickException):
+            raise
+        except Exception as e:
+            if not internal:
+                raise
+            fail(f"internal error: {type(e).__name__}: {e}", as_json, code)
     return wrapper
 
 

@@ -19,13 +19,15 @@ File layout (all integers little-endian uint32):
 
 from __future__ import annotations
 
+import os
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from leanbake.errors import BadInput, LeanbakeError
+from leanbake.fileio import open_regular
 
 DXGI_FORMATS = {
     "R32G32B32A32_FLOAT": 2,
@@ -132,7 +134,11 @@ def write_dds(path, levels: list[np.ndarray], dxgi_format: int) -> None:
 
 @dataclass
 class DdsImage:
-    """A parsed DDS file: ``levels[k]`` is (h_k, w_k, C) in the format's dtype."""
+    """A parsed DDS file: ``levels[k]`` is (h_k, w_k, C) in the format's dtype.
+
+    ``level_sizes[k]`` is level k's (width, height); ``levels`` is empty when
+    only the header was read (:func:`read_dds_header`).
+    """
 
     width: int
     height: int
@@ -141,31 +147,54 @@ class DdsImage:
     format_name: str
     header: dict
     levels: list
+    level_sizes: list = field(default_factory=list)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return FORMAT_LAYOUT[self.dxgi_format][0]
+
+    @property
+    def channels(self) -> int:
+        return FORMAT_LAYOUT[self.dxgi_format][1]
+
+    def level_offset(self, k: int) -> int:
+        """Byte offset of level ``k``'s first texel in the file."""
+        texel = self.channels * self.dtype.itemsize
+        return DATA_OFFSET + sum(w * h * texel for w, h in self.level_sizes[:k])
 
 
-def read_dds(source) -> DdsImage:
-    """Parse a DX10 uncompressed DDS from a path or from ``bytes``.
+def parse_header(head: bytes, file_size: int, label: str = "<bytes>") -> DdsImage:
+    """Validate a DDS header against the file's size, without reading any texel.
 
-    Raises BadInput("<path>: <problem>") for anything that is not a single 2D texture
-    in one of DXGI_FORMATS with all of its declared levels present.
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (at least :data:`DATA_OFFSET` of them when
+        the file has that many).
+    file_size : int
+        The whole file's size in bytes: every declared level must fit.
+    label : str
+        The file's name for messages.
+
+    Returns
+    -------
+    DdsImage
+        With ``levels`` empty and ``level_sizes`` filled in.
+
+    Raises
+    ------
+    BadInput
+        ``"<label>: <problem>"`` for anything that is not a single 2D texture
+        in one of DXGI_FORMATS with all of its declared levels present.
     """
-    if isinstance(source, (bytes, bytearray, memoryview)):
-        label, data = "<bytes>", bytes(source)
-    else:
-        label = str(source)
-        try:
-            data = Path(source).read_bytes()
-        except OSError as e:
-            raise BadInput(f"{label}: cannot read: {e.strerror or e}") from None
-
     def bad(msg):
         return BadInput(f"{label}: {msg}")
 
-    if data[:4] != b"DDS ":
+    if head[:4] != b"DDS ":
         raise bad("not a DDS file (magic is not 'DDS ')")
-    if len(data) < 128:
-        raise bad(f"truncated DDS header ({len(data)} bytes, need 128)")
-    magic, *vals = _HEADER.unpack_from(data + bytes(max(0, DATA_OFFSET - len(data))))
+    if file_size < 128:
+        raise bad(f"truncated DDS header ({file_size} bytes, need 128)")
+    magic, *vals = _HEADER.unpack_from(bytes(head[:DATA_OFFSET]) + bytes(max(0, DATA_OFFSET - len(head))))
     hdr = {"magic": magic.decode("latin-1"), **dict(zip(_FIELDS, vals))}
     if hdr["size"] != 124 or hdr["pf_size"] != 32:
         raise bad(f"bad header sizes (dwSize {hdr['size']}, ddspf.dwSize {hdr['pf_size']})")
@@ -175,8 +204,8 @@ def read_dds(source) -> DdsImage:
     if hdr["pf_fourcc"] != _FOURCC_DX10:
         fourcc = struct.pack("<I", hdr["pf_fourcc"]).decode("latin-1")
         raise bad(f"fourCC is {fourcc!r}, not 'DX10'; only uncompressed DX10 DDS is supported")
-    if len(data) < DATA_OFFSET:
-        raise bad(f"truncated DX10 header ({len(data)} bytes, need {DATA_OFFSET})")
+    if file_size < DATA_OFFSET:
+        raise bad(f"truncated DX10 header ({file_size} bytes, need {DATA_OFFSET})")
     fmt = hdr["dxgi_format"]
     if fmt not in FORMAT_LAYOUT:
         raise bad(f"unsupported DXGI format {fmt}; supported: {sorted(FORMAT_NAMES)}")
@@ -192,17 +221,62 @@ def read_dds(source) -> DdsImage:
     if n > min(full, MAX_LEVELS):
         raise bad(f"mip count {n} too large for {w}x{h} (at most {min(full, MAX_LEVELS)})")
     dtype, chans = FORMAT_LAYOUT[fmt]
-    levels, off, lw, lh = [], DATA_OFFSET, w, h
+    sizes, off, lw, lh = [], DATA_OFFSET, w, h
     for k in range(n):
         nbytes = lw * lh * chans * dtype.itemsize
-        if off + nbytes > len(data):
+        if off + nbytes > file_size:
             raise bad(f"truncated: level {k} ({lw}x{lh}) needs bytes {off}..{off + nbytes}, "
-                      f"file has {len(data)}")
-        flat = np.frombuffer(data, dtype, lw * lh * chans, off)
-        levels.append(flat.reshape(lh, lw, chans).copy())
+                      f"file has {file_size}")
+        sizes.append((lw, lh))
         off += nbytes
         lw, lh = _next_size(lw, lh)
-    return DdsImage(w, h, n, fmt, FORMAT_NAMES[fmt], hdr, levels)
+    return DdsImage(w, h, n, fmt, FORMAT_NAMES[fmt], hdr, [], sizes)
+
+
+def read_dds_header(path) -> DdsImage:
+    """The header of a DDS file (148 bytes read, however large the file); ``levels`` is empty."""
+    try:
+        with open_regular(path) as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(DATA_OFFSET)
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    return parse_header(head, size, str(path))
+
+
+def read_dds_rows(f, img: DdsImage, level: int, y0: int, y1: int) -> np.ndarray:
+    """Rows ``y0:y1`` of one level, (y1 - y0, w, C) in the format's dtype, from an open file ``f``."""
+    w, _h = img.level_sizes[level]
+    row = w * img.channels
+    f.seek(img.level_offset(level) + y0 * row * img.dtype.itemsize)
+    a = np.fromfile(f, img.dtype, (y1 - y0) * row)
+    if a.size != (y1 - y0) * row:
+        raise BadInput(f"{getattr(f, 'name', '<file>')}: truncated while reading level {level}")
+    return a.reshape(y1 - y0, w, img.channels)
+
+
+def read_dds(source) -> DdsImage:
+    """Parse a DX10 uncompressed DDS from a path or from ``bytes``, every level.
+
+    Raises BadInput("<path>: <problem>") for anything that is not a single 2D texture
+    in one of DXGI_FORMATS with all of its declared levels present.
+    """
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        data = bytes(source)
+        img = parse_header(data[:DATA_OFFSET], len(data), "<bytes>")
+        for k, (lw, lh) in enumerate(img.level_sizes):
+            flat = np.frombuffer(data, img.dtype, lw * lh * img.channels, img.level_offset(k))
+            img.levels.append(flat.reshape(lh, lw, img.channels).copy())
+        return img
+    label = str(source)
+    try:
+        with open_regular(source) as f:
+            img = parse_header(f.read(DATA_OFFSET), os.fstat(f.fileno()).st_size, label)
+            for k, (_lw, lh) in enumerate(img.level_sizes):  # levels are contiguous from byte 148
+                img.levels.append(read_dds_rows(f, img, k, 0, lh))
+    except OSError as e:
+        raise BadInput(f"{label}: cannot read: {e.strerror or e}") from None
+    return img
 
 
 def describe(img: DdsImage) -> dict:
@@ -217,7 +291,7 @@ def describe(img: DdsImage) -> dict:
         "width": img.width,
         "height": img.height,
         "mip_count": img.mip_count,
-        "level_sizes": [[int(lv.shape[1]), int(lv.shape[0])] for lv in img.levels],
+        "level_sizes": [[w, h] for w, h in img.level_sizes],
         "flags": f"{img.header['flags']:#x}",
         "caps": f"{img.header['caps']:#x}",
         "caps2": f"{img.header['caps2']:#x}",

@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import OpenImageIO as oiio
 
+from leanbake.formats.dds import MAX_LEVELS, MAX_SIDE  # one limit for every container
 from leanbake.errors import BadInput, OutputError
 from leanbake.fileio import write_probe
+from leanbake.paths import regular_source
 
 TILE = 64
 PIXEL_TYPES = {"half": (oiio.HALF, np.float16), "float": (oiio.FLOAT, np.float32)}
@@ -66,7 +68,7 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     dtype = PIXEL_TYPES[pixel_type][1]
     out = oiio.ImageOutput.create(path)
     if out is None:
-        raise OutputError(f"{path}: cannot create an EXR writer: {oiio.geterror()}")
+        raise OutputError(f"{path}: cannot create an EXR writer: {oiio_error()}")
     failure = None
     try:
         for i, level in enumerate(levels):
@@ -116,37 +118,150 @@ class ExrImage:
         return self.levels[0].shape[0]
 
 
-def read_exr(path: str, read_pixels: bool = True) -> ExrImage:
-    """Read every mip level of an EXR with OpenImageIO, in its stored pixel type."""
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        msg = oiio.geterror().strip().splitlines()
-        raise BadInput(f"{path}: cannot read EXR: {msg[-1] if msg else 'unknown error'}")
+def oiio_error(obj=None) -> str:
+    """The last OpenImageIO error (of ``obj`` or global) as one line; never raises.
+
+    A hostile file can put bytes that are not UTF-8 into the message.
+    """
     try:
+        msg = obj.geterror() if obj is not None else oiio.geterror()
+    except (UnicodeDecodeError, TypeError, ValueError):
+        return "unreadable error message (not UTF-8)"
+    lines = [x for x in str(msg).strip().splitlines() if x.strip()]
+    return lines[-1] if lines else "unknown error"
+
+
+def _attributes(spec) -> dict:
+    """The header's extra attributes; those whose name or value cannot be decoded are left out."""
+    attrs = {}
+    for a in spec.extra_attribs:
+        try:
+            name = a.name
+            attrs[name] = spec.getattribute(name)
+        except (UnicodeDecodeError, TypeError, ValueError):
+            continue
+    return attrs
+
+
+class ExrReader:
+    """An EXR opened for reading a mip chain level by level, in row bands.
+
+    Parameters
+    ----------
+    path : str
+        The file (must be a regular file).
+
+    The header facts are read on opening: ``pixel_type`` (half | float),
+    ``channel_names``, ``level_sizes`` [(w, h), ...] largest first, ``tiled``,
+    ``tile_size``, ``compression``, ``rounding``, ``attributes``.
+    Use as a context manager.
+
+    Raises
+    ------
+    BadInput
+        One line, for any file OpenImageIO cannot read or whose header is
+        not a half or float texture of at most MAX_SIDE per side.
+    """
+
+    def __init__(self, path):
+        self.path = str(path)
+        reason = regular_source(self.path)
+        if reason is not None:
+            raise BadInput(f"{path}: cannot read EXR: {'no such file' if reason == 'missing' else reason}")
+        inp = oiio.ImageInput.open(self.path)
+        if inp is None:
+            raise BadInput(f"{path}: cannot read EXR: {oiio_error()}")
+        self._inp = inp
+        try:
+            self._read_header()
+        except (UnicodeDecodeError, TypeError, ValueError, OverflowError) as e:
+            self.close()
+            raise BadInput(f"{path}: cannot read EXR header: {type(e).__name__}") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _read_header(self) -> None:
+        inp, path = self._inp, self.path
         spec0 = inp.spec()
         fmt = str(spec0.format)
         if fmt not in ("half", "float"):
             raise BadInput(f"{path}: EXR pixel type {fmt} is not half or float")
-        attrs = {a.name: spec0.getattribute(a.name) for a in spec0.extra_attribs}
-        levels = []
+        if spec0.deep:
+            raise BadInput(f"{path}: deep EXR is not a texture")
+        self.pixel_type = fmt
+        self.attributes = _attributes(spec0)
+        self.channel_names = tuple(spec0.channelnames)
+        self.nchannels = spec0.nchannels
+        self.tiled = spec0.tile_width > 0
+        self.tile_size = (spec0.tile_width, spec0.tile_height)
+        self.level_sizes = []
+        self._origins = []
         miplevel = 0
         while inp.seek_subimage(0, miplevel):
             spec = inp.spec()
-            if read_pixels:
-                data = inp.read_image(0, miplevel, 0, spec.nchannels, PIXEL_TYPES[fmt][0])
-                if data is None:
-                    raise BadInput(f"{path}: cannot read EXR level {miplevel}: {inp.geterror()}")
-                levels.append(np.asarray(data).reshape(spec.height, spec.width, spec.nchannels))
-            else:
-                levels.append(np.empty((spec.height, spec.width, 0)))
+            w, h = spec.width, spec.height
+            if not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE) or miplevel >= MAX_LEVELS:
+                raise BadInput(f"{path}: EXR level {miplevel} is {w}x{h}; at most {MAX_SIDE} per side "
+                               f"and {MAX_LEVELS} levels")
+            if str(spec.format) != fmt or spec.nchannels != self.nchannels:
+                raise BadInput(f"{path}: EXR level {miplevel} differs in pixel type or channels")
+            self.level_sizes.append((w, h))
+            self._origins.append((spec.x, spec.y))
             miplevel += 1
-        rounding = attrs.get("openexr:roundingmode")
-        return ExrImage(
-            path=str(path), pixel_type=fmt, channel_names=tuple(spec0.channelnames),
-            tiled=spec0.tile_width > 0, tile_size=(spec0.tile_width, spec0.tile_height),
-            compression=str(attrs.get("compression", "")),
-            level_mode="MIPMAP_LEVELS" if miplevel > 1 else "ONE_LEVEL",
-            rounding={0: "down", 1: "up"}.get(rounding, "unknown"),
-            attributes=attrs, levels=levels)
-    finally:
-        inp.close()
+        if not self.level_sizes:
+            raise BadInput(f"{path}: cannot read EXR: {oiio_error(inp)}")
+        rounding = self.attributes.get("openexr:roundingmode")
+        self.rounding = {0: "down", 1: "up"}.get(rounding, "unknown")
+        self.compression = str(self.attributes.get("compression", ""))
+        self.level_mode = "MIPMAP_LEVELS" if len(self.level_sizes) > 1 else "ONE_LEVEL"
+
+    @property
+    def band(self) -> int:
+        """Row bands for :meth:`rows` start at multiples of this (the tile height)."""
+        return self.tile_size[1] if self.tiled and self.tile_size[1] > 0 else 1
+
+    def rows(self, level: int, y0: int, y1: int) -> np.ndarray:
+        """Rows ``y0:y1`` of mip level ``level``: (y1 - y0, w, C) in the stored pixel type.
+
+        ``y0`` is a multiple of :attr:`band`, and so is ``y1`` unless it is the level's height.
+        """
+        w, _h = self.level_sizes[level]
+        ox, oy = self._origins[level]
+        fmt = PIXEL_TYPES[self.pixel_type][0]
+        if self.tiled:  # y0 and y1 on tile rows (or the level's last row): see ``band``
+            data = self._inp.read_tiles(0, level, ox, ox + w, oy + y0, oy + y1, 0, 1, 0, self.nchannels, fmt)
+        else:
+            data = self._inp.read_scanlines(0, level, oy + y0, oy + y1, 0, 0, self.nchannels, fmt)
+        if data is None or not hasattr(data, "reshape"):
+            raise BadInput(f"{self.path}: cannot read EXR level {level}: {oiio_error(self._inp)}")
+        a = np.asarray(data)
+        if a.size != (y1 - y0) * w * self.nchannels:
+            raise BadInput(f"{self.path}: cannot read EXR level {level}: short read")
+        return a.reshape(y1 - y0, w, self.nchannels)
+
+    def close(self) -> None:
+        if self._inp is not None:
+            self._inp.close()
+            self._inp = None
+
+    def __enter__(self) -> "ExrReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_exr(path: str, read_pixels: bool = True) -> ExrImage:
+    """Read every mip level of an EXR with OpenImageIO, in its stored pixel type.
+
+    With ``read_pixels=False`` only the header is read and each level is an
+    empty (h, w, 0) array.
+    """
+    with ExrReader(path) as r:
+        levels = [r.rows(k, 0, h) if read_pixels else np.empty((h, w, 0))
+                  for k, (w, h) in enumerate(r.level_sizes)]
+        return ExrImage(path=str(path), pixel_type=r.pixel_type, channel_names=r.channel_names,
+                        tiled=r.tiled, tile_size=r.tile_size, compression=r.compression,
+                        level_mode=r.level_mode, rounding=r.rounding, attributes=r.attributes,
+                        levels=levels)

@@ -7,7 +7,7 @@ from pathlib import Path
 from leanbake.formats import manifest, registry
 from leanbake.errors import BadInput
 from leanbake.fileio import open_regular
-
+from leanbake.paths import PathRefused, confine
 
 
 def describe_file(path) -> dict:
@@ -25,11 +25,26 @@ def describe_file(path) -> dict:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
     if found is not None:
         return {"file": str(path), **found.describe(path), "container": found.name}
-    if head in (b"{", b" ", b"\n"):
+    if head in (b"{", b"[", b" ", b"\t", b"\r", b"\n"):
         doc = manifest.load(path)
-        return {"file": str(path), "container": "manifest", "manifest": doc}
+        return {"file": str(path), "container": "manifest", "manifest": doc,
+                "path_problems": path_problems(path, doc)}
     names = ", ".join(sorted(c.title for c in registry.CONTAINERS.values()))
     raise BadInput(f"{path}: not a {names} or leanbake manifest")
+
+
+def path_problems(mpath, doc: dict) -> list[dict]:
+    """The texture paths of a manifest that break the confinement rule, as {"path", "reason"}.
+
+    Nothing is opened: ``info`` only shows a manifest.
+    """
+    out = []
+    for t in doc["textures"]:
+        try:
+            confine(Path(mpath).parent, t["path"])
+        except PathRefused as e:
+            out.append({"path": t["path"], "reason": e.reason})
+    return out
 
 
 def format_text(d: dict) -> str:
@@ -43,10 +58,12 @@ def format_text(d: dict) -> str:
         c = m["conventions"]
         lines.append(f"  conventions  normal_y={c['normal_y']} edge={c['edge']} mip_filter={c['mip_filter']} "
                      f"slope_filter={c['slope_filter']} height_scale={c['height_scale']}")
+        refused = {x["path"]: x["reason"] for x in d.get("path_problems", [])}
         for t in m["textures"]:
             fmt = " ".join(v for v in t["pixel_format"].values() if isinstance(v, str))
+            note = f"  (path refused: {refused[t['path']]})" if t["path"] in refused else ""
             lines.append(f"  {t['path']}: {t['container']} {fmt} {t['width']}x{t['height']} "
-                         f"{t['levels']} levels")
+                         f"{t['levels']} levels{note}")
             for ch in t["channels"]:
                 lines.append(f"    {ch['name']} = {ch['semantic']:5s} value = stored * {ch['scale']:.9g} "
                              f"+ {ch['offset']:.9g}   (max error {ch['max_error']:.3g})")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -22,6 +23,7 @@ from leanbake.formats import registry
 from leanbake.core.encoding import ENCODINGS
 from leanbake.errors import BadInput
 from leanbake.fileio import open_regular
+from leanbake.paths import confine
 
 FORMAT = "leanbake-manifest"
 FORMAT_VERSION = 1
@@ -38,9 +40,14 @@ def schema() -> dict:
     return json.loads(resources.files("leanbake.data.schemas").joinpath("manifest.schema.json").read_text())
 
 
+@lru_cache(maxsize=1)
+def _validator() -> jsonschema.Draft202012Validator:
+    return jsonschema.Draft202012Validator(schema())
+
+
 def validate(doc: dict, where: str = "manifest") -> None:
     """Raise BadInput naming the first schema violation of ``doc``."""
-    validator = jsonschema.Draft202012Validator(schema())
+    validator = _validator()
     errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
     if errors:
         e = errors[0]
@@ -82,16 +89,69 @@ def dumps(doc: dict) -> str:
     return json.dumps(doc, indent=2, allow_nan=False) + "\n"
 
 
-def load(path) -> dict:
-    """Read and validate a manifest."""
-    path = str(path)
+#: Refuse JSON files (manifests, scene manifests) larger than this, in bytes.
+MAX_JSON_BYTES = 16 << 20
+#: Refuse JSON nested deeper than this (leanbake's own files nest about 6 deep).
+MAX_JSON_DEPTH = 64
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def json_depth(data: bytes) -> int:
+    """The deepest nesting of ``[`` and ``{`` in JSON text, ignoring brackets inside strings."""
+    stripped = _JSON_STRING.sub(b'""', data)
+    b = np.frombuffer(stripped, np.uint8)
+    step = (b == ord("[")).astype(np.int64) + (b == ord("{")) - (b == ord("]")) - (b == ord("}"))
+    return int(np.cumsum(step).max()) if step.size else 0
+
+
+def read_json(path, what: str = "manifest"):
+    """Parse a JSON file that may be hostile: a regular file of at most MAX_JSON_BYTES, nested
+    at most MAX_JSON_DEPTH deep, UTF-8.
+
+    Parameters
+    ----------
+    path : path-like
+        The file.
+    what : str
+        What the file is, for messages.
+
+    Returns
+    -------
+    object
+        The parsed JSON value.
+
+    Raises
+    ------
+    BadInput
+        One line naming the file: missing, not a regular file, too large, too
+        deep, not UTF-8 or not valid JSON.
+    """
     try:
-        with open_regular(path) as f:  # a FIFO or device is refused, never opened blocking
-            doc = json.loads(f.read().decode("utf-8"))
-    except (OSError, UnicodeDecodeError) as e:
-        raise BadInput(f"{path}: cannot read: {e}") from None
+        with open_regular(path) as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    except FileNotFoundError:
+        raise BadInput(f"{path}: no such file") from None
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    if len(data) > MAX_JSON_BYTES:
+        raise BadInput(f"{path}: {what} larger than {MAX_JSON_BYTES >> 20} MiB; refused")
+    depth = json_depth(data)
+    if depth > MAX_JSON_DEPTH:
+        raise BadInput(f"{path}: {what} nested {depth} deep, more than {MAX_JSON_DEPTH}; refused")
+    try:
+        return json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise BadInput(f"{path}: {what} is not UTF-8 text (byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise BadInput(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:  # cannot happen below MAX_JSON_DEPTH; kept as a last guard
+        raise BadInput(f"{path}: {what} nested too deep; refused") from None
+
+
+def load(path) -> dict:
+    """Read and validate a manifest (see :func:`read_json` for the limits)."""
+    path = str(path)
+    doc = read_json(path)
     if not isinstance(doc, dict):
         raise BadInput(f"{path}: not a leanbake manifest")
     validate(doc, path)
@@ -113,7 +173,7 @@ def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
     Uses only the manifest: the file named by ``texture["path"]``, its
     encoding and each channel's scale and offset.
     """
-    path = Path(manifest_path).parent / texture["path"]
+    path = confine(Path(manifest_path).parent, texture["path"])  # PathRefused (BadInput) if it escapes
     return decode_levels(texture, registry.read_levels(path, texture["container"]))
 
 

@@ -15,6 +15,7 @@ end to end (write, read back, ``info``, ``check``) without new tests.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -23,6 +24,7 @@ import numpy as np
 
 from leanbake.formats import dds, exr, ktx2
 from leanbake.errors import BadInput
+from leanbake.fileio import open_regular
 
 #: Texture channel names, in storage order.
 RGBA = ("R", "G", "B", "A")
@@ -106,6 +108,11 @@ class Container:
     auto : tuple of str, optional
         (narrow, wide) pixel formats that the option value :data:`AUTO`
         chooses between, or None where the container has no such choice.
+    open : callable, optional
+        ``open(path) -> TextureReader``: the header at once, then pixels in
+        row bands, so ``check`` needs memory for one band, not one texture.
+        Without it :func:`open_texture` reads the header with ``header`` and
+        the pixels with ``read`` (the whole chain at once).
     """
     name: str
     title: str
@@ -121,6 +128,7 @@ class Container:
     pixel_record: Callable
     written_by_default: bool = True
     auto: tuple[str, str] | None = None
+    open: Callable | None = None
 
     @property
     def pixel_formats(self) -> dict[str, PixelFormat]:
@@ -139,6 +147,80 @@ class Container:
         return pixel_format(self.name, value)
 
 
+# --- Streaming readers ------------------------------------------------------
+
+@dataclass
+class TextureHeader:
+    """What a texture file's header says, before any pixel is read.
+
+    Parameters
+    ----------
+    pixel_format : str
+        The registry's pixel format name (``half``, ``unorm16``), or
+        ``DXGI n`` / the file's own name for a format the registry lacks.
+    channels : int
+        Channels per texel.
+    level_sizes : list of (int, int)
+        (width, height) of every level, largest first.
+    """
+    pixel_format: str
+    channels: int
+    level_sizes: list
+
+
+class TextureReader:
+    """A texture file opened for streaming: :attr:`header`, then :meth:`rows` band by band.
+
+    ``band``: row bands start at multiples of this many rows (a tiled file's
+    tile height).  Use as a context manager.
+    """
+
+    def __init__(self, header: TextureHeader, rows: Callable, close: Callable = lambda: None, band: int = 1):
+        self.header, self._rows, self._close, self.band = header, rows, close, band
+
+    def rows(self, level: int, y0: int, y1: int) -> np.ndarray:
+        """Stored texels of rows ``y0:y1`` of ``level``: (y1 - y0, w, C) in the stored dtype."""
+        return self._rows(level, y0, y1)
+
+    def close(self) -> None:
+        self._close()
+
+    def __enter__(self) -> "TextureReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _chain(width: int, height: int, levels: int) -> list[tuple[int, int]]:
+    sizes = [(width, height)]
+    while len(sizes) < levels:
+        w, h = sizes[-1]
+        sizes.append((max(1, w // 2), max(1, h // 2)))
+    return sizes
+
+
+def open_texture(path, container_name: str) -> TextureReader:
+    """Open a texture file and read its header only; pixels follow through ``rows``.
+
+    Raises
+    ------
+    BadInput
+        One line for a missing, non-regular or unreadable file.
+    """
+    c = container(container_name)
+    if c.open is not None:
+        return c.open(Path(path))
+    name, w, h, n = c.header(Path(path))  # a container without a streaming reader
+    whole: list = []
+
+    def rows(level, y0, y1):
+        if not whole:
+            whole.extend(c.read(Path(path)))
+        return whole[level][y0:y1]
+    return TextureReader(TextureHeader(name, len(RGBA), _chain(w, h, n)), rows)
+
+
 # --- EXR -------------------------------------------------------------------
 
 def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
@@ -149,6 +231,11 @@ def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
 def _exr_header(path) -> tuple[str, int, int, int]:
     img = exr.read_exr(path, read_pixels=False)
     return img.pixel_type, img.width, img.height, len(img.levels)
+
+
+def _exr_open(path) -> TextureReader:
+    r = exr.ExrReader(path)
+    return TextureReader(TextureHeader(r.pixel_type, r.nchannels, list(r.level_sizes)), r.rows, r.close, r.band)
 
 
 def _exr_describe(path) -> dict:
@@ -167,14 +254,34 @@ def _dds_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
     dds.write_dds(path, levels, pf.code)
 
 
-def _dds_header(path) -> tuple[str, int, int, int]:
-    img = dds.read_dds(path)
+def _dds_name(code: int) -> str:
     names = {pf.code: pf.name for pf in PIXEL_FORMATS if pf.container == "dds"}
-    return names.get(img.dxgi_format, f"DXGI {img.dxgi_format}"), img.width, img.height, len(img.levels)
+    return names.get(code, f"DXGI {code}")
+
+
+def _dds_header(path) -> tuple[str, int, int, int]:
+    img = dds.read_dds_header(path)
+    return _dds_name(img.dxgi_format), img.width, img.height, img.mip_count
+
+
+def _dds_open(path) -> TextureReader:
+    try:
+        f = open_regular(path)
+    except FileNotFoundError:
+        raise BadInput(f"{path}: no such file") from None
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    try:
+        img = dds.parse_header(f.read(dds.DATA_OFFSET), os.fstat(f.fileno()).st_size, str(path))
+    except BaseException:
+        f.close()
+        raise
+    return TextureReader(TextureHeader(_dds_name(img.dxgi_format), img.channels, list(img.level_sizes)),
+                         lambda k, y0, y1: dds.read_dds_rows(f, img, k, y0, y1), f.close)
 
 
 def _dds_describe(path) -> dict:
-    return dds.describe(dds.read_dds(path))
+    return dds.describe(dds.read_dds_header(path))  # the header only, however large the file
 
 
 # --- KTX2 ------------------------------------------------------------------
@@ -193,12 +300,12 @@ CONTAINERS: dict[str, Container] = {c.name: c for c in (
     Container("exr", "EXR", ".exr", b"\x76\x2f\x31\x01", "exr_type", "half", None,
               write=_exr_write, read=lambda path: exr.read_exr(path).levels,
               describe=_exr_describe, header=_exr_header,
-              pixel_record=lambda pf: {"exr_type": pf.name}),
+              pixel_record=lambda pf: {"exr_type": pf.name}, open=_exr_open),
     Container("dds", "DDS", ".dds", b"DDS ", "dds_format", "unorm16", dds.MAX_SIDE,
               write=_dds_write, read=lambda path: dds.read_dds(path).levels,
               describe=_dds_describe, header=_dds_header,
               pixel_record=lambda pf: {"dxgi_format": pf.code, "dxgi_name": dds.FORMAT_NAMES[pf.code]},
-              auto=("float16", "float32")),
+              auto=("float16", "float32"), open=_dds_open),
     Container("ktx2", "KTX2", ".ktx2", ktx2.IDENTIFIER, "ktx2_format", "float16", ktx2.MAX_SIDE,
               write=_ktx2_write, read=lambda path: ktx2.read_ktx2(path).levels,
               describe=lambda path: ktx2.describe(ktx2.read_ktx2(path)), header=_ktx2_header,
@@ -261,7 +368,7 @@ def by_key(key: str) -> PixelFormat:
 def sniff(path) -> Container | None:
     """The container whose magic bytes start ``path`` (reads only those bytes), or None."""
     longest = max(len(c.magic) for c in CONTAINERS.values())
-    with open(path, "rb") as f:
+    with open_regular(path) as f:  # never blocks on a FIFO
         head = f.read(longest)
     for c in CONTAINERS.values():
         if head.startswith(c.magic):
@@ -272,3 +379,11 @@ def sniff(path) -> Container | None:
 def read_levels(path, container_name: str) -> list[np.ndarray]:
     """The stored texels of every level of a texture file, (h, w, 4) each."""
     return container(container_name).read(Path(path))
+
+
+def manifest_format(container_name: str, record: dict) -> str | None:
+    """The pixel format name of a manifest's ``pixel_format`` record, or None if no entry has it."""
+    for pf in container(container_name).pixel_formats.values():
+        if pf.record() == record:
+            return pf.name
+    return None

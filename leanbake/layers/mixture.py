@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from leanbake import paths
 from leanbake.core import bake as bake_mod
 from leanbake.formats import manifest
 from leanbake.core import maths, precision
@@ -216,9 +217,12 @@ def load_layer(layer: Layer, options: BakeOptions, base_dir) -> LoadedLayer:
         raise BadInput(f"{layer.path}: a {doc['kind']} manifest cannot be a layer; give a LEAN bake of one source")
     opts = options_from_record(doc["options"], layer.path)
     _check_shared(layer.path, opts, options)
-    src_path = Path(layer.path).parent / doc["source"]["path"]
-    if not src_path.is_file():
+    src_path = Path(layer.path).parent / doc["source"]["path"]  # may lie anywhere; only read
+    why = paths.regular_source(src_path)
+    if why == "missing":
         raise BadInput(f"{layer.path}: its source {src_path} no longer exists")
+    if why is not None:
+        raise BadInput(f"{layer.path}: its source {src_path} {why}; not read")
     src = bake_mod.load_source(src_path, opts, base_dir)
     if src.record["sha256"] != doc["source"]["sha256"]:
         raise BadInput(f"{layer.path}: stale: source {src_path} changed since this bake; bake it again")

@@ -29,6 +29,7 @@ from pathlib import Path, PurePosixPath as PurePath
 
 import jsonschema
 
+from leanbake import paths
 from leanbake.core import bake as bake_mod
 from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
@@ -75,12 +76,40 @@ def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress
              on_done=lambda jid: progress.advance(f"built {jid}"))
 
 
-def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
-    """Files of leanbake outputs in ``outdir`` that the plan no longer contains."""
+def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str], list[dict]]:
+    """Files of leanbake outputs in ``outdir`` that the plan no longer contains.
+
+    Every path comes from a manifest or the scene manifest and must pass
+    :func:`leanbake.paths.confine` (inside its manifest's directory and inside
+    ``outdir``) and be a regular file.
+
+    Returns
+    -------
+    (list of str, list of dict)
+        The prunable files (posix paths relative to ``outdir``, sorted), and
+        the refused paths as ``{"path", "in", "reason"}`` records.
+    """
     planned = {f for j in p.jobs for f in j.files()}
-    manifests = set(find_manifests(outdir))
-    if old:
-        manifests |= {o["manifest"] for o in old["outputs"] if (outdir / o["manifest"]).is_file()}
+    refused: list[dict] = []
+
+    def accept(base_rel: PurePath, rel, where: str) -> str | None:
+        try:
+            paths.confine(outdir / base_rel, rel, root=outdir)
+            full = (base_rel / paths.check_relative(rel)).as_posix()
+        except paths.PathRefused as e:
+            refused.append({"path": str(rel), "in": where, "reason": e.reason})
+            return None
+        return full
+
+    manifests = set()
+    for m in find_manifests(outdir):
+        if accept(PurePath("."), m, str(outdir)) is not None:
+            manifests.add(m)
+    old_outputs = old["outputs"] if old else []
+    for o in old_outputs:
+        m = accept(PurePath("."), o["manifest"], SCENE_MANIFEST)
+        if m is not None and paths.regular_source(outdir / m) is None:
+            manifests.add(m)
     files = set()
     for m in manifests - planned:
         files.add(m)
@@ -89,11 +118,17 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> list[str]:
         except BadInput:
             continue
         base = PurePath(m).parent
-        files |= {(base / t["path"]).as_posix() for t in [*doc["textures"], *doc.get("shaders", [])]
-                  if (outdir / base / t["path"]).is_file()}
-    if old:
-        files |= {f for o in old["outputs"] for f in o["files"] if (outdir / f).is_file()}
-    return sorted(files - planned)
+        for t in [*doc["textures"], *doc.get("shaders", [])]:
+            f = accept(base, t["path"], m)
+            if f is not None:
+                files.add(f)
+    for o in old_outputs:
+        for f in o["files"]:
+            f = accept(PurePath("."), f, SCENE_MANIFEST)
+            if f is not None:
+                files.add(f)
+    keep = sorted(f for f in files - planned if paths.regular_source(outdir / f) is None)
+    return keep, refused
 
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
@@ -162,7 +197,7 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
         if s != "up to date":
             stale_ids.add(j.id)
     todo = [j for j in p.jobs if j.id in stale_ids]
-    extra = prunable(p, outdir, old)
+    extra, refused = prunable(p, outdir, old)
     jobs = max(1, jobs or os.cpu_count() or 1)
     if todo:
         progress.total = len(todo)
@@ -176,10 +211,10 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
     if prune:
         for f in extra:
             try:
-                (outdir / f).unlink()
-                pruned.append(f)
-            except FileNotFoundError:
-                pass
+                if paths.remove_output(outdir, f):
+                    pruned.append(f)
+            except paths.PathRefused as e:
+                refused.append({"path": f, "in": str(outdir), "reason": e.reason})
     doc = scene_manifest(p, outdir)
     if todo or pruned or old != doc:
         jsonschema.validate(doc, scene_schema())
@@ -189,6 +224,6 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
     return {"ok": True, "scene": p.scene.name, "outdir": str(outdir),
             "built": [{"id": j.id, "why": status[j.id]} for j in todo],
             "up_to_date": [j.id for j in p.jobs if j.id not in stale_ids],
-            "prunable": [] if prune else extra, "pruned": pruned,
+            "prunable": [] if prune else extra, "pruned": pruned, "refused": refused,
             "left_out": [x.record() for x in p.left_out],
             "seconds": round(time.monotonic() - start, 3), "jobs": jobs}

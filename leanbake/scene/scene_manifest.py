@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import jsonschema
 
+from leanbake import paths
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
 from leanbake.formats import manifest
@@ -34,14 +35,31 @@ def scene_schema() -> dict:
     return json.loads(resources.files("leanbake.data.schemas").joinpath("scene.schema.json").read_text())
 
 
+def read_scene_manifest(outdir) -> dict:
+    """The scene manifest in ``outdir``, schema-validated.
+
+    Raises
+    ------
+    BadInput
+        One line: missing, not a regular file, too large or too deeply
+        nested (see :func:`leanbake.formats.manifest.read_json`), not JSON or
+        not valid.
+    """
+    path = Path(outdir) / SCENE_MANIFEST
+    doc = manifest.read_json(path, "scene manifest")
+    try:
+        jsonschema.validate(doc, scene_schema())
+    except jsonschema.ValidationError as e:
+        loc = "/".join(str(p) for p in e.absolute_path) or "(top level)"
+        raise BadInput(f"{path}: not a valid leanbake scene manifest at {loc}: {e.message}") from None
+    return doc
+
+
 def load_scene_manifest(outdir) -> dict | None:
     """The scene manifest in ``outdir``, or None when there is none (or it is not valid)."""
-    path = Path(outdir) / SCENE_MANIFEST
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        jsonschema.validate(doc, scene_schema())
-        return doc
-    except (OSError, ValueError, jsonschema.ValidationError):
+        return read_scene_manifest(outdir)
+    except BadInput:
         return None
 
 
@@ -57,8 +75,16 @@ def find_manifests(outdir) -> list[str]:
 
 
 def job_status(job: "Job", outdir: Path) -> str:
-    """'up to date' or why the job must run ('missing', 'changed', ...)."""
-    mpath = outdir / job.manifest
+    """'up to date' or why the job must run ('missing', 'changed', ...).
+
+    Every path read from the manifest must pass :func:`leanbake.paths.confine`
+    (inside ``outdir``); a refused one makes the job run again, and nothing
+    it names is opened.
+    """
+    try:
+        mpath = paths.confine(outdir, job.manifest, root=outdir)
+    except paths.PathRefused as e:
+        return f"manifest path refused ({e.reason})"
     if not mpath.is_file():
         return "missing"
     try:
@@ -68,16 +94,19 @@ def job_status(job: "Job", outdir: Path) -> str:
     if doc.get("build", {}).get("key") != job.key:
         return "sources, options or tool changed"
     for tex in doc["textures"]:
-        p = mpath.parent / tex["path"]
-        if not p.is_file() or sha256_file(p) != tex["sha256"]:
+        try:
+            p = paths.confine(mpath.parent, tex["path"], root=outdir)
+        except paths.PathRefused as e:
+            return f"texture path refused ({e.reason})"
+        if paths.regular_source(p) is not None or sha256_file(p) != tex["sha256"]:
             return f"{tex['path']} missing or modified"
     if {t["container"] for t in doc["textures"]} != set(job.options.formats):
         return "containers changed"
     for ly in doc.get("layers", []):
         link = ly.get("manifest")
         if link:
-            p = mpath.parent / link["path"]
-            if not p.is_file() or sha256_file(p) != link["sha256"]:
+            p = mpath.parent / link["path"]  # a linked layer is only read
+            if paths.regular_source(p) is not None or sha256_file(p) != link["sha256"]:
                 return f"layer {link['path']} changed"
     return "up to date"
 

@@ -1,0 +1,266 @@
+"""Path confinement: no path read from a manifest or scene manifest reaches outside OUTDIR.
+
+The attacks are the ones a writer of one file in a shared, cached build
+directory could mount: a manifest or a scene manifest naming ``../..`` or an
+absolute path, a symlink planted in OUTDIR, a FIFO or a /proc entry.  Each
+test checks the victim files byte for byte afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from conftest import run_cli
+from leanbake import paths
+from leanbake.scene import build as build_mod
+from leanbake.scene import check as check_mod
+from test_scene import write_scene
+
+TIMEOUT = 60  # seconds: a check that opens a FIFO or /proc/self/pagemap would hang
+
+
+@pytest.fixture
+def built(tmp_path):
+    s = write_scene(tmp_path)
+    out = tmp_path / "out"
+    run_cli("build", s, "-o", out, "-q", check=True)
+    return s, out
+
+
+def victims(tmp_path):
+    """Two files outside OUTDIR: one reached by '..', one by an absolute path."""
+    (tmp_path / "elsewhere").mkdir(exist_ok=True)
+    rel = tmp_path / "victim.txt"
+    absolute = tmp_path / "elsewhere" / "victim_abs.txt"
+    rel.write_text("keep me\n")
+    absolute.write_text("keep me too\n")
+    return rel, absolute
+
+
+def run(*args):
+    p = run_cli(*args)
+    assert "Traceback" not in p.stderr, p.stderr
+    return p
+
+
+def plant_evil_manifest(out, rel_victim, abs_victim):
+    """The issue's attack: a copy of a real manifest whose textures name files outside OUTDIR."""
+    doc = json.loads((out / "dds" / "rock.lean.json").read_text())
+    doc["textures"][0]["path"] = os.path.relpath(rel_victim, out / "dds")  # ../../victim.txt
+    doc["textures"][1]["path"] = str(abs_victim)
+    assert doc["textures"][0]["path"] == "../../victim.txt"
+    (out / "dds" / "evil.lean.json").write_text(json.dumps(doc, indent=2))
+
+
+def test_prune_refuses_manifest_paths_outside_outdir(built, tmp_path):
+    s, out = built
+    rel, absolute = victims(tmp_path)
+    plant_evil_manifest(out, rel, absolute)
+    p = run("build", s, "-o", out, "--prune", "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert rel.read_text() == "keep me\n" and absolute.read_text() == "keep me too\n"
+    assert not any("victim" in f for f in res["pruned"])
+    assert "dds/evil.lean.json" in res["pruned"]  # the planted manifest itself lies in OUTDIR
+    refused = {r["path"] for r in res["refused"]}
+    assert {"../../victim.txt", str(absolute)} <= refused
+    assert "path refused, not touched: ../../victim.txt" in p.stderr
+
+
+def test_prune_refuses_scene_manifest_paths_outside_outdir(built, tmp_path):
+    s, out = built
+    rel, absolute = victims(tmp_path)
+    sm = out / build_mod.SCENE_MANIFEST
+    doc = json.loads(sm.read_text())
+    doc["outputs"][0]["files"] += ["../victim.txt", str(absolute), "dds/../../victim.txt"]
+    doc["outputs"][0]["id"] = doc["outputs"][0]["id"] + "_gone"  # an output the plan no longer has
+    doc["outputs"][0]["manifest"] = "../victim.txt"
+    sm.write_text(json.dumps(doc, indent=2))
+    p = run("build", s, "-o", out, "--prune", "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert rel.read_text() == "keep me\n" and absolute.read_text() == "keep me too\n"
+    assert res["pruned"] == []
+    assert {"../victim.txt", str(absolute), "dds/../../victim.txt"} <= {r["path"] for r in res["refused"]}
+
+
+def test_prune_never_follows_symlinks_or_removes_directories(built, tmp_path):
+    s, out = built
+    rel, absolute = victims(tmp_path)
+    (out / "dds" / "link.lean1.dds").symlink_to(rel)  # a symlink out of OUTDIR
+    (out / "dds" / "outside").symlink_to(absolute.parent, target_is_directory=True)
+    (out / "dds" / "alias.lean2.dds").symlink_to(out / "dds" / "rock.lean2.dds")  # a symlink inside
+    (out / "dds" / "subdir").mkdir()
+    (out / "dds" / "subdir" / "keep.txt").write_text("x")
+    doc = json.loads((out / "dds" / "rock.lean.json").read_text())
+    doc["textures"][0]["path"] = "link.lean1.dds"
+    doc["textures"][1]["path"] = "outside/victim_abs.txt"
+    (out / "dds" / "evil.lean.json").write_text(json.dumps(doc))
+    doc["textures"][0]["path"] = "alias.lean2.dds"
+    doc["textures"][1]["path"] = "subdir"
+    (out / "dds" / "evil2.lean.json").write_text(json.dumps(doc))
+    res = json.loads(run("build", s, "-o", out, "--prune", "--json").stdout)
+    assert rel.read_text() == "keep me\n" and absolute.read_text() == "keep me too\n"
+    assert (out / "dds" / "link.lean1.dds").is_symlink() and (out / "dds" / "alias.lean2.dds").is_symlink()
+    assert (out / "dds" / "rock.lean2.dds").is_file() and (out / "dds" / "subdir" / "keep.txt").is_file()
+    assert set(res["pruned"]) == {"dds/evil.lean.json", "dds/evil2.lean.json"}
+    assert {"link.lean1.dds", "outside/victim_abs.txt", "dds/alias.lean2.dds"} <= {r["path"] for r in res["refused"]}
+
+
+def test_remove_output_swapped_directory_symlink(tmp_path):
+    """Even a directory swapped for a symlink after the check cannot redirect a deletion."""
+    out = tmp_path / "out"
+    (out / "a").mkdir(parents=True)
+    (tmp_path / "victim").mkdir()
+    (tmp_path / "victim" / "f.dds").write_text("keep")
+    (out / "a" / "f.dds").write_text("mine")
+    assert paths.remove_output(out, "a/f.dds") is True
+    os.rmdir(out / "a")
+    (out / "a").symlink_to(tmp_path / "victim", target_is_directory=True)
+    with pytest.raises(paths.PathRefused, match="symlink"):
+        paths.remove_output(out, "a/f.dds")
+    assert (tmp_path / "victim" / "f.dds").read_text() == "keep"
+    assert paths.remove_output(out, "b/missing.dds") is False  # already gone: nothing to do
+
+
+@pytest.mark.parametrize("rel, reason", [
+    ("../x", "'..'"), ("a/../../x", "'..'"), ("/etc/passwd", "absolute"), ("a\\..\\x", "backslash"),
+    ("", "non-empty"), ("a\0b", "NUL"),
+])
+def test_confine_rule(tmp_path, rel, reason):
+    with pytest.raises(paths.PathRefused, match=reason):
+        paths.confine(tmp_path, rel)
+
+
+def test_confine_resolves_symlinks(tmp_path):
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "in.dds").write_text("x")
+    (tmp_path / "m" / "ok").symlink_to(tmp_path / "m" / "in.dds")
+    (tmp_path / "m" / "out").symlink_to(tmp_path)
+    assert paths.confine(tmp_path / "m", "ok") == tmp_path / "m" / "ok"
+    (tmp_path / "secret").write_text("x")
+    with pytest.raises(paths.PathRefused, match="outside"):
+        paths.confine(tmp_path / "m", "out/secret")
+    with pytest.raises(paths.PathRefused, match="outside"):  # inside the manifest's tree, outside OUTDIR
+        paths.confine(tmp_path / "m", "in.dds", root=tmp_path / "other")
+
+
+def test_check_reports_path_problems_and_opens_nothing(built, tmp_path):
+    _s, out = built
+    rel, absolute = victims(tmp_path)
+    plant_evil_manifest(out, rel, absolute)
+    doc = json.loads((out / "dds" / "evil.lean.json").read_text())
+    doc["textures"][1]["path"] = "/proc/self/pagemap"  # hangs a reader that opens it
+    (out / "dds" / "evil.lean.json").write_text(json.dumps(doc))
+    p = run_cli("check", out, "--json")
+    assert p.returncode == 1
+    rep = json.loads(p.stdout)
+    mine = [x for x in rep["problems"] if x["file"].endswith("evil.lean.json")]
+    assert {x["category"] for x in mine} == {"path"}
+    assert any("../../victim.txt" in x["detail"] for x in mine)
+    assert any("/proc/self/pagemap" in x["detail"] and "absolute" in x["detail"] for x in mine)
+
+
+def test_check_scene_manifest_paths(built, tmp_path):
+    _s, out = built
+    sm = out / build_mod.SCENE_MANIFEST
+    doc = json.loads(sm.read_text())
+    doc["outputs"][0]["manifest"] = "../../etc/passwd.lean.json"
+    doc["outputs"][1]["files"].append("/proc/self/pagemap")
+    doc["outputs"][1]["textures"][0]["path"] = "../x.dds"
+    sm.write_text(json.dumps(doc))
+    rep = check_mod.check(out)
+    lines = [p.line() for p in rep.problems if p.category == "path"]
+    assert len(lines) == 3, lines
+    assert all(x.startswith(str(sm)) for x in lines)
+
+
+def test_check_sources_only_when_regular(built, tmp_path):
+    """A source that is a FIFO or a /proc entry is reported, never opened (which would hang)."""
+    _s, out = built
+    fifo = tmp_path / "fifo.png"
+    os.mkfifo(fifo)
+    m = out / "dds" / "rock.lean.json"
+    doc = json.loads(m.read_text())
+    doc["source"]["path"] = os.path.relpath(fifo, m.parent)
+    m.write_text(json.dumps(doc, indent=2))
+    fifo_rel = doc["source"]["path"]
+    m2 = out / "dds" / "river_p.lean.json"
+    doc = json.loads(m2.read_text())
+    doc["source"]["path"] = "/proc/self/pagemap"
+    m2.write_text(json.dumps(doc, indent=2))
+    p = run_cli("check", out)  # run_cli has a timeout: a hang fails instead of blocking
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert f"rock.lean.json: path: source {fifo_rel} is a FIFO (named pipe)" in p.stdout
+    assert "river_p.lean.json: path: source /proc/self/pagemap is a pseudo-file" in p.stdout
+
+
+def test_check_texture_fifo_is_not_opened(built):
+    _s, out = built
+    t = out / "dds" / "rock.lean1.dds"
+    t.unlink()
+    os.mkfifo(t)
+    p = run_cli("check", out)
+    assert p.returncode == 1
+    assert "rock.lean1.dds: path: is a FIFO (named pipe), not a regular file; not opened" in p.stdout
+
+
+def test_check_manifest_symlinked_out_of_outdir(built, tmp_path):
+    _s, out = built
+    (tmp_path / "x.lean.json").write_text((out / "dds" / "rock.lean.json").read_text())
+    (out / "dds" / "x.lean.json").symlink_to(tmp_path / "x.lean.json")
+    rep = check_mod.check(out)
+    assert [p.category for p in rep.problems if p.file.endswith("x.lean.json")] == ["path"]
+
+
+def test_build_rebuilds_a_job_whose_manifest_names_outside_paths(built, tmp_path):
+    """job_status refuses the planted path (so the job is rebuilt) and never hashes the victim."""
+    s, out = built
+    rel, _ = victims(tmp_path)
+    m = out / "dds" / "rock.lean.json"
+    doc = json.loads(m.read_text())
+    doc["textures"][0]["path"] = "../../victim.txt"
+    m.write_text(json.dumps(doc, indent=2))
+    res = json.loads(run("build", s, "-o", out, "--json").stdout)
+    assert [b["id"] for b in res["built"]] == ["dds/rock"]
+    assert "texture path refused" in res["built"][0]["why"]
+    assert rel.read_text() == "keep me\n"
+    assert run_cli("check", out).returncode == 0
+
+
+def test_info_flags_refused_paths(built, tmp_path):
+    _s, out = built
+    rel, absolute = victims(tmp_path)
+    plant_evil_manifest(out, rel, absolute)
+    p = run("info", out / "dds" / "evil.lean.json")
+    assert p.returncode == 0
+    assert "../../victim.txt: dds" in p.stdout and "path refused" in p.stdout
+    d = json.loads(run("info", out / "dds" / "evil.lean.json", "--json").stdout)
+    assert {x["path"] for x in d["path_problems"]} == {"../../victim.txt", str(absolute)}
+
+
+def test_mix_refuses_a_layer_whose_source_is_not_a_regular_file(built, tmp_path):
+    _s, out = built
+    fifo = tmp_path / "src_fifo.png"
+    os.mkfifo(fifo)
+    m = out / "dds" / "water_one.lean.json"
+    doc = json.loads(m.read_text())
+    doc["source"]["path"] = os.path.relpath(fifo, m.parent)
+    m.write_text(json.dumps(doc, indent=2))
+    p = run_cli("mix", m, out / "dds" / "water_two.lean.json", "-o", tmp_path / "mixout")
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert "is a FIFO (named pipe), not a regular file" in p.stderr
+
+
+def test_decode_texture_refuses_paths_outside(built, tmp_path):
+    """The public API's decoder follows the same rule as the commands."""
+    from leanbake.formats import manifest
+    _s, out = built
+    m = out / "dds" / "rock.lean.json"
+    tex = dict(manifest.load(m)["textures"][0], path="../../victim.txt")
+    victims(tmp_path)
+    with pytest.raises(paths.PathRefused, match="'..'"):
+        manifest.decode_texture(m, tex)
