@@ -233,10 +233,18 @@ def parse_header(head: bytes, file_size: int, label: str = "<bytes>") -> DdsImag
     return DdsImage(w, h, n, fmt, FORMAT_NAMES[fmt], hdr, [], sizes)
 
 
+def _open(path):
+    """``path`` opened for reading (a regular file only), or BadInput ``PATH: cannot read: ...``."""
+    try:
+        return open_regular(path)
+    except BadInput as e:
+        raise BadInput(f"{path}: cannot read: {str(e).removeprefix(f'{path}: ')}") from None
+
+
 def read_dds_header(path) -> DdsImage:
     """The header of a DDS file (148 bytes read, however large the file); ``levels`` is empty."""
     try:
-        with open_regular(path) as f:
+        with _open(path) as f:
             size = os.fstat(f.fileno()).st_size
             head = f.read(DATA_OFFSET)
     except OSError as e:
@@ -270,7 +278,7 @@ def read_dds(source) -> DdsImage:
         return img
     label = str(source)
     try:
-        with open_regular(source) as f:
+        with _open(source) as f:
             img = parse_header(f.read(DATA_OFFSET), os.fstat(f.fileno()).st_size, label)
             for k, (_lw, lh) in enumerate(img.level_sizes):  # levels are contiguous from byte 148
                 img.levels.append(read_dds_rows(f, img, k, 0, lh))

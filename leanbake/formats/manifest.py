@@ -127,10 +127,8 @@ def read_json(path, what: str = "manifest"):
         deep, not UTF-8 or not valid JSON.
     """
     try:
-        with open_regular(path) as f:
+        with open_regular(path) as f:  # BadInput for a missing or non-regular file
             data = f.read(MAX_JSON_BYTES + 1)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: no such file") from None
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
     if len(data) > MAX_JSON_BYTES:

@@ -265,12 +265,7 @@ def _dds_header(path) -> tuple[str, int, int, int]:
 
 
 def _dds_open(path) -> TextureReader:
-    try:
-        f = open_regular(path)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: no such file") from None
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    f = open_regular(path)  # BadInput for a missing or non-regular file
     try:
         img = dds.parse_header(f.read(dds.DATA_OFFSET), os.fstat(f.fileno()).st_size, str(path))
     except BaseException:
