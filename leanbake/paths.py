@@ -5,7 +5,7 @@ shared and cached, so anyone who can write one file there could otherwise make
 leanbake open, hash or delete any file the user can reach.  Every path read
 from such a file goes through this module.
 
-* **Output paths** (a texture's ``path``, a scene manifest's
+* **Output paths** (a texture's or shader's ``path``, a scene manifest's
   ``outputs[].manifest``, ``outputs[].files`` and ``outputs[].textures[].path``):
   :func:`confine` accepts a relative ``/``-separated path with no ``..``
   component, no backslash and no NUL, that, resolved with symlinks followed,

@@ -264,3 +264,18 @@ def test_decode_texture_refuses_paths_outside(built, tmp_path):
     victims(tmp_path)
     with pytest.raises(paths.PathRefused, match="'..'"):
         manifest.decode_texture(m, tex)
+
+
+def test_shader_paths_are_confined_too(built, tmp_path):
+    """A manifest's shader records name files like its textures do: prune and check refuse escapes."""
+    s, out = built
+    victim = tmp_path / "victim.leanbake.glsl"
+    victim.write_text("keep me\n")
+    doc = json.loads((out / "dds" / "rock.lean.json").read_text())
+    doc["shaders"] = [{"lang": "glsl450", "path": "../../victim.leanbake.glsl", "sha256": "0" * 64}]
+    (out / "dds" / "evil.lean.json").write_text(json.dumps(doc, indent=2))
+    rep = check_mod.check(out)
+    assert any(p.category == "path" and "shader path ../../victim.leanbake.glsl" in p.detail for p in rep.problems)
+    res = json.loads(run("build", s, "-o", out, "--prune", "--json").stdout)
+    assert victim.read_text() == "keep me\n"
+    assert "../../victim.leanbake.glsl" in {r["path"] for r in res["refused"]}
