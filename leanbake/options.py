@@ -24,7 +24,7 @@ import numpy as np
 from leanbake.core import inputs, maths
 from leanbake.errors import BadInput
 from leanbake import shaders as shaders_mod
-from leanbake.formats import engines, registry
+from leanbake.formats import engines, exr, registry
 
 
 def option(default, help: str, *, choices=None, metavar: str | None = None, flag: str | None = None,
@@ -94,6 +94,8 @@ class BakeOptions:
                                       choices=tuple(registry.CONTAINERS), metavar="LIST", flag="--format")
     max_clamped: float = option(0.01, f"Fail when a larger fraction of texels is clamped to "
                                       f"n.z = {maths.NZ_MIN:g}.", metavar="FRACTION")
+    exr_compression: str = option("none", "Lossless EXR compression: none (fastest), zip:1 (zlib level 1, "
+                                          "about half the bytes) or zip.", choices=exr.COMPRESSIONS)
     shaders: tuple[str, ...] = option((), "Also write shader includes beside the textures, listed in the "
                                           "manifest, for these shading languages, comma-separated: "
                                           f"{', '.join([*shaders_mod.LANGUAGES, *shaders_mod.ALIASES])}.",

@@ -279,17 +279,19 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
     bake_mod.bake(heights, out, BakeOptions(height_scale=2.0))
     before = files_of(out)
     calls = []
-    real = {"exr": exr.write_exr, "dds": dds.write_dds}[target]
+    writer = {"exr": exr.ExrStreamWriter, "dds": dds.DdsStreamWriter}[target]
+    real = writer.write_rows
 
-    def dying(path, *a, **kw):
-        calls.append(path)
-        if len(calls) == 2:  # the second texture of this container
-            with open(path, "wb") as f:
+    def dying(self, *a, **kw):
+        if self.path not in calls:
+            calls.append(self.path)
+        if self.path == calls[-1] and len(calls) == 2:  # the second texture of this container
+            with open(self.path, "wb") as f:
                 f.write(b"partial")
-            raise OutputError(f"{path}: disk full (simulated)")
-        return real(path, *a, **kw)
+            raise OutputError(f"{self.path}: disk full (simulated)")
+        return real(self, *a, **kw)
 
-    monkeypatch.setattr(exr if target == "exr" else dds, f"write_{target}", dying)
+    monkeypatch.setattr(writer, "write_rows", dying)
     with pytest.raises(OutputError, match="simulated"):
         bake_mod.bake(heights, out, BakeOptions(height_scale=5.0))
     assert len(calls) == 2

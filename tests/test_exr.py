@@ -28,11 +28,18 @@ def baked(tmp_path, rng, request):
 SIZE_CASES = [(16, 16), (64, 4), (15, 17), (1, 9), (9, 1), (1, 1), (100, 37)]
 
 
-@pytest.mark.parametrize("baked", [(s, {"exr_type": t}) for s in SIZE_CASES for t in ("half", "float")],
-                         indirect=True, ids=lambda p: f"{p[0][0]}x{p[0][1]}-{p[1]['exr_type']}")
+COMPRESSION_CASES = [(s, {"exr_type": t, "exr_compression": exr.COMPRESSIONS[(i + j) % 3]})
+                     for i, s in enumerate(SIZE_CASES) for j, t in enumerate(("half", "float"))]
+#: --exr-compression -> (OpenEXR bindings constant, OpenImageIO's name)
+COMPRESSION_HEADER = {"none": (OpenEXR.NO_COMPRESSION, "none"), "zip:1": (OpenEXR.ZIP_COMPRESSION, "zip"),
+                      "zip": (OpenEXR.ZIP_COMPRESSION, "zip")}
+
+
+@pytest.mark.parametrize("baked", COMPRESSION_CASES, indirect=True,
+                         ids=lambda p: f"{p[0][0]}x{p[0][1]}-{p[1]['exr_type']}-{p[1]['exr_compression']}")
 def test_exr_header_levels_and_level0(baked):
-    """Tiled MIPMAP_LEVELS ROUND_DOWN, ZIP, RGBA, the full chain of max(1, d//2) sizes, and
-    level 0 identical through the OpenEXR bindings and OpenImageIO."""
+    """Tiled MIPMAP_LEVELS ROUND_DOWN, the chosen lossless compression, RGBA, the full chain of
+    max(1, d//2) sizes, and level 0 identical through the OpenEXR bindings and OpenImageIO."""
     outdir, doc = baked
     w, h = doc["source"]["width"], doc["source"]["height"]
     pixel = {"half": np.float16, "float": np.float32}[doc["options"]["exr_type"]]
@@ -40,7 +47,8 @@ def test_exr_header_levels_and_level0(baked):
         path = outdir / f"h.{role}.exr"
         header, level0 = read_exr0_openexr(path)
         assert header["type"] == OpenEXR.tiledimage
-        assert header["compression"] == OpenEXR.ZIP_COMPRESSION
+        compression, oiio_name = COMPRESSION_HEADER[doc["options"]["exr_compression"]]
+        assert header["compression"] == compression
         tiles = header["tiles"]
         assert tiles.mode == OpenEXR.MIPMAP_LEVELS
         assert tiles.roundingMode == OpenEXR.ROUND_DOWN
@@ -54,7 +62,7 @@ def test_exr_header_levels_and_level0(baked):
         assert np.array_equal(levels[0], level0)
         ours = exr.read_exr(path)
         assert all(np.array_equal(a, b) for a, b in zip(ours.levels, levels))
-        assert (ours.tiled, ours.compression, ours.rounding) == (True, "zip", "down")
+        assert (ours.tiled, ours.compression, ours.rounding) == (True, oiio_name, "down")
 
 
 @pytest.mark.parametrize("baked", [((15, 17), {"dds_format": f}) for f in ("unorm16", "snorm16", "float16")],

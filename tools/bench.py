@@ -1,26 +1,34 @@
-"""Benchmark: ``leanbake bake`` against OpenImageIO's ``maketx --bumpslopes``.
+"""Benchmark: ``leanbake bake`` against OpenImageIO's ``maketx --bumpslopes``, side by side.
 
 Run with ``make bench`` (or ``python tools/bench.py``).  Not a test: it
 prints figures, it asserts nothing about speed.
 
-* Makes a deterministic 4096x4096 16-bit height map (a seeded sum of
-  periodic waves) in ``bench_out/``.
-* Runs, alternating, ``--rounds`` times each (at least 3):
-  ``leanbake bake`` (EXR half + DDS unorm16) and
-  ``maketx --bumpslopes --bumpformat height -d half`` on the same file, each
-  in its own process.  ``maketx`` is the one shipped in the OpenImageIO wheel.
-* Prints the median wall time of each, the ratio leanbake / maketx and each
-  tool's peak RSS (from ``wait4``'s rusage of that process alone).
+* Makes deterministic tiling 16-bit height maps (a seeded sum of periodic
+  waves) of 1024^2 .. 16384^2 in ``bench_out/`` (once; written in bands).
+* **4096^2, alternating in one run** (``--rounds``, at least 3): ``leanbake bake``
+  writing EXR half + DDS unorm16 pairs + manifest, ``maketx --bumpslopes
+  --bumpformat height -d half`` on the same file, and an EXR-only ``leanbake
+  bake`` (the same container work as maketx).  Each run is its own process;
+  wall time and peak RSS come from ``wait4``'s rusage of that process alone.
+  Prints medians with min-max and the ratios of medians.
+* **Per-megatexel table**: the full bake at every size (alternating with
+  maketx up to 8192^2; 16384^2 is leanbake only, once by default: maketx
+  would need about 13 GiB there).  Prints seconds per megatexel and each
+  size's deviation from the mean of the sizes from 2048^2 up.
+* **Where the time goes**: one 4096^2 bake in this process, stage by stage
+  (from its progress steps), the EXR compression choices measured on the
+  baked texture, and the isolated 16-bit PNG decode.
+* Then the reference shader and ``leanbake report`` timings.
 
-The two tools do not write the same thing: maketx writes one 6-channel EXR;
-leanbake writes two 4-channel EXRs, two DDS files and a manifest.  The
-ratio is end to end, input file to finished outputs.
+Machines are shared and noisy: the load average is printed before and after;
+compare ratios of runs made in the same alternation, not absolute seconds.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import shutil
 import statistics
 import subprocess
@@ -32,28 +40,51 @@ import numpy as np
 import OpenImageIO as oiio
 
 SIZE = 4096
+SIZES = (1024, 2048, 4096, 8192, 16384)
+HEIGHT_SCALE = 64
 
 
 def make_height_map(path: Path, size: int = SIZE, seed: int = 7) -> Path:
-    """A deterministic tiling 16-bit height map: a seeded sum of 24 periodic waves."""
+    """A deterministic tiling 16-bit height map: a seeded sum of 24 periodic waves, min-max scaled.
+
+    The same waves at every size (frequencies in cycles per map).  Made in bands of
+    rows (one pass for the extremes, one to write), so a 16384^2 map needs no more
+    than a few hundred MB; the pixels are those of the whole-array formula.
+    """
     if path.exists():
         return path
     rng = np.random.default_rng(seed)
-    coords = np.arange(size) / size
-    h = np.zeros((size, size))
+    waves = []
     for _ in range(24):
         fx, fy = rng.integers(-40, 41, 2)
-        phase = rng.random() * 2 * np.pi
-        amp = 1.0 / (1.0 + np.hypot(fx, fy))
-        # sin(a + b) = sin a cos b + cos a sin b, separable: cheap at 4096^2
-        a = 2 * np.pi * fx * coords[None, :] + phase
-        b = 2 * np.pi * fy * coords[:, None]
-        h += amp * (np.sin(a) * np.cos(b) + np.cos(a) * np.sin(b))
-    h = (h - h.min()) / (h.max() - h.min())
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(size, size, 1, oiio.UINT16))
-    out.write_image(np.rint(h * 65535).astype(np.uint16))
+        waves.append((fx, fy, rng.random() * 2 * np.pi, 1.0 / (1.0 + np.hypot(fx, fy))))
+    coords = np.arange(size) / size
+    step = max(1, (1 << 20) // size)  # OpenImageIO 3.0 crashes on much larger PNG scanline writes
+
+    def band(r0: int) -> np.ndarray:
+        rows = coords[r0:r0 + step, None]
+        h = np.zeros((rows.shape[0], size))
+        for fx, fy, phase, amp in waves:
+            # sin(a + b) = sin a cos b + cos a sin b, separable
+            a = 2 * np.pi * fx * coords[None, :] + phase
+            b = 2 * np.pi * fy * rows
+            h += amp * (np.sin(a) * np.cos(b) + np.cos(a) * np.sin(b))
+        return h
+
+    lo, hi = np.inf, -np.inf
+    for r0 in range(0, size, step):
+        h = band(r0)
+        lo, hi = min(lo, h.min()), max(hi, h.max())
+    tmp = path.with_suffix(".tmp.png")
+    out = oiio.ImageOutput.create(str(tmp))
+    spec = oiio.ImageSpec(size, size, 1, oiio.UINT16)
+    spec.attribute("png:compressionLevel", 1)  # written fast; decodes as fast as any PNG
+    out.open(str(tmp), spec)
+    for r0 in range(0, size, step):
+        h = (band(r0) - lo) / (hi - lo)
+        out.write_scanlines(r0, r0 + h.shape[0], 0, np.rint(h * 65535).astype(np.uint16)[..., None])
     out.close()
+    tmp.rename(path)
     return path
 
 
@@ -78,32 +109,173 @@ def maketx_path() -> str:
     return found
 
 
-def bench_bake(workdir: Path, rounds: int) -> None:
-    src = make_height_map(workdir / "bench_height.png")
-    commands = {
-        "leanbake": [sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(workdir / "leanbake"),
-                     "--height-scale", "64", "--format", "exr,dds", "--max-clamped", "1", "--quiet"],
-        "maketx": [maketx_path(), "--bumpslopes", "--bumpformat", "height", "-d", "half",
-                   str(src), "-o", str(workdir / "maketx_bumpslopes.exr")],
-    }
-    times: dict[str, list[float]] = {k: [] for k in commands}
-    rss: dict[str, int] = {k: 0 for k in commands}
+def leanbake_cmd(src: Path, out: Path, formats: str = "exr,dds") -> list[str]:
+    return [sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out),
+            "--height-scale", str(HEIGHT_SCALE), "--format", formats, "--max-clamped", "1", "--quiet"]
+
+
+def maketx_cmd(src: Path, out: Path) -> list[str]:
+    return [maketx_path(), "--bumpslopes", "--bumpformat", "height", "-d", "half", str(src), "-o", str(out)]
+
+
+def machine() -> str:
+    mem = next((int(line.split()[1]) for line in open("/proc/meminfo") if line.startswith("MemTotal")), 0)
+    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+               platform.processor())
+    return (f"{os.cpu_count()} cores ({cpu}), {mem / 2**20:.0f} GiB, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}, OpenImageIO {oiio.__version__}, numpy {np.__version__}")
+
+
+def load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f}, {five:.2f}, {fifteen:.2f} on {os.cpu_count()} cores"
+
+
+def alternate(commands: dict[str, list[str]], rounds: int, label: str) -> dict[str, list[tuple[float, int]]]:
+    """Run every command once per round, in turn, ``rounds`` times; print each run."""
+    runs: dict[str, list[tuple[float, int]]] = {k: [] for k in commands}
     for r in range(rounds):
         for name, cmd in commands.items():
             wall, peak = run_timed(cmd)
-            times[name].append(wall)
-            rss[name] = max(rss[name], peak)
-            print(f"  round {r + 1}/{rounds}  {name:9s} {wall:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB",
+            runs[name].append((wall, peak))
+            print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB",
                   flush=True)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    return runs
+
+
+def med(runs: list[tuple[float, int]]) -> float:
+    return statistics.median(w for w, _ in runs)
+
+
+def row(name: str, runs: list[tuple[float, int]]) -> str:
+    walls = [w for w, _ in runs]
+    return (f"  {name:18s} {med(runs):9.2f} {min(walls):7.2f} {max(walls):7.2f} "
+            f"{max(p for _, p in runs) / 2**20:13.0f}")
+
+
+def bench_bake(workdir: Path, rounds: int) -> dict[str, list[tuple[float, int]]]:
+    """The 4096^2 comparison: full bake, maketx, EXR-only bake, alternating."""
+    src = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
+    commands = {
+        "leanbake exr+dds": leanbake_cmd(src, workdir / "leanbake"),
+        "maketx": maketx_cmd(src, workdir / "maketx_bumpslopes.exr"),
+        "leanbake exr only": leanbake_cmd(src, workdir / "leanbake_exr", "exr"),
+    }
+    print(f"bake of a {SIZE}x{SIZE} 16-bit height map, {rounds} alternating rounds; {load()}", flush=True)
+    runs = alternate(commands, rounds, f"{SIZE}^2")
     print()
-    print(f"bake of a {SIZE}x{SIZE} 16-bit height map, median of {rounds} alternating runs, "
-          f"{os.cpu_count()} cores")
-    print(f"  {'tool':10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s}")
+    print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s}")
     for k in commands:
-        print(f"  {k:10s} {med[k]:9.2f} {min(times[k]):7.2f} {max(times[k]):7.2f} {rss[k] / 2**20:13.0f}")
-    print(f"  ratio leanbake / maketx: {med['leanbake'] / med['maketx']:.2f}")
-    print("  (leanbake: EXR half pair + DDS unorm16 pair + manifest; maketx: one 6-channel half EXR)")
+        print(row(k, runs[k]))
+    m = med(runs["maketx"])
+    print(f"  ratio leanbake exr+dds / maketx: {med(runs['leanbake exr+dds']) / m:.2f}")
+    print(f"  ratio leanbake exr only / maketx: {med(runs['leanbake exr only']) / m:.2f}")
+    per_round = [a[0] / b[0] for a, b in zip(runs["leanbake exr+dds"], runs["maketx"])]
+    print(f"  per-round ratio exr+dds / maketx: median {statistics.median(per_round):.2f}, "
+          f"{min(per_round):.2f}-{max(per_round):.2f}")
+    print("  (leanbake: EXR half pair + DDS unorm16 pair + manifest, or the EXR half pair + manifest; "
+          "maketx: one 6-channel half EXR)")
+    print(f"  {load()}", flush=True)
+    return runs
+
+
+def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int, known: dict) -> None:
+    """Seconds per megatexel of the full bake at each size, maketx alongside up to 8192^2."""
+    results = {}
+    for size in sizes:
+        if size == SIZE and known:
+            results[size] = {"leanbake": known["leanbake exr+dds"], "maketx": known["maketx"]}
+            continue
+        src = make_height_map(workdir / f"bench_height_{size}.png", size)
+        commands = {"leanbake": leanbake_cmd(src, workdir / f"leanbake_{size}")}
+        if size <= 8192:
+            commands["maketx"] = maketx_cmd(src, workdir / f"maketx_{size}.exr")
+        n = rounds if size <= 8192 else big_rounds
+        print(f"{size}^2: {n} round(s); {load()}", flush=True)
+        results[size] = alternate(commands, n, f"{size}^2")
+        for k in commands:  # outputs of a big size are not needed afterwards
+            target = workdir / (f"leanbake_{size}" if k == "leanbake" else f"maketx_{size}.exr")
+            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+    print()
+    print("full bake (EXR half pair + DDS unorm16 pair + manifest), seconds per megatexel (2^20 texels):")
+    print(f"  {'size':>6s} {'runs':>4s} {'median s':>9s} {'s/Mtexel':>9s} {'vs mean':>8s} "
+          f"{'peak RSS MiB':>13s} {'maketx s/Mtexel':>16s}")
+    mtex = {size: size * size / 2**20 for size in results}
+    per = {size: med(r["leanbake"]) / mtex[size] for size, r in results.items()}
+    flat = [per[s] for s in per if s >= 2048]
+    mean = statistics.mean(flat) if flat else float("nan")
+    for size, r in results.items():
+        mk = f"{med(r['maketx']) / mtex[size]:16.3f}" if "maketx" in r else f"{'-':>16s}"
+        print(f"  {size:6d} {len(r['leanbake']):4d} {med(r['leanbake']):9.2f} {per[size]:9.3f} "
+              f"{100 * (per[size] / mean - 1):+7.0f}% {max(p for _, p in r['leanbake']) / 2**20:13.0f} {mk}")
+    if flat:
+        print(f"  spread from 2048^2 up: {100 * (min(flat) / mean - 1):+.0f}% .. {100 * (max(flat) / mean - 1):+.0f}% "
+              "of the mean")
+    print(f"  {load()}", flush=True)
+
+
+class _Steps:
+    """A Progress stand-in that records when each step of a bake begins."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.steps: list[tuple[float, str]] = []
+
+    def step(self, text: str) -> None:
+        self.steps.append((time.perf_counter() - self.t0, text.split(": ", 1)[-1]))
+
+    message = advance = step
+
+    def finish(self) -> None:
+        pass
+
+
+def bench_stages(workdir: Path) -> None:
+    """One 4096^2 bake in this process, stage by stage; EXR compression; PNG decode."""
+    from leanbake.core import bake as bake_mod
+    from leanbake.core.bake import BakeOptions
+    from leanbake.formats import exr
+
+    src = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
+    print()
+    print(f"where the time goes: one {SIZE}x{SIZE} bake (EXR half + DDS unorm16) in this process; {load()}")
+    steps = _Steps()
+    out = workdir / "stages"
+    bake_mod.bake(src, out, BakeOptions(height_scale=HEIGHT_SCALE, max_clamped=1.0), progress=steps)
+    marks = [(t, text) for t, text in steps.steps if not text.startswith("band ")]
+    for (t, text), (t_next, _) in zip(marks, marks[1:] + [(time.perf_counter() - steps.t0, "")]):
+        print(f"  {text[:60]:60s} {t_next - t:6.2f} s")
+    print(f"  {'total':60s} {time.perf_counter() - steps.t0:6.2f} s")
+
+    t = time.perf_counter()
+    inp = oiio.ImageInput.open(str(src))
+    inp.read_image(0, 0, 0, 1, oiio.UNKNOWN)
+    inp.close()
+    print(f"  isolated: 16-bit PNG decode through OpenImageIO {time.perf_counter() - t:.2f} s")
+
+    level0 = exr.read_exr(out / f"{src.stem}.lean1.exr").levels
+    print(f"  EXR compression of the baked lean1 texture ({len(level0)} levels, half RGBA), "
+          f"default {BakeOptions().exr_compression!r}:")
+    raw = sum(lv.nbytes for lv in level0)
+    for comp in exr.COMPRESSIONS:
+        path = workdir / f"compression_{comp.replace(':', '_')}.exr"
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            w = exr.ExrStreamWriter(path, level0[0].shape[1], level0[0].shape[0], len(level0),
+                                    ("R", "G", "B", "A"), "half", compression=comp)
+            for r0 in range(0, level0[0].shape[0], 256):
+                w.write_rows(0, r0, level0[0][r0:r0 + 256])
+            for k, lv in enumerate(level0[1:], start=1):
+                w.write_rows(k, 0, lv)
+            w.close()
+            times.append(time.perf_counter() - t)
+        size = path.stat().st_size
+        print(f"    {comp:6s} median {statistics.median(times):5.2f} s ({min(times):.2f}-{max(times):.2f}), "
+              f"{size / 2**20:6.1f} MiB = {100 * size / raw:3.0f}% of the raw {raw / 2**20:.1f} MiB")
+        path.unlink()
+    shutil.rmtree(out, ignore_errors=True)
+    print(f"  {load()}", flush=True)
 
 
 def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
@@ -148,7 +320,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
     for k, t in stages.items():
         print(f"  {k:34s} {t * 1e3:8.1f} ms")
 
-    src_path = make_height_map(workdir / "bench_height.png")
+    src_path = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
     options = BakeOptions(height_scale=64.0, max_clamped=1.0)
     t0 = time.perf_counter()
     src = bake_mod.load_source(src_path, options, workdir)
@@ -176,13 +348,25 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=3, help="runs of each tool (at least 3)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds up to 8192^2 (at least 3)")
+    parser.add_argument("--big-rounds", type=int, default=1, help="rounds at 16384^2 (memory is shared)")
+    parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="sizes of the per-megatexel table")
     parser.add_argument("--workdir", default="bench_out", help="where inputs and outputs go")
+    parser.add_argument("--no-report", action="store_true", help="skip the shader and report timings")
     args = parser.parse_args(argv)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    bench_bake(workdir, max(3, args.rounds))
-    bench_report(workdir)
+    print(f"machine: {machine()}")
+    print(f"start: {time.strftime('%Y-%m-%d %H:%M:%S')}, {load()}", flush=True)
+    rounds = max(3, args.rounds)
+    known = bench_bake(workdir, rounds)
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    if sizes:
+        bench_sizes(workdir, rounds, sizes, max(1, args.big_rounds), known)
+    bench_stages(workdir)
+    if not args.no_report:
+        bench_report(workdir)
+    print(f"end: {time.strftime('%Y-%m-%d %H:%M:%S')}, {load()}")
 
 
 if __name__ == "__main__":

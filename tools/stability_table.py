@@ -5,6 +5,11 @@ the Markdown table of README "Numerical stability": for each sample asset (at
 its suggested height scale) and for synthetic periodic waves scaled to
 max |B| = 0.1, 0.25, 0.5 and 1, the largest s whose 1/s exceeds the measured
 stored-variance error eps_V = max(eps_M, 2 max|B| eps_B) of each encoding.
+
+The limits are measured the way a bake measures them: through the banded
+pipeline, each encoding in the working type a bake writing it would use
+(float32 where proven precise enough, docs/numerics.md).  ``--reference``
+prints the same table from the float64 whole-map pipeline instead.
 """
 
 from __future__ import annotations
@@ -13,9 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake.core import maths
+import sys
+
+from leanbake.core import banded, maths
 from leanbake.core.bake import LEAN_LAYOUT, lean_levels, load_source
-from leanbake.core.precision import format_shininess, safe_shininess
+from leanbake.core.encoding import ENCODINGS
+from leanbake.core.precision import format_shininess, safe_shininess, shininess_table
 from leanbake.formats.registry import ENCODING_LABELS
 from leanbake.options import BakeOptions
 
@@ -26,7 +34,15 @@ SAMPLES = [("rock_height.png", 8), ("pebbles_normal.png", 1), ("water_a_height.p
 
 
 def limits(b: np.ndarray, options: BakeOptions = BakeOptions()) -> dict:
-    """Max safe shininess per encoding label for level-0 slopes ``b`` (H, W, 2)."""
+    """Max safe shininess per encoding label for level-0 slopes ``b`` (H, W, 2), as a bake measures it."""
+    bands = banded.SlopeBands(b)
+    stats = banded.statistics(bands, options, np.float32)
+    coded = banded.measure(bands, options, stats, [ENCODINGS[e] for e in ENCODING_LABELS.values()])
+    return shininess_table(coded, stats.b_max)
+
+
+def reference_limits(b: np.ndarray, options: BakeOptions = BakeOptions()) -> dict:
+    """:func:`limits` from the float64 whole-map pipeline."""
     roles = {r: lean_levels(b, options, ch) for r, ch in LEAN_LAYOUT.items()}
     return safe_shininess(roles, float(np.abs(b).max()))
 
@@ -40,12 +56,13 @@ def synthetic_slopes(size: int = 256, seed: int = 4) -> np.ndarray:
     return maths.slopes_from_height(h)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    measure = reference_limits if "--reference" in (sys.argv[1:] if argv is None else argv) else limits
     print("| map | max abs B | " + " | ".join(LABELS) + " |")
     print("|---|---|" + "---|" * len(LABELS))
 
     def row(name: str, b: np.ndarray) -> None:
-        t = limits(b)
+        t = measure(b)
         print(f"| {name} | {np.abs(b).max():.3g} | " + " | ".join(format_shininess(t[k]) for k in LABELS) + " |")
 
     for path, scale in SAMPLES:

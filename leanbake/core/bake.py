@@ -14,11 +14,13 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from leanbake.core import inputs, maths, precision
+from leanbake.core import banded, inputs, maths, precision
+from leanbake.core.banded import LEAN_LAYOUT
 from leanbake import shaders as shaders_mod
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
 from leanbake.errors import BadInput, LeanbakeError, OutputError
@@ -27,41 +29,67 @@ from leanbake.formats import manifest, registry
 from leanbake.options import BakeOptions
 from leanbake.progress import Progress
 
-#: Texture roles and the semantic channel each RGBA channel holds.
-LEAN_LAYOUT = {"lean1": ("N.x", "N.y", "N.z", "M.xy"),
-               "lean2": ("B.x", "B.y", "M.xx", "M.yy")}
-
-
 @dataclass
 class Source:
-    """A decoded input: its slopes and its manifest record."""
+    """A decoded input: the image in its file's type, its kind and its manifest record.
+
+    ``slopes`` (float64, the whole map) are made on first use, by the
+    in-memory tools (layers, reports); a bake streams them in bands instead.
+    """
     path: str
-    slopes: inputs.Slopes
+    image: inputs.SourceImage
+    kind: str
     record: dict
+    options: BakeOptions
 
     @property
     def size(self) -> tuple[int, int]:
-        h, w = self.slopes.b.shape[:2]
+        h, w = self.image.shape[:2]
         return w, h
 
+    @cached_property
+    def slopes(self) -> inputs.Slopes:
+        o = self.options
+        slopes = inputs.source_slopes(self.image, self.kind, height_scale=o.height_scale,
+                                      normal_y=o.normal_y, edge=o.edge, slope_filter=o.slope_filter,
+                                      input_normal_y=o.input_normal_y)
+        inputs.check_clamping(self.path, slopes, o.max_clamped)
+        return slopes
 
-def load_source(path, options: BakeOptions, base_dir) -> Source:
-    """Read, classify and decode one input; fail on too much clamping.
+
+def memory_need(options: BakeOptions) -> inputs.MemoryNeed:
+    """The peak-memory estimate of a bake with ``options``, for the refusal check.
+
+    The box filter runs the banded pipeline (:func:`banded.memory_need`: the
+    decoded map, the EXR levels kept until level 0 is written, a few bands);
+    the tent filter the in-memory float64 one.
+    """
+    if options.mip_filter != "box":
+        return inputs.in_memory_need
+    itemsize = {"half": 2, "float": 4}[options.exr_type] if "exr" in options.formats else 0
+
+    def need(w: int, h: int, c: int, channel_bytes: int) -> int:
+        return banded.memory_need(w, h, c, channel_bytes, exr_itemsize=itemsize)
+    return need
+
+
+def load_source(path, options: BakeOptions, base_dir, *, slopes: bool = True) -> Source:
+    """Read and classify one input; with ``slopes``, decode them and fail on too much clamping.
 
     ``base_dir``: the manifest's directory, which the recorded path is relative to.
+    ``slopes=False`` (a bake): the memory check is the bake's own
+    (:func:`memory_need`), and slopes and clamping are left to the bake.
     """
-    img = inputs.read_image(path)
+    img = inputs.read_image(path, inputs.in_memory_need if slopes else memory_need(options))
     kind = inputs.detect_kind(img, options.kind)
-    slopes = inputs.source_slopes(img, kind, height_scale=options.height_scale,
-                                  normal_y=options.normal_y, edge=options.edge,
-                                  slope_filter=options.slope_filter,
-                                  input_normal_y=options.input_normal_y)
-    inputs.check_clamping(str(path), slopes, options.max_clamped)
     h, w, c = img.shape
     record = {"path": manifest.relpath(path, base_dir), "sha256": sha256_file(path), "kind": kind,
               "kind_requested": options.kind, "width": w, "height": h, "channels": c,
               "pixel_type": img.pixel_type}
-    return Source(str(path), slopes, record)
+    src = Source(str(path), img, kind, record, options)
+    if slopes:
+        src.slopes  # noqa: B018  (decode now: fail early on clamping)
+    return src
 
 
 def lean_levels(b: np.ndarray, options: BakeOptions,
@@ -133,7 +161,8 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         levels = role_levels[role]
         coded = encode_levels(levels, ENCODINGS[pf.encoding], keep_decoded=False)
         try:
-            registry.CONTAINERS[pf.container].write(tmp, coded.stored, pf, layout[role], wrap)
+            registry.CONTAINERS[pf.container].write(tmp, coded.stored, pf, layout[role], wrap,
+                                                    **registry.write_options(pf.container, options))
         except LeanbakeError as e:  # name the output, not its temporary file
             raise OutputError(str(e).replace(tmp, str(out.target_of(tmp)))) from None
         h, w = levels[0].shape[:2]
@@ -198,8 +227,25 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         raise BadInput(f"output name {name!r} {why}")
     precision.check_engine(options.resolved(False))  # before anything is read or made
     progress.step(f"{name}: reading {source}")
-    src = loaded or load_source(source, options, outdir)
+    is_banded = options.mip_filter == "box" and options.engine is None and not options.has_auto()
+    src = loaded or load_source(source, options, outdir, slopes=not is_banded)
     outdir = ensure_dir(outdir)
+    if is_banded:
+        written, stats, b_max, shading = _banded_textures(out, outdir, name, src, options, progress,
+                                                          shininess, allow_unsafe, str(source))
+        progress.step(f"{name}: manifest and commit")
+        doc = {
+            **manifest.header("lean", name, build), "source": src.record,
+            "options": options.record(), "conventions": options.conventions(),
+            "stats": stats,
+            "textures": written.records,
+            "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+            **({"shininess": shading} if shading is not None else {}),
+        }
+        shaders_mod.stage(out, outdir, doc, options.shaders)
+        manifest.stage(out, manifest_path(outdir, name), doc)
+        progress.step(f"{name}: done")
+        return doc
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
@@ -222,3 +268,74 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     manifest.stage(out, manifest_path(outdir, name), doc)
     progress.step(f"{name}: done")
     return doc
+
+
+def _banded_textures(out, outdir, name, src, options, progress, shininess, allow_unsafe, where):
+    """The banded pipeline: (WrittenTextures, stats record, b_max, shininess record).
+
+    Every file is staged in ``out`` and written band by band by its
+    container's stream writer; with ``shininess`` the pixel formats that are
+    not written are measured too, after the write pass.
+    """
+    w, h = src.size
+    written_pf = list(options.pixel_formats().values())
+    bands = banded.ImageBands(src.image, src.kind, options)
+    progress.step(f"{name}: statistics {w}x{h}")
+    stats = banded.plan(bands, options, [ENCODINGS[pf.encoding] for pf in written_pf])
+    if stats.complete:  # else the write pass counts, and the check runs before anything is committed
+        inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
+    levels = len(maths.level_sizes(w, h))
+    wrap = "periodic" if options.edge == "wrap" else "clamp"
+    files, targets = [], []
+    try:
+        for pf in written_pf:
+            for role in LEAN_LAYOUT:
+                tmp = out.stage(outdir / f"{name}.{role}.{pf.container}")
+                writer = registry.open_stream(tmp, w, h, levels, pf, LEAN_LAYOUT[role], wrap, options)
+                files.append((pf, role, tmp, writer))
+                targets.append(banded.Target(ENCODINGS[pf.encoding], role, writer))
+        progress.step(f"{name}: {levels} levels, {stats.dtype} pipeline, {len(targets)} textures")
+        result = banded.run(bands, options, stats, targets,
+                            progress=lambda text: progress.step(f"{name}: {text}"))
+        progress.step(f"{name}: closing and hashing {len(files)} files")
+        inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
+
+        def finish(f):
+            f[3].close()
+            return sha256_file(f[2])
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            hashes = list(pool.map(finish, files))
+    except LeanbakeError as e:
+        for f in files:
+            f[3].abort()
+        if isinstance(e, BadInput):
+            raise
+        message = str(e)
+        for f in files:  # name the outputs, not their temporary files
+            message = message.replace(str(f[2]), str(out.target_of(f[2])))
+        raise OutputError(message) from None
+    except BaseException:
+        for f in files:
+            f[3].abort()
+        raise
+    shading = None
+    if shininess is not None:
+        progress.step(f"{name}: max safe shininess of every pixel format")
+        every = [ENCODINGS[e] for e in dict.fromkeys(registry.ENCODING_LABELS.values())]
+        coded = banded.measure(bands, options, stats, every, result.coded)
+        shading, _ = precision.check_shininess(None, stats.b_max, options, shininess, allow_unsafe, where,
+                                               files=precision.shininess_table(coded, stats.b_max))
+    written = WrittenTextures()
+    for (pf, role, tmp, _), digest in zip(files, hashes):
+        coded = result.coded[(pf.encoding, role)]
+        written.records.append({
+            "role": role, "path": f"{name}.{role}.{pf.container}", "sha256": digest,
+            "container": pf.container, "pixel_format": pf.record(), "encoding": pf.encoding,
+            "width": w, "height": h, "levels": levels, "rounding": "down",
+            "channels": [{"name": registry.RGBA[k], "semantic": sem, "scale": float(coded.scale[k]),
+                          "offset": float(coded.offset[k]), "max_error": float(coded.bound[k])}
+                         for k, sem in enumerate(LEAN_LAYOUT[role])],
+        })
+        written.encoded.setdefault(pf.container, {})[role] = coded
+    stats_record = {"texels": stats.texels, "clamped_texels": stats.clamped, "invalid_texels": stats.invalid}
+    return written, stats_record, stats.b_max, shading

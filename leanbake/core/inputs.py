@@ -24,6 +24,8 @@ import os
 import sys
 import tempfile
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Callable
 
 import numpy as np
 import OpenImageIO as oiio
@@ -42,14 +44,26 @@ INTEGER_TYPES = {"uint8": 8, "uint16": 16, "uint32": 32, "uint": 32}
 class SourceImage:
     """A decoded input image.
 
-    ``pixels``: (H, W, C) float64, unorm types scaled to [0, 1].
+    ``raw``: (H, W, C) in the file's own type (unsigned integers as they are
+    stored; half, float or double as floats), so a 16-bit map costs 2 bytes
+    per texel and channel.  ``pixels``: the same as float64, unorm types
+    scaled to [0, 1] (``c / (2^bits - 1)``), made on first use.
     ``pixel_type``: the file's stored type (uint8, uint16, half, float...).
     """
     path: str
-    pixels: np.ndarray
+    raw: np.ndarray
     pixel_type: str
     channel_names: tuple[str, ...]
     alpha_channel: int = -1
+
+    @cached_property
+    def pixels(self) -> np.ndarray:
+        return to_float64(self.raw)
+
+    @property
+    def colour_index(self) -> list[int]:
+        """The channels other than alpha (alpha never affects a bake)."""
+        return [k for k in range(self.raw.shape[2]) if k != self.alpha_channel]
 
     @property
     def colour(self) -> np.ndarray:
@@ -58,13 +72,26 @@ class SourceImage:
             return self.pixels
         return np.delete(self.pixels, self.alpha_channel, axis=-1)
 
+    def rows(self, index) -> np.ndarray:
+        """float64 colour pixels (alpha left out) of the rows ``index`` (a slice or an index array), (n, W, C')."""
+        rows = self.raw[index]
+        return to_float64(rows if self.alpha_channel < 0 else rows[..., self.colour_index])
+
     @property
     def unorm(self) -> bool:
         return self.pixel_type in INTEGER_TYPES
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return self.pixels.shape
+        return self.raw.shape
+
+
+def to_float64(raw: np.ndarray) -> np.ndarray:
+    """float64 copy of native pixels; unsigned integers scaled to [0, 1] exactly as ``c / (2^bits - 1)``."""
+    out = raw.astype(np.float64)
+    if raw.dtype.kind == "u":
+        out /= np.iinfo(raw.dtype).max
+    return out
 
 
 @dataclass
@@ -113,8 +140,11 @@ def _library_messages(notes: list[str]):
                     sys.stderr.write(line + "\n")
 
 
-#: Peak memory of a bake per base texel, measured (4096^2: about 2.6 GB; with
-#: --shininess, which quantizes every encoding, about 3.5 GB).
+#: Peak memory per base texel of the in-memory float64 pipeline (layers,
+#: mixtures, reports and the tent mip filter), measured (4096^2: about 2.6 GB;
+#: with --shininess, which quantizes every encoding, about 3.5 GB).  A box
+#: bake uses the banded pipeline and its own estimate
+#: (:func:`leanbake.core.banded.memory_need`).
 BAKE_BYTES_PER_TEXEL = 220
 
 
@@ -130,26 +160,39 @@ def available_memory() -> int | None:
     return None
 
 
-def check_memory(path: str, w: int, h: int) -> None:
-    """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory."""
-    need = w * h * BAKE_BYTES_PER_TEXEL
+#: ``need(width, height, channels, bytes per channel) -> bytes`` of a bake.
+MemoryNeed = Callable[[int, int, int, int], int]
+
+
+def in_memory_need(w: int, h: int, c: int, itemsize: int) -> int:
+    """Peak bytes of the in-memory float64 pipeline for a w x h map."""
+    return w * h * BAKE_BYTES_PER_TEXEL
+
+
+def check_memory(path: str, w: int, h: int, need: int | None = None) -> None:
+    """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory.
+
+    ``need``: the bake's peak bytes (default: the in-memory float64 pipeline's).
+    """
+    need = w * h * BAKE_BYTES_PER_TEXEL if need is None else need
     have = available_memory()
     if have is not None and need > have:
         raise BadInput(f"{path}: a {w}x{h} bake needs about {need / 2**30:.1f} GiB of memory; "
                        f"{have / 2**30:.1f} GiB is available")
 
 
-def read_image(path: str) -> SourceImage:
+def read_image(path: str, memory_need: MemoryNeed = in_memory_need) -> SourceImage:
     """Read an image with OpenImageIO and check it is something we can bake.
 
     Fails with BadInput for a missing, unreadable, truncated, zero-size,
-    oversized (> 16384 per side, or more than fits in memory) image, an
-    unsupported channel count, or NaN/Inf pixels.
+    oversized (> 16384 per side, or more than ``memory_need`` says fits in
+    memory) image, an unsupported channel count, or NaN/Inf pixels.
+    Pixels stay in the file's type (:attr:`SourceImage.raw`).
     """
     notes: list[str] = []
     try:
         with _library_messages(notes):
-            return _read_image(str(path))
+            return _read_image(str(path), memory_need)
     except BadInput as e:
         if notes and notes[-1] not in str(e):
             raise BadInput(f"{e} ({notes[-1]})") from None
@@ -176,7 +219,7 @@ def _check_single_image(path: str, inp, spec) -> None:
     inp.geterror()  # seeking past the last image is not an error
 
 
-def _read_image(path: str) -> SourceImage:
+def _read_image(path: str, memory_need: MemoryNeed) -> SourceImage:
     require_regular_file(path)  # a FIFO or device would block or never end
     inp = oiio.ImageInput.open(path, _open_config())
     if inp is None:
@@ -193,14 +236,14 @@ def _read_image(path: str) -> SourceImage:
             raise BadInput(f"{path}: image has zero size ({w}x{h})")
         if w > MAX_SIDE or h > MAX_SIDE:
             raise BadInput(f"{path}: {w}x{h} is larger than {MAX_SIDE} per side, the limit of the DDS container")
-        check_memory(path, w, h)
         if c not in (1, 2, 3, 4):
             raise BadInput(f"{path}: {c} channels; expected 1 (height), 2 (RG normal), "
                            "3 or 4 (RGB[A] normal or grey height)")
         pixel_type = str(spec.format)
-        # Unsigned integers are read natively and scaled in float64 (exact
-        # c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
-        native = pixel_type in INTEGER_TYPES
+        check_memory(path, w, h, memory_need(w, h, c, spec.format.size()))
+        # Unsigned integers are kept native and scaled in float64 when used
+        # (exact c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
+        native = pixel_type in INTEGER_TYPES or pixel_type == "half"
         data = inp.read_image(0, 0, 0, c, oiio.UNKNOWN if native else
                               oiio.FLOAT if pixel_type != "double" else oiio.DOUBLE)
         if data is None:
@@ -209,16 +252,14 @@ def _read_image(path: str) -> SourceImage:
         err = inp.geterror().strip()
         if err:
             raise BadInput(f"{path}: cannot read pixels: {err.splitlines()[-1]}")
-        raw = np.asarray(data)
-        pixels = raw.astype(np.float64).reshape(h, w, c)
-        if raw.dtype.kind == "u":
-            pixels /= np.iinfo(raw.dtype).max
+        raw = np.asarray(data).reshape(h, w, c)
     finally:
         inp.close()
-    if not np.all(np.isfinite(pixels)):
-        bad = int(np.count_nonzero(~np.isfinite(pixels)))
-        raise BadInput(f"{path}: {bad} pixel values are NaN or Inf")
-    return SourceImage(path, pixels, pixel_type, tuple(spec.channelnames), spec.alpha_channel)
+    if raw.dtype.kind == "f":
+        bad = sum(int(np.count_nonzero(~np.isfinite(raw[r:r + 256]))) for r in range(0, h, 256))
+        if bad:
+            raise BadInput(f"{path}: {bad} pixel values are NaN or Inf")
+    return SourceImage(path, raw, pixel_type, tuple(spec.channelnames), spec.alpha_channel)
 
 
 def detect_kind(img: SourceImage, requested: str = "auto") -> str:
@@ -231,7 +272,7 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
     """
     if requested not in KINDS:
         raise BadInput(f"unknown kind {requested!r}; expected one of {', '.join(KINDS)}")
-    c = img.colour.shape[2]
+    c = len(img.colour_index)
     if requested == "height":
         if c == 2:
             raise BadInput(f"{img.path}: a 2-channel image cannot be a height map")
@@ -242,9 +283,9 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
         return "normal"
     if c == 1:
         return "height"
-    if c >= 3:
-        p = img.colour
-        if np.array_equal(p[..., 0], p[..., 1]) and np.array_equal(p[..., 0], p[..., 2]):
+    if c >= 3:  # compared in the file's type, on views: no copy of the image
+        p, (r, g, b) = img.raw, img.colour_index[:3]
+        if np.array_equal(p[..., r], p[..., g]) and np.array_equal(p[..., r], p[..., b]):
             return "height"
     return "normal"
 
@@ -255,9 +296,13 @@ def decode_normals(img: SourceImage) -> tuple[np.ndarray, np.ndarray]:
     Invalid: zero length or n.z <= 0 after renormalization.  Alpha is ignored
     (read unassociated, so it never scales the stored normal).
     """
-    colour = img.colour
-    p = colour[..., :3] if colour.shape[2] >= 3 else colour[..., :2]
-    v = 2.0 * p - 1.0 if img.unorm else p.copy()
+    return decode_normal_pixels(img.colour, img.unorm)
+
+
+def decode_normal_pixels(colour: np.ndarray, unorm: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`decode_normals` of float64 colour pixels (..., C'), unorm-scaled to [0, 1] when ``unorm``."""
+    p = colour[..., :3] if colour.shape[-1] >= 3 else colour[..., :2]
+    v = 2.0 * p - 1.0 if unorm else p.copy()
     if v.shape[2] == 2:
         z = np.sqrt(np.clip(1.0 - v[..., 0] ** 2 - v[..., 1] ** 2, 0.0, None))
         v = np.concatenate([v, z[..., None]], axis=-1)
@@ -303,13 +348,41 @@ def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
     return Slopes(b, kind, clamped, int(np.count_nonzero(invalid)))
 
 
+def band_slopes(img: SourceImage, kind: str, r0: int, r1: int, *, height_scale: float = 1.0,
+                normal_y: str = "gl", edge: str = "wrap", slope_filter: str = "central",
+                input_normal_y: str | None = None) -> tuple[np.ndarray, int, int]:
+    """:func:`source_slopes` of rows [r0, r1) only: ((2, r1 - r0, W) float64 planes b.x, b.y, clamped, invalid).
+
+    The same arithmetic as the whole-image functions (a height band reads one
+    row more on each side, wrapped or clamped by ``edge``), so the slopes are
+    the same numbers; only one band of float64 temporaries exists at a time.
+    """
+    if kind == "height":
+        h = img.raw.shape[0]
+        halo = np.arange(r0 - 1, r1 + 1)
+        halo = halo % h if edge == "wrap" else np.clip(halo, 0, h - 1)
+        b = maths.band_slopes_from_height(img.rows(halo)[..., 0], height_scale, edge=edge,
+                                          slope_filter=slope_filter, normal_y=normal_y)
+        return b, maths.clamp_slope_planes(b), 0
+    n, invalid = decode_normal_pixels(img.rows(slice(r0, r1)), img.unorm)
+    b, clamped = normal_map_slopes(n, invalid)
+    if (input_normal_y or normal_y) != normal_y:
+        b[..., 1] = -b[..., 1]
+    return np.moveaxis(b, -1, 0).copy(), clamped, int(np.count_nonzero(invalid))
+
+
 def check_clamping(path: str, s: Slopes, max_clamped: float) -> None:
     """Fail when too many texels are invalid or had to be clamped."""
-    if s.invalid > 0.5 * s.texels:
-        raise BadInput(f"{path}: n.z <= 0 at {s.invalid} of {s.texels} texels; "
+    check_clamp_counts(path, s.texels, s.clamped, s.invalid, max_clamped)
+
+
+def check_clamp_counts(path: str, texels: int, clamped: int, invalid: int, max_clamped: float) -> None:
+    """:func:`check_clamping` from the counts: ``texels`` in all, ``clamped``, ``invalid``."""
+    if invalid > 0.5 * texels:
+        raise BadInput(f"{path}: n.z <= 0 at {invalid} of {texels} texels; "
                        "this is not a tangent-space normal map")
-    if s.clamped > max_clamped * s.texels:
+    if clamped > max_clamped * texels:
         raise BadInput(
-            f"{path}: {s.clamped} of {s.texels} texels ({100 * s.clamped / s.texels:.2f}%) are "
+            f"{path}: {clamped} of {texels} texels ({100 * clamped / texels:.2f}%) are "
             f"steeper than n.z = {maths.NZ_MIN} and were clamped, above the "
             f"{100 * max_clamped:g}% allowed by --max-clamped")

@@ -88,6 +88,89 @@ def slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = 
     return np.stack([bx, by], axis=-1)
 
 
+def _shift_cols(a: np.ndarray, offset: int, edge: str) -> np.ndarray:
+    """(n, W) ``a`` sampled at column ``index + offset`` (offset +-1), wrapping or clamping, by slicing."""
+    if a.shape[1] == 1:
+        return a.copy()
+    out = np.empty_like(a)
+    if offset == 1:
+        out[:, :-1] = a[:, 1:]
+        out[:, -1] = a[:, 0] if edge == "wrap" else a[:, -1]
+    else:
+        out[:, 1:] = a[:, :-1]
+        out[:, 0] = a[:, -1] if edge == "wrap" else a[:, 0]
+    return out
+
+
+def _col_derivative(a: np.ndarray, edge: str) -> np.ndarray:
+    """(a[:, j+1] - a[:, j-1]) * 0.5 of (n, W) ``a``, the same numbers as ``_derivative(a, 1, edge, "central")``."""
+    w = a.shape[1]
+    if w <= 2:
+        d = _shift_cols(a, 1, edge) - _shift_cols(a, -1, edge)
+    else:
+        d = np.empty_like(a)
+        np.subtract(a[:, 2:], a[:, :-2], out=d[:, 1:-1])
+        if edge == "wrap":
+            np.subtract(a[:, 1], a[:, -1], out=d[:, 0])
+            np.subtract(a[:, 0], a[:, -2], out=d[:, -1])
+        else:
+            np.subtract(a[:, 1], a[:, 0], out=d[:, 0])
+            np.subtract(a[:, -1], a[:, -2], out=d[:, -1])
+    d *= 0.5
+    return d
+
+
+def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = "wrap",
+                            slope_filter: str = "central", normal_y: str = "gl") -> np.ndarray:
+    """:func:`slopes_from_height` of one band of rows, from the band and one halo row each side.
+
+    ``h``: (n + 2, W) heights in stored units: rows r0 - 1 .. r1 of the image,
+    the halo rows already wrapped or clamped by ``edge``.  Returns the slopes
+    of rows r0 .. r1 - 1 as planes, (2, n, W) float64 = (b.x, b.y): the same
+    numbers as the whole-image function gives for those rows (the same
+    operations in the same order).
+    """
+    if slope_filter not in SLOPE_FILTERS:
+        raise ValueError(f"unknown slope filter {slope_filter!r}")
+    h = np.asarray(h, dtype=np.float64) * float(height_scale)
+    b = np.empty((2, h.shape[0] - 2, h.shape[1]))
+    dcol = _col_derivative(h, edge)
+    if slope_filter == "sobel":
+        dcol = 0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:])
+    else:
+        dcol = dcol[1:-1]
+    np.negative(dcol, out=b[0])
+    del dcol
+    drow = np.subtract(h[2:], h[:-2], out=b[1])
+    drow *= 0.5
+    if slope_filter == "sobel":
+        b[1] = 0.25 * (_shift_cols(drow, -1, edge) + 2.0 * drow + _shift_cols(drow, 1, edge))
+    # gl: +y is up (decreasing row), so dh/dy = -dh/drow and b.y = +dh/drow.
+    if normal_y != "gl":
+        np.negative(b[1], out=b[1])
+    return b
+
+
+def clamp_slope_planes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> int:
+    """:func:`clamp_slopes` in place on planes (2, ...) = (b.x, b.y); returns the number clamped.
+
+    The same test and scaling (``hypot > max_slope``), evaluated only where
+    b.x^2 + b.y^2 comes near max_slope^2.
+    """
+    near = b[0] * b[0]
+    near += b[1] * b[1]
+    cand = np.flatnonzero(near > (max_slope * (1 - 1e-9)) ** 2)
+    if not cand.size:
+        return 0
+    bx, by = b[0].reshape(-1), b[1].reshape(-1)
+    length = np.hypot(bx[cand], by[cand])
+    over = cand[length > max_slope]
+    factor = max_slope / length[length > max_slope]
+    bx[over] *= factor
+    by[over] *= factor
+    return int(over.size)
+
+
 def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, int]:
     """Scale every slope longer than ``max_slope`` back to that length.
 

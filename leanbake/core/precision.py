@@ -130,7 +130,7 @@ def shininess_message(shininess: float, table: dict[str, float | None], unsafe: 
 
 
 def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options, shininess: float,
-                    allow_unsafe: bool, where: str) -> tuple[dict, bool]:
+                    allow_unsafe: bool, where: str, files: dict | None = None) -> tuple[dict, bool]:
     """The manifest's ``shininess`` record for a requested shading exponent.
 
     Parameters
@@ -158,7 +158,7 @@ def check_shininess(roles: dict[str, list[np.ndarray]], b_max: float, options, s
         ``unsafe`` is not empty, unless ``allow_unsafe``.
     """
     shininess = check_shininess_value(shininess)
-    files = safe_shininess(roles, b_max)
+    files = safe_shininess(roles, b_max) if files is None else files
     for wide in ((False, True) if options.has_auto() else (False,)):
         table = dict(files)
         unsafe = [label for label in options.labels(wide) if table[label] is not None and table[label] < shininess]
@@ -234,3 +234,18 @@ def check_engine(options) -> None:
     formats = options.pixel_formats()
     container = engines.imported_container(options.engine, formats)
     engines.import_fact(options.engine, container, formats[container].name)
+
+
+def shininess_table(coded: dict, b_max: float) -> dict[str, float | None]:
+    """Pixel-format label -> max safe shininess, from (encoding, role) -> quantized lean1/lean2.
+
+    Parameters
+    ----------
+    coded : dict
+        (encoding name, ``lean1``/``lean2``) -> EncodedTexture (its ``error`` is used).
+    b_max : float
+        The largest |B.x|, |B.y|.
+    """
+    per_encoding = {enc: lean_precision(b_max, {role: coded[(enc, role)] for role in ("lean1", "lean2")})
+                    ["max_safe_shininess"] for enc in dict.fromkeys(registry.ENCODING_LABELS.values())}
+    return {label: per_encoding[enc] for label, enc in registry.ENCODING_LABELS.items()}

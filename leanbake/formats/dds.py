@@ -19,6 +19,7 @@ File layout (all integers little-endian uint32):
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,16 +110,76 @@ def dds_bytes(levels: list[np.ndarray], dxgi_format: int) -> bytes:
                 f"DDS: level {k} is {w}x{h}, expected {expect[0]}x{expect[1]} (max(1, d // 2))")
         prev, expect = (w, h), _next_size(w, h)
     h0, w0 = levels[0].shape[:2]
-    n = len(levels)
-    hdr = dict.fromkeys(_FIELDS, 0)
-    hdr.update(size=124, flags=_FLAGS, height=h0, width=w0, mip_map_count=n,
-               pitch_or_linear_size=w0 * chans * dtype.itemsize,
-               pf_size=32, pf_flags=_DDPF_FOURCC, pf_fourcc=_FOURCC_DX10,
-               caps=_CAPS_MIPMAPPED if n > 1 else _CAPS_TEXTURE,
-               dxgi_format=dxgi_format, resource_dimension=_DIM_TEXTURE2D, array_size=1)
-    parts = [_HEADER.pack(b"DDS ", *(hdr[f] for f in _FIELDS))]
+    parts = [header_bytes(w0, h0, len(levels), dxgi_format)]
     parts += [np.ascontiguousarray(lv, dtype=dtype).tobytes() for lv in levels]
     return b"".join(parts)
+
+
+def header_bytes(width: int, height: int, levels: int, dxgi_format: int) -> bytes:
+    """The 148 bytes before the pixel data: magic, DDS_HEADER and DDS_HEADER_DXT10."""
+    dtype, chans = FORMAT_LAYOUT[dxgi_format]
+    hdr = dict.fromkeys(_FIELDS, 0)
+    hdr.update(size=124, flags=_FLAGS, height=height, width=width, mip_map_count=levels,
+               pitch_or_linear_size=width * chans * dtype.itemsize,
+               pf_size=32, pf_flags=_DDPF_FOURCC, pf_fourcc=_FOURCC_DX10,
+               caps=_CAPS_MIPMAPPED if levels > 1 else _CAPS_TEXTURE,
+               dxgi_format=dxgi_format, resource_dimension=_DIM_TEXTURE2D, array_size=1)
+    return _HEADER.pack(b"DDS ", *(hdr[f] for f in _FIELDS))
+
+
+class DdsStreamWriter:
+    """Writes a DX10 DDS mip chain band by band, in any order, at the documented offsets.
+
+    The file gets the same bytes as :func:`write_dds` of the whole chain:
+    the header, then each level (largest first, rows tightly packed).
+    :meth:`write_rows` puts rows ``r0 ..`` of one level in place with
+    ``pwrite``, so no level has to be held in memory.  ``levels``: the
+    number of levels of the full ROUND_DOWN chain to write.
+    """
+
+    def __init__(self, path, width: int, height: int, levels: int, dxgi_format: int) -> None:
+        if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+            raise LeanbakeError(f"DDS: base level {width}x{height} has a side outside 1..{MAX_SIDE}")
+        if levels > MAX_LEVELS:
+            raise LeanbakeError(f"DDS: {levels} mip levels, at most {MAX_LEVELS} allowed")
+        self.path = str(path)
+        self.dtype, self.channels = FORMAT_LAYOUT[dxgi_format]
+        texel = self.channels * self.dtype.itemsize
+        self.sizes, self.offsets, off, w, h = [], [], DATA_OFFSET, width, height
+        for _ in range(levels):
+            self.sizes.append((w, h))
+            self.offsets.append(off)
+            off += w * h * texel
+            w, h = _next_size(w, h)
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            os.pwrite(self._fd, header_bytes(width, height, levels, dxgi_format), 0)
+            os.ftruncate(self._fd, off)
+        except OSError as e:
+            self.close()
+            raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
+
+    def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
+        """Rows r0 .. r0 + n of ``level``: (n, w, C) in the format's dtype and channel count."""
+        w, h = self.sizes[level]
+        if rows.shape[1:] != (w, self.channels) or r0 + rows.shape[0] > h or rows.dtype != self.dtype:
+            raise LeanbakeError(f"DDS: rows {rows.shape} {rows.dtype} at {r0} do not fit level {level} "
+                                f"({w}x{h}, {self.channels} x {self.dtype})")
+        data = memoryview(np.ascontiguousarray(rows)).cast("B")
+        off = self.offsets[level] + r0 * w * self.channels * self.dtype.itemsize
+        try:
+            while len(data):
+                n = os.pwrite(self._fd, data, off)
+                data, off = data[n:], off + n
+        except OSError as e:
+            raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
+
+    def close(self) -> None:
+        fd, self._fd = getattr(self, "_fd", None), None
+        if fd is not None:
+            os.close(fd)
+
+    abort = close
 
 
 def write_dds(path, levels: list[np.ndarray], dxgi_format: int) -> None:

@@ -106,6 +106,15 @@ class Container:
     auto : tuple of str, optional
         (narrow, wide) pixel formats that the option value :data:`AUTO`
         chooses between, or None where the container has no such choice.
+    stream : callable or None
+        ``stream(path, width, height, levels, pixel_format, semantics, wrap, **write_options)``
+        -> a writer with ``write_rows(level, r0, rows)``, ``close()`` and
+        ``abort()`` that gets a bake's levels band by band (the banded
+        pipeline, :mod:`leanbake.core.banded`).  None: :func:`open_stream`
+        collects the levels and calls ``write`` at ``close``.
+    write_options : tuple of str
+        The :class:`~leanbake.options.BakeOptions` fields ``write`` and
+        ``stream`` take as keyword arguments (``exr_compression``).
     """
     name: str
     title: str
@@ -121,6 +130,8 @@ class Container:
     pixel_record: Callable
     written_by_default: bool = True
     auto: tuple[str, str] | None = None
+    stream: Callable | None = None
+    write_options: tuple[str, ...] = ()
 
     @property
     def pixel_formats(self) -> dict[str, PixelFormat]:
@@ -141,9 +152,16 @@ class Container:
 
 # --- EXR -------------------------------------------------------------------
 
-def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
+def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str, exr_compression: str = "zip") -> None:
     exr.write_exr(path, levels, RGBA, pf.name, wrap=wrap,
-                  attributes={"leanbake:semantics": ",".join(semantics)})
+                  attributes={"leanbake:semantics": ",".join(semantics)}, compression=exr_compression)
+
+
+def _exr_stream(path, width, height, levels, pf: PixelFormat, semantics, wrap: str,
+                exr_compression: str = "zip") -> exr.ExrStreamWriter:
+    return exr.ExrStreamWriter(path, width, height, levels, RGBA, pf.name, wrap=wrap,
+                               attributes={"leanbake:semantics": ",".join(semantics)},
+                               compression=exr_compression)
 
 
 def _exr_header(path) -> tuple[str, int, int, int]:
@@ -165,6 +183,10 @@ def _exr_describe(path) -> dict:
 
 def _dds_write(path, levels, pf: PixelFormat, semantics, wrap: str) -> None:
     dds.write_dds(path, levels, pf.code)
+
+
+def _dds_stream(path, width, height, levels, pf: PixelFormat, semantics, wrap: str) -> dds.DdsStreamWriter:
+    return dds.DdsStreamWriter(path, width, height, levels, pf.code)
 
 
 def _dds_header(path) -> tuple[str, int, int, int]:
@@ -193,12 +215,13 @@ CONTAINERS: dict[str, Container] = {c.name: c for c in (
     Container("exr", "EXR", ".exr", b"\x76\x2f\x31\x01", "exr_type", "half", None,
               write=_exr_write, read=lambda path: exr.read_exr(path).levels,
               describe=_exr_describe, header=_exr_header,
-              pixel_record=lambda pf: {"exr_type": pf.name}),
+              pixel_record=lambda pf: {"exr_type": pf.name},
+              stream=_exr_stream, write_options=("exr_compression",)),
     Container("dds", "DDS", ".dds", b"DDS ", "dds_format", "unorm16", dds.MAX_SIDE,
               write=_dds_write, read=lambda path: dds.read_dds(path).levels,
               describe=_dds_describe, header=_dds_header,
               pixel_record=lambda pf: {"dxgi_format": pf.code, "dxgi_name": dds.FORMAT_NAMES[pf.code]},
-              auto=("float16", "float32")),
+              auto=("float16", "float32"), stream=_dds_stream),
     Container("ktx2", "KTX2", ".ktx2", ktx2.IDENTIFIER, "ktx2_format", "float16", ktx2.MAX_SIDE,
               write=_ktx2_write, read=lambda path: ktx2.read_ktx2(path).levels,
               describe=lambda path: ktx2.describe(ktx2.read_ktx2(path)), header=_ktx2_header,
@@ -272,3 +295,44 @@ def sniff(path) -> Container | None:
 def read_levels(path, container_name: str) -> list[np.ndarray]:
     """The stored texels of every level of a texture file, (h, w, 4) each."""
     return container(container_name).read(Path(path))
+
+
+def write_options(container_name: str, options) -> dict:
+    """The keyword arguments a container's ``write``/``stream`` takes from BakeOptions ``options``."""
+    return {k: getattr(options, k) for k in container(container_name).write_options}
+
+
+class _CollectingStream:
+    """A stream writer for a container without one: keeps the levels, writes them at close."""
+
+    def __init__(self, c: Container, path, width, height, levels, pf, semantics, wrap, **kw) -> None:
+        self._write = lambda chain: c.write(path, chain, pf, semantics, wrap, **kw)
+        self.levels = [None] * levels
+        self.sizes = [(max(1, width >> k), max(1, height >> k)) for k in range(levels)]
+
+    def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
+        if self.levels[level] is None:
+            w, h = self.sizes[level]
+            self.levels[level] = np.zeros((h, w) + rows.shape[2:], rows.dtype)
+        self.levels[level][r0:r0 + rows.shape[0]] = rows
+
+    def close(self) -> None:
+        chain, self.levels = self.levels, []
+        self._write(chain)
+
+    def abort(self) -> None:
+        self.levels = []
+
+
+def open_stream(path, width: int, height: int, levels: int, pf: PixelFormat, semantics, wrap: str,
+                options=None):
+    """A writer for one texture of a banded bake: ``write_rows(level, r0, rows)``, ``close()``, ``abort()``.
+
+    ``rows``: (n, w, 4) stored texels of ``pf``'s encoding; level 0 arrives in
+    row order.  ``options``: the BakeOptions whose :attr:`Container.write_options` apply.
+    """
+    c = container(pf.container)
+    kw = write_options(pf.container, options) if options is not None else {}
+    if c.stream is None:
+        return _CollectingStream(c, path, width, height, levels, pf, semantics, wrap, **kw)
+    return c.stream(path, width, height, levels, pf, semantics, wrap, **kw)

@@ -1,0 +1,585 @@
+"""The banded bake pipeline: a LEAN pair of any size in bounded memory.
+
+The decoded map stays in its file's type (2 bytes per texel for a 16-bit
+height map).  Everything else is made one band of rows at a time:
+
+1. **Statistics pass.**  Slopes (float64, the same numbers as the whole-image
+   functions of :mod:`leanbake.core.maths`), then the level-0 LEAN values in
+   the working type; per channel the extremes (every mip level is a convex
+   combination of level 0, so these are the extremes of the chain), and the
+   clamped and invalid texel counts.  The encodings' scales and offsets
+   follow (:meth:`Encoding.range_for`), before any texel is written.
+2. **Working type.**  float32 when the proven error of the float32 pipeline
+   (:func:`pipeline_error`, derived in ``docs/numerics.md``) is at most 1/8 of
+   the quantization step of every channel in every encoding evaluated;
+   otherwise float64 (always for EXR float output).
+3. **Write pass.**  Level-0 rows of each band go to the sinks (quantize,
+   measure the actual error, write); reducers build levels 1 and down from
+   the rows as they arrive, in float64, with exactly the weights of
+   :func:`leanbake.core.maths.mip_chain` (box filter).
+
+Inside the pipeline N.z is carried as its complement Z = 1 - N.z =
+t / (sqrt(1 + t) (1 + sqrt(1 + t))), t = |b|^2, which keeps float32's relative
+precision for nearly flat maps; every stored value is
+``base + sign * internal`` per channel (:data:`SIGNS`, :func:`bases`).
+
+Peak memory: the decoded map, the EXR levels 1 and down (a third of level 0
+in the EXR pixel type, kept until level 0 is written), and a few bands
+(:func:`memory_need`).  DDS levels are written in place, at their offsets.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from leanbake.core import inputs, maths
+from leanbake.core.encoding import HALF_MAX, Encoding, EncodedTexture
+from leanbake.errors import BadInput
+
+#: Texture roles and the semantic channel each RGBA channel holds.
+LEAN_LAYOUT = {"lean1": ("N.x", "N.y", "N.z", "M.xy"),
+               "lean2": ("B.x", "B.y", "M.xx", "M.yy")}
+#: value = base + sign * internal; lean1's third channel is carried as Z = 1 - N.z.
+SIGNS = {"lean1": np.array([1.0, 1.0, -1.0, 1.0]), "lean2": np.ones(4)}
+
+#: Level-0 error of the float32 LEAN values, in units of eps * max|internal|
+#: of the channel (eps = 2^-24 for float32, 2^-53 for float64), from the
+#: float64 slopes.  Derived in docs/numerics.md ("float32 pipeline").
+LEVEL0_ULPS = {"lean1": np.array([8.0, 8.0, 16.0, 4.0]), "lean2": np.array([2.0, 2.0, 4.0, 4.0])}
+#: The float64 reducers' error relative to max|internal|: each level adds at most
+#: 2 * 2^-53 (a 2x2 sum; the taps of a non-integer ratio at most K * 2^-53 with K <= 4),
+#: 15 levels at most; 2^-47 covers it with margin.
+REDUCER_ERROR = 2.0 ** -47
+EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
+
+#: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).
+BAND_TEXELS = 1 << 20
+TILE_ROWS = 64
+#: Peak bytes per texel of one band in flight (slopes, values, reducers, sinks),
+#: measured; about three bands are alive at once.
+BAND_BYTES_PER_TEXEL = 160
+BANDS_IN_FLIGHT = 3
+#: Interpreter, numpy and OpenImageIO, measured.
+FIXED_BYTES = 160 << 20
+
+
+def bases(options) -> dict[str, np.ndarray]:
+    """value - sign * internal per role channel: 1 for N.z, 1/S on M.xx, M.yy with --bake-roughness S."""
+    r = 0.0 if options.bake_roughness is None else 1.0 / options.bake_roughness
+    return {"lean1": np.array([0.0, 0.0, 1.0, 0.0]), "lean2": np.array([0.0, 0.0, r, r])}
+
+
+def band_rows(width: int) -> int:
+    """Rows per band for maps ``width`` texels wide: a multiple of 64, about BAND_TEXELS texels."""
+    return max(TILE_ROWS, (BAND_TEXELS // max(1, width)) // TILE_ROWS * TILE_ROWS)
+
+
+def exr_pending_bytes(width: int, height: int, itemsize: int) -> int:
+    """Bytes of the EXR levels 1 and down that one 4-channel texture keeps until level 0 is written."""
+    return sum(w * h for w, h in maths.level_sizes(width, height)[1:]) * 4 * itemsize
+
+
+def memory_need(width: int, height: int, channels: int, itemsize: int, *,
+                exr_itemsize: int = 0, roles: int = 2) -> int:
+    """Peak bytes of a banded bake of a ``width`` x ``height`` map.
+
+    ``channels`` x ``itemsize``: the decoded map's bytes per texel (kept);
+    ``exr_itemsize``: 2 (half) or 4 (float) when EXR files are written, else 0.
+    The map is refused only when this exceeds the memory available.
+    """
+    band = min(height, band_rows(width)) * width
+    return (width * height * channels * itemsize
+            + roles * exr_pending_bytes(width, height, exr_itemsize)
+            + BANDS_IN_FLIGHT * band * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
+
+
+# --------------------------------------------------------------------------
+# Level-0 values of a band
+# --------------------------------------------------------------------------
+
+def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
+    """Internal level-0 values of slope planes ``b`` (2, n, W) float64: role -> (4, n, W) planes in ``dtype``.
+
+    lean1 = (N.x, N.y, Z = 1 - N.z, M.xy), lean2 = (B.x, B.y, M.xx, M.yy), without
+    the bases (see :func:`bases`).  Channel planes keep every operation contiguous.
+    """
+    l1 = np.empty((4,) + b.shape[1:], dtype)
+    l2 = np.empty((4,) + b.shape[1:], dtype)
+    bx, by = l2[0], l2[1]
+    bx[...] = b[0]
+    by[...] = b[1]
+    xx = np.multiply(bx, bx, out=l2[2])
+    yy = np.multiply(by, by, out=l2[3])
+    t = xx + yy
+    s = t + 1
+    np.sqrt(s, out=s)
+    np.multiply(bx, by, out=l1[3])
+    inv = np.divide(1, s, out=l1[2])  # l1[2] is reused for Z below
+    np.multiply(bx, inv, out=l1[0])
+    np.multiply(by, inv, out=l1[1])
+    s1 = s + 1
+    s1 *= s
+    np.divide(t, s1, out=l1[2])
+    return {"lean1": l1, "lean2": l2}
+
+
+# --------------------------------------------------------------------------
+# Reducers: one mip level from the rows of its source level, as they arrive
+# --------------------------------------------------------------------------
+
+def _sources(sizes: list[tuple[int, int]]) -> list[int]:
+    """The level each level is filtered from, by the rule of :func:`maths.mip_chain` (box)."""
+    src = [-1]
+    for k in range(1, len(sizes)):
+        w, h = sizes[k]
+        src.append(next(j for j in range(k - 1, -1, -1)
+                        if j == 0 or (sizes[j][0] % w == 0 and sizes[j][1] % h == 0)))
+    return src
+
+
+class _Nested:
+    """Box filter over whole blocks of ry x rx source texels (the source nests exactly)."""
+
+    def __init__(self, src_size: tuple[int, int], size: tuple[int, int]) -> None:
+        self.rx, self.ry = src_size[0] // size[0], src_size[1] // size[1]
+        self.pending: dict[str, np.ndarray] | None = None
+        self.out_row = 0
+
+    def push(self, rows: dict[str, np.ndarray]) -> tuple[int, dict[str, np.ndarray]] | None:
+        if self.pending is not None:
+            rows = {r: np.concatenate([self.pending[r], a], axis=1) for r, a in rows.items()}
+            self.pending = None
+        n = next(iter(rows.values())).shape[1]
+        m = n // self.ry
+        if n > m * self.ry:
+            self.pending = {r: a[:, m * self.ry:].copy() for r, a in rows.items()}
+        if m == 0:
+            return None
+        out = {r: self._reduce(a[:, :m * self.ry]) for r, a in rows.items()}
+        r0, self.out_row = self.out_row, self.out_row + m
+        return r0, out
+
+    def _reduce(self, a: np.ndarray) -> np.ndarray:
+        if (self.rx, self.ry) == (2, 2):  # the order of maths.downsample's fast path
+            out = np.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], dtype=np.float64)
+            out += a[:, 1::2, 0::2]
+            out += a[:, 1::2, 1::2]
+            out *= 0.25
+            return out
+        m, w = a.shape[1] // self.ry, a.shape[2] // self.rx
+        out = a.reshape(a.shape[0], m, self.ry, w, self.rx).sum(axis=(2, 4), dtype=np.float64)
+        out *= 1.0 / (self.rx * self.ry)
+        return out
+
+
+class _Taps:
+    """Exact-area box filter across a non-integer ratio (from level 0), rows arriving in order."""
+
+    def __init__(self, src_size: tuple[int, int], size: tuple[int, int], edge: str) -> None:
+        self.cols = maths._taps(src_size[0], size[0], "box", edge)
+        rows = maths._taps(src_size[1], size[1], "box", edge)
+        live = rows.weight > 0
+        self.rows = rows
+        self.last = np.where(live, rows.index, -1).max(axis=1)
+        self.first = np.where(live, rows.index, src_size[1]).min(axis=1)
+        self.buf: dict[str, np.ndarray] | None = None
+        self.buf0 = 0          # source row index of buf[0]
+        self.received = 0
+        self.out_row = 0
+
+    def _cols(self, a: np.ndarray) -> np.ndarray:
+        out = None
+        for k in range(self.cols.index.shape[1]):
+            w = self.cols.weight[:, k]
+            if not np.any(w):
+                continue
+            term = np.take(a, self.cols.index[:, k], axis=2) * w
+            out = term if out is None else out + term
+        return out
+
+    def push(self, rows: dict[str, np.ndarray]) -> tuple[int, dict[str, np.ndarray]] | None:
+        cols = {r: self._cols(a) for r, a in rows.items()}
+        self.received += next(iter(cols.values())).shape[1]
+        self.buf = cols if self.buf is None else {r: np.concatenate([self.buf[r], a], axis=1)
+                                                  for r, a in cols.items()}
+        j0 = self.out_row
+        j1 = int(np.searchsorted(self.last, self.received - 1, side="right"))
+        if j1 <= j0:
+            return None
+        J = np.arange(j0, j1)
+        out = {}
+        for r, buf in self.buf.items():
+            acc = None
+            for k in range(self.rows.index.shape[1]):
+                w = self.rows.weight[J, k]
+                if not np.any(w):
+                    continue
+                term = buf[:, self.rows.index[J, k] - self.buf0] * w[:, None]
+                acc = term if acc is None else acc + term
+            out[r] = acc
+        self.out_row = j1
+        keep = int(self.first[j1]) if j1 < len(self.first) else self.received
+        drop = keep - self.buf0
+        self.buf = {r: a[:, drop:].copy() for r, a in self.buf.items()}
+        self.buf0 = keep
+        return j0, out
+
+
+# --------------------------------------------------------------------------
+# Sinks: quantize, measure, write
+# --------------------------------------------------------------------------
+
+@dataclass
+class Target:
+    """One encoded texture of the pair: ``encoding`` of ``role``, written to ``writer`` (or only measured).
+
+    ``writer``: has ``write_rows(level, r0, stored_rows)``; None to measure the
+    error only (the --shininess table of encodings that are not written).
+    """
+    encoding: Encoding
+    role: str
+    writer: object | None = None
+    scale: np.ndarray = field(default=None)
+    offset: np.ndarray = field(default=None)
+    error: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+
+CHUNK_TEXELS = 1 << 17  # quantize in cache-sized pieces
+
+
+class _Quantizer:
+    """Turns internal rows of one role into one encoding's stored texels, measuring the error."""
+
+    def __init__(self, target: Target, sign: np.ndarray, base: np.ndarray) -> None:
+        enc = target.encoding
+        self.target, self.enc = target, enc
+        if enc.is_float:
+            self.a, self.c = sign, base
+        else:
+            self.a = sign * enc.levels / target.scale
+            self.c = (base - target.offset) * enc.levels / target.scale
+            self.lo = 0.0 if enc.name == "unorm16" else -float(enc.levels)
+        self.dtype = np.dtype(enc.dtype)
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        """Stored texels (n, w, 4) of internal planes ``rows`` (4, n, w); updates the target's
+        largest error (in stored units).  Half overflow is ruled out beforehand (:func:`plan`)."""
+        n, w = rows.shape[1:]
+        out = np.empty((n, w, 4), self.dtype)
+        step = max(1, CHUNK_TEXELS // max(1, w))
+        a, c = self.a.astype(rows.dtype), self.c.astype(rows.dtype)
+        err = self.target.error
+        x_buf = np.empty((min(step, n), w), rows.dtype)
+        d_buf = np.empty((min(step, n), w), rows.dtype)
+        for r in range(0, n, step):
+            m = min(step, n - r)
+            x, d = x_buf[:m], d_buf[:m]
+            for k in range(4):
+                src = rows[k, r:r + m]
+                if a[k] == 1 and c[k] == 0:
+                    x = src
+                else:
+                    x = np.multiply(src, a[k], out=x_buf[:m])
+                    x += c[k]
+                if self.enc.is_float:
+                    q = x.astype(self.dtype)
+                    out[r:r + m, :, k] = q
+                    d[...] = q
+                else:
+                    np.clip(x, self.lo, self.enc.levels, out=d)
+                    np.rint(d, out=d)
+                    out[r:r + m, :, k] = d
+                d -= x
+                err[k] = max(err[k], float(d.max()), -float(d.min()))
+        return out
+
+
+class _Collect:
+    """Test sink: keeps every level's float64 values (base + sign * internal)."""
+
+    def __init__(self, sizes, sign, base) -> None:
+        self.levels = [np.zeros((h, w, 4)) for w, h in sizes]
+        self.sign, self.base = sign, base
+
+    def __call__(self, level: int, r0: int, rows: np.ndarray) -> None:
+        self.levels[level][r0:r0 + rows.shape[1]] = np.moveaxis(rows, 0, -1) * self.sign + self.base
+
+
+# --------------------------------------------------------------------------
+# The pipeline
+# --------------------------------------------------------------------------
+
+@dataclass
+class Stats:
+    """What the statistics pass found: per role (4,) extremes of the internal and stored values."""
+    texels: int
+    clamped: int
+    invalid: int
+    lo: dict[str, np.ndarray] | None
+    hi: dict[str, np.ndarray] | None
+    dtype: np.dtype
+
+    @property
+    def complete(self) -> bool:
+        """False until the write pass has gathered them (a half-only bake has no statistics pass)."""
+        return self.lo is not None
+
+    def value_range(self, role: str, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the stored values base + sign * internal, each (4,)."""
+        a = base + SIGNS[role] * self.lo[role]
+        b = base + SIGNS[role] * self.hi[role]
+        return np.minimum(a, b), np.maximum(a, b)
+
+    def max_internal(self, role: str) -> np.ndarray:
+        return np.maximum(np.abs(self.lo[role]), np.abs(self.hi[role]))
+
+    @property
+    def b_max(self) -> float:
+        """Largest |B.x|, |B.y| (the mean slope never exceeds level 0's)."""
+        return float(self.max_internal("lean2")[:2].max())
+
+
+def _bands(height: int, width: int):
+    step = band_rows(width)
+    return [(r0, min(height, r0 + step)) for r0 in range(0, height, step)]
+
+
+class ImageBands:
+    """Level-0 slopes of a decoded image, band by band: ``bands(r0, r1)`` -> (planes (2, n, W), clamped, invalid)."""
+
+    def __init__(self, img: inputs.SourceImage, kind: str, options) -> None:
+        self.img, self.kind, self.options = img, kind, options
+        self.shape = img.shape[:2]
+
+    def __call__(self, r0: int, r1: int):
+        o = self.options
+        return inputs.band_slopes(self.img, self.kind, r0, r1, height_scale=o.height_scale,
+                                  normal_y=o.normal_y, edge=o.edge, slope_filter=o.slope_filter,
+                                  input_normal_y=o.input_normal_y)
+
+
+class SlopeBands:
+    """Level-0 slopes already in memory, (H, W, 2) float64 (tools and tests), band by band."""
+
+    def __init__(self, b: np.ndarray) -> None:
+        self.b = b
+        self.shape = b.shape[:2]
+
+    def __call__(self, r0: int, r1: int):
+        return np.moveaxis(self.b[r0:r1], -1, 0).copy(), 0, 0
+
+
+def statistics(bands, options, dtype=np.float32) -> Stats:
+    """The statistics pass over ``bands`` (:class:`ImageBands`), two bands at a time on two threads."""
+    h, w = bands.shape
+
+    def one(band):
+        b, clamped, invalid = bands(*band)
+        vals = band_values(b, dtype)
+        del b
+        return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
+                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()})
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        parts = list(pool.map(one, _bands(h, w)))
+    lo = {r: np.min([p[2][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
+    hi = {r: np.max([p[3][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
+    return Stats(h * w, sum(p[0] for p in parts), sum(p[1] for p in parts), lo, hi, np.dtype(dtype))
+
+
+def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, base,
+                   dtype=None) -> np.ndarray:
+    """Proven bound (4,) on |stored value computed here - the float64 pipeline's value|, before
+    rounding to ``encoding``, plus the rounding-decision arithmetic, in value units.
+
+    eps * (LEVEL0_ULPS * max|internal|) + REDUCER_ERROR * max|internal| + the quantizer's
+    arithmetic: 1.5 eps * (2 max|internal| + |base - offset| + scale) for the integer
+    encodings (first order 1 eps; 0.5 covers the higher orders with room), eps * max|value|
+    for the float ones.  See docs/numerics.md.
+    """
+    dtype = np.dtype(stats.dtype if dtype is None else dtype)
+    eps = EPS[dtype]
+    m = stats.max_internal(role)
+    values = eps * LEVEL0_ULPS[role] * m + REDUCER_ERROR * m
+    if encoding.is_float:
+        lo, hi = stats.value_range(role, base)
+        return values + eps * np.maximum(np.abs(lo), np.abs(hi))
+    return values + 1.5 * eps * (2 * m + np.abs(base - offset) + np.abs(scale))
+
+
+def quantization_step(encoding: Encoding, scale, max_value) -> np.ndarray:
+    """The step (4,) of ``encoding`` per channel: scale / levels, or for floats one ulp at max|value|."""
+    if encoding.name == "half":
+        return 2.0 ** -10 * max_value
+    if encoding.name == "float":
+        return 2.0 ** -23 * max_value
+    return scale / encoding.levels
+
+
+def float32_is_enough(stats: Stats, encodings, options) -> bool:
+    """True when the float32 pipeline's proven error is <= 1/8 of every step of every encoding."""
+    base = bases(options)
+    for enc in encodings:
+        for role in LEAN_LAYOUT:
+            lo, hi = stats.value_range(role, base[role])
+            scale, offset = enc.range_for(lo, hi)
+            err = pipeline_error(stats, role, enc, scale, offset, base[role], np.float32)
+            step = quantization_step(enc, scale, np.maximum(np.abs(lo), np.abs(hi)))
+            if np.any(err > step / 8):
+                return False
+    return True
+
+
+@dataclass
+class PairResult:
+    """A banded LEAN pair: the statistics and (encoding name, role) -> EncodedTexture (no texels kept)."""
+    stats: Stats
+    coded: dict[tuple[str, str], EncodedTexture]
+    levels: int
+
+
+def check_range(stats: Stats, encodings, options) -> None:
+    """Fail (BadInput) before anything is written when a value overflows a half encoding."""
+    if not any(e.name == "half" for e in encodings):
+        return
+    base = bases(options)
+    for role in LEAN_LAYOUT:
+        lo, hi = stats.value_range(role, base[role])
+        top = float(np.maximum(np.abs(lo), np.abs(hi)).max())
+        if top >= HALF_MAX + 16:  # 65504 + half an ulp (32) rounds to inf
+            raise BadInput(f"a value of {top:.6g} exceeds the half-float range (±{HALF_MAX:g})")
+
+
+def plan(bands, options, encodings) -> Stats:
+    """The statistics pass in the working type the encodings need (float32 unless that is not enough).
+
+    Fails (BadInput) when a value cannot be stored in a half encoding asked for.
+    Half encodings need no ranges, and float32 is always enough for them (its
+    proven error is below 2^-13 of max|value|, docs/numerics.md), so a
+    half-only bake skips the pass: :func:`run` gathers the statistics as it goes.
+    """
+    if all(e.name == "half" for e in encodings):
+        h, w = bands.shape
+        return Stats(h * w, 0, 0, None, None, np.dtype(np.float32))
+    stats = statistics(bands, options, np.float32)
+    check_range(stats, encodings, options)
+    if not float32_is_enough(stats, encodings, options):
+        stats = statistics(bands, options, np.float64)
+    return stats
+
+
+def measure(bands, options, stats: Stats, encodings, done: dict | None = None) -> dict:
+    """(encoding name, role) -> EncodedTexture of every encoding in ``encodings`` not in ``done``,
+    each measured in the working type a bake writing it would use (no texels kept).
+
+    ``stats``: a statistics pass of ``bands`` (either type).  Used for the
+    max-safe-shininess table of encodings a bake does not write.
+    """
+    done = dict(done or {})
+    todo = [e for e in dict.fromkeys(encodings) if (e.name, "lean1") not in done]
+    by_type: dict[np.dtype, list] = {}
+    for e in todo:
+        dt = np.dtype(np.float32 if float32_is_enough(stats, [e], options) else np.float64)
+        by_type.setdefault(dt, []).append(e)
+    for dt, encs in by_type.items():
+        st = stats if stats.dtype == dt else statistics(bands, options, dt)
+        targets = [Target(e, role) for e in encs for role in LEAN_LAYOUT]
+        done.update(run(bands, options, st, targets).coded)
+    return done
+
+
+def run(bands, options, stats: Stats, targets: list[Target],
+        collect: bool = False, progress=None) -> PairResult | tuple[PairResult, dict]:
+    """The write pass: every target's texels, band by band.
+
+    ``targets`` with a writer get their stored rows; all get their error
+    measured.  Scales and offsets come from ``stats``.  With ``collect`` the
+    float64 values of every level are returned too (tests only: it keeps
+    the whole chain).
+    """
+    h, w = bands.shape
+    sizes = maths.level_sizes(w, h)
+    src = _sources(sizes)
+    reducers = {k: (_Nested(sizes[src[k]], sizes[k])
+                    if sizes[src[k]][0] % sizes[k][0] == 0 and sizes[src[k]][1] % sizes[k][1] == 0
+                    else _Taps(sizes[src[k]], sizes[k], options.edge)) for k in range(1, len(sizes))}
+    children = {k: [c for c in range(1, len(sizes)) if src[c] == k] for k in range(len(sizes))}
+    base = bases(options)
+    gather = not stats.complete
+    if gather:
+        if any(not t.encoding.is_float for t in targets):
+            raise ValueError("integer encodings need a statistics pass (plan) first")
+        stats.lo = {r: np.full(4, np.inf) for r in LEAN_LAYOUT}
+        stats.hi = {r: np.full(4, -np.inf) for r in LEAN_LAYOUT}
+    for t in targets:
+        t.scale, t.offset = t.encoding.range_for(np.zeros(4), np.zeros(4)) if gather else \
+            t.encoding.range_for(*stats.value_range(t.role, base[t.role]))
+        t.error = np.zeros(4)
+    quant = [(_Quantizer(t, SIGNS[t.role], base[t.role]), t) for t in targets]
+    collectors = {r: _Collect(sizes, SIGNS[r], base[r]) for r in LEAN_LAYOUT} if collect else None
+
+    def sink_job(qt, items):
+        q, t = qt
+        for level, r0, rows in items:
+            stored = q(rows[t.role])
+            if t.writer is not None:
+                t.writer.write_rows(level, r0, stored)
+
+    band_list = _bands(h, w)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending = []
+        for i, (r0, r1) in enumerate(band_list):
+            b, clamped, invalid = bands(r0, r1)
+            rows0 = band_values(b, stats.dtype)
+            del b
+            if gather:
+                stats.clamped += clamped
+                stats.invalid += invalid
+                for r, v in rows0.items():
+                    flat = v.reshape(4, -1)
+                    np.minimum(stats.lo[r], flat.min(axis=1), out=stats.lo[r])
+                    np.maximum(stats.hi[r], flat.max(axis=1), out=stats.hi[r])
+            items: list[tuple[int, int, dict]] = []
+
+            def emit(level, row, rows):
+                items.append((level, row, rows))
+                for c in children[level]:
+                    out = reducers[c].push(rows)
+                    if out is not None:
+                        emit(c, *out)
+
+            emit(0, r0, rows0)
+            for f in pending:
+                f.result()
+            pending = [pool.submit(sink_job, qt, items) for qt in quant]
+            if collectors:
+                for level, row, rows in items:
+                    for r, c in collectors.items():
+                        c(level, row, rows[r])
+            every = max(1, len(band_list) // 8)
+            if progress is not None and len(band_list) > 1 and (i + 1) % every == 0:
+                progress(f"band {i + 1}/{len(band_list)}")
+        for f in pending:
+            f.result()
+    if gather:
+        check_range(stats, [t.encoding for t in targets], options)
+        if not float32_is_enough(stats, [t.encoding for t in targets], options):  # proven impossible
+            raise AssertionError("float32 pipeline not precise enough for half; see docs/numerics.md")
+    coded = {}
+    for q, t in quant:
+        lo, hi = stats.value_range(t.role, base[t.role])
+        max_abs = np.maximum(np.abs(lo), np.abs(hi))
+        extra = pipeline_error(stats, t.role, t.encoding, t.scale, t.offset, base[t.role])
+        unit = 1.0 if t.encoding.is_float else t.scale / t.encoding.levels
+        error = t.error * unit + extra
+        bound = t.encoding.error_bound(max_abs, t.scale, t.offset) + extra
+        coded[(t.encoding.name, t.role)] = EncodedTexture(t.encoding, [], [], t.scale, t.offset,
+                                                         np.asarray(bound, float), error)
+    result = PairResult(stats, coded, len(sizes))
+    if collect:
+        return result, {r: c.levels for r, c in collectors.items()}
+    return result

@@ -1,0 +1,167 @@
+"""The banded float32 pipeline against the float64 whole-map pipeline, on hostile maps.
+
+At every level and channel the banded values differ from the float64 ones
+(``bake.lean_roles`` of the whole map, the pipeline the bake used before bands)
+by less than 1/8 of the quantization step of the encoding they are written in,
+and by no more than the proven bound (:func:`banded.pipeline_error`) that the
+manifests add to ``max_error``.  End to end, every decoded texel of a hostile
+bake stays within its manifest's ``max_error`` of the independent reference
+(``leanref``).  docs/numerics.md derives the bounds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import write_image
+from leanbake.core import bake as bake_mod
+from leanbake.core import banded, inputs
+from leanbake.core.bake import BakeOptions
+from leanbake.core.encoding import ENCODINGS, channel_extremes
+from leanref import IDX, decode_manifest, error_vector, ref_levels, ref_moments, ref_slopes
+
+LAYOUT = banded.LEAN_LAYOUT
+#: Encodings a LEAN pair is written in, checked one at a time (the float one always runs in float64).
+ENCODING_NAMES = ("unorm16", "snorm16", "half", "float")
+
+
+def checker(w, h, block):
+    """0 / 65535 checkerboard of ``block``-texel squares, uint16 (H, W)."""
+    r, c = np.mgrid[0:h, 0:w]
+    return (((r // block + c // block) % 2) * 65535).astype(np.uint16)
+
+
+def spikes(w, h, rng):
+    a = np.zeros((h, w), np.uint16)
+    a[rng.integers(0, h, 6), rng.integers(0, w, 6)] = 65535
+    return a
+
+
+def extremes(w, h, rng):
+    """16-bit extremes: 0, 1, 65534, 65535 and noise."""
+    a = rng.choice(np.array([0, 1, 65534, 65535], np.uint16), (h, w))
+    a[rng.random((h, w)) < 0.3] = rng.integers(0, 65536, int(np.count_nonzero(rng.random((h, w)) < 0.3)))[:1]
+    return a
+
+
+def gentle(w, h):
+    """A nearly flat map: N.z within 1e-4 of 1, where float32 N.z would lose the range."""
+    r, c = np.mgrid[0:h, 0:w]
+    x = 0.5 + 0.002 * np.sin(2 * np.pi * c / max(w, 2)) * np.cos(2 * np.pi * r / max(h, 2))
+    return np.rint(x * 65535).astype(np.uint16)
+
+
+rng0 = np.random.default_rng(11)
+MAPS = {
+    "checker1-scale500": (checker(32, 32, 1), 500.0),
+    "checker2-scale500": (checker(32, 32, 2), 500.0),
+    "checker3-odd-scale500": (checker(37, 23, 3), 500.0),
+    "spikes-scale500": (spikes(40, 24, rng0), 500.0),
+    "extremes-scale1": (extremes(33, 31, rng0), 1.0),
+    "extremes-scale500": (extremes(16, 16, rng0), 500.0),
+    "1xN": (rng0.integers(0, 65536, (53, 1)).astype(np.uint16), 40.0),
+    "Nx1": (rng0.integers(0, 65536, (1, 37)).astype(np.uint16), 40.0),
+    "odd-15x15": (rng0.integers(0, 65536, (15, 15)).astype(np.uint16), 8.0),
+    "gentle": (gentle(64, 48), 1.0),
+}
+OPTIONS = {
+    "wrap-central": {},
+    "clamp-sobel": {"edge": "clamp", "slope_filter": "sobel"},
+    "dx-roughness": {"normal_y": "dx", "bake_roughness": 2000.0},
+}
+
+
+def reference(img, kind, options):
+    """The float64 whole-map pipeline: role -> levels (h, w, 4)."""
+    slopes = inputs.source_slopes(img, kind, height_scale=options.height_scale, normal_y=options.normal_y,
+                                  edge=options.edge, slope_filter=options.slope_filter)
+    return bake_mod.lean_roles(slopes.b, options)
+
+
+def banded_levels(img, kind, options, encoding):
+    """The banded pipeline's values of every level, in the working type it picks for ``encoding``."""
+    bands = banded.ImageBands(img, kind, options)
+    stats = banded.plan(bands, options, [encoding])
+    _, levels = banded.run(bands, options, stats, [], collect=True)
+    return stats, levels
+
+
+@pytest.mark.parametrize("opt_name", OPTIONS)
+@pytest.mark.parametrize("map_name", MAPS)
+def test_banded_values_within_an_eighth_of_a_step_of_float64(tmp_path, map_name, opt_name):
+    pixels, scale = MAPS[map_name]
+    img = inputs.read_image(write_image(tmp_path / "h.png", pixels))
+    options = BakeOptions(height_scale=scale, max_clamped=1.0, **OPTIONS[opt_name])
+    ref = reference(img, "height", options)
+    base = banded.bases(options)
+    for name in ENCODING_NAMES:
+        enc = ENCODINGS[name]
+        stats, got = banded_levels(img, "height", options, enc)
+        if name == "float":
+            assert stats.dtype == np.float64
+        for role in LAYOUT:
+            lo, hi = channel_extremes(ref[role])
+            scale_, offset = enc.range_for(lo, hi)
+            step = banded.quantization_step(enc, scale_, np.maximum(np.abs(lo), np.abs(hi)))
+            proven = banded.pipeline_error(stats, role, enc, scale_, offset, base[role])
+            assert len(got[role]) == len(ref[role])
+            for k, (g, r) in enumerate(zip(got[role], ref[role])):
+                diff = np.abs(g - r).reshape(-1, 4).max(axis=0)
+                where = f"{map_name} {opt_name} {name} {role} level {k}"
+                assert np.all(diff <= step / 8), f"{where}: {diff} vs step/8 {step / 8}"
+                # float64 slack: the reference's own rounding (sums of up to 4^15 terms)
+                assert np.all(diff <= proven + 1e-13 * np.maximum(np.abs(lo), np.abs(hi))), \
+                    f"{where}: {diff} above the proven bound {proven}"
+
+
+def test_gentle_map_keeps_float32_through_the_complement_of_nz(tmp_path):
+    """N.z in [1 - 1e-4, 1] still runs in float32 for unorm16 (carried as 1 - N.z)."""
+    img = inputs.read_image(write_image(tmp_path / "g.png", gentle(64, 48)))
+    stats = banded.plan(banded.ImageBands(img, "height", BakeOptions()), BakeOptions(),
+                        [ENCODINGS["unorm16"], ENCODINGS["half"]])
+    assert stats.dtype == np.float32
+    assert stats.value_range("lean1", banded.bases(BakeOptions())["lean1"])[0][2] > 1 - 1e-4
+
+
+def test_tilted_normals_need_float64(tmp_path, rng):
+    """Normals tilted to b.x = 0.5 with ripples of 1e-4: B.x spans a range 10^4 times smaller than
+    its size, float32 cannot hold it to 1/8 of a unorm16 step, and the pipeline proves that and
+    runs in float64 (which then matches the float64 pipeline to 1/8 step as well)."""
+    bx = 0.5 + 1e-4 * rng.random((24, 20))
+    n = np.stack([bx, np.zeros_like(bx), np.ones_like(bx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    img = inputs.read_image(write_image(tmp_path / "n.exr", n.astype(np.float32)))
+    options = BakeOptions(kind="normal")
+    enc = ENCODINGS["unorm16"]
+    stats, got = banded_levels(img, "normal", options, enc)
+    assert stats.dtype == np.float64
+    slopes = inputs.source_slopes(img, "normal")
+    ref = bake_mod.lean_roles(slopes.b, options)
+    for role in LAYOUT:
+        lo, hi = channel_extremes(ref[role])
+        step = banded.quantization_step(enc, enc.range_for(lo, hi)[0], None)
+        for g, r in zip(got[role], ref[role]):
+            assert np.all(np.abs(g - r).reshape(-1, 4).max(axis=0) <= step / 8)
+
+
+@pytest.mark.parametrize("fmt", [{"exr_type": "half", "dds_format": "unorm16"},
+                                 {"exr_type": "float", "dds_format": "snorm16"}],
+                         ids=lambda f: f"{f['exr_type']}-{f['dds_format']}")
+@pytest.mark.parametrize("map_name", ["checker3-odd-scale500", "extremes-scale500", "1xN", "gentle"])
+def test_hostile_bakes_decode_within_max_error(tmp_path, map_name, fmt):
+    """Every decoded texel of every level within the manifest's max_error of the independent reference."""
+    pixels, scale = MAPS[map_name]
+    path = write_image(tmp_path / "h.png", pixels)
+    out = tmp_path / "out"
+    bake_mod.bake(path, out, BakeOptions(height_scale=scale, max_clamped=1.0, edge="clamp", **fmt), name="h")
+    b, _ = np.asarray(ref_slopes(pixels / 65535.0, scale, "clamp")), None
+    length = np.hypot(b[..., 0], b[..., 1])
+    over = length > bake_mod.maths.MAX_SLOPE
+    b[over] *= (bake_mod.maths.MAX_SLOPE / length[over])[:, None]
+    expected = ref_levels(ref_moments(b))
+    for container, d in decode_manifest(out / "h.lean.json").items():
+        bound = error_vector(d["error"]) * (1 + 1e-9) + 1e-12
+        for k, (lv, e) in enumerate(zip(d["levels"], expected)):
+            excess = (np.abs(lv - e) - bound).reshape(-1, 8).max(axis=0)
+            assert np.all(excess <= 0), f"{container} level {k}: {dict(zip(IDX, excess))}"
