@@ -19,6 +19,7 @@ from leanbake.core import bake as bake_mod
 from leanbake.core import banded, inputs
 from leanbake.core.bake import BakeOptions
 from leanbake.core.encoding import ENCODINGS, channel_extremes
+from leanbake.errors import BadInput
 from leanref import IDX, decode_manifest, error_vector, ref_levels, ref_moments, ref_slopes
 
 LAYOUT = banded.LEAN_LAYOUT
@@ -165,3 +166,28 @@ def test_hostile_bakes_decode_within_max_error(tmp_path, map_name, fmt):
         for k, (lv, e) in enumerate(zip(d["levels"], expected)):
             excess = (np.abs(lv - e) - bound).reshape(-1, 8).max(axis=0)
             assert np.all(excess <= 0), f"{container} level {k}: {dict(zip(IDX, excess))}"
+
+
+def test_refusal_uses_the_banded_memory_model(tmp_path, monkeypatch):
+    """A box bake is refused only when the banded pipeline's own need (the map, the EXR levels
+    kept, a few bands) exceeds the memory available, in one line before any pixel is read;
+    the in-memory float64 estimate (the tent filter) is far larger."""
+    path = write_image(tmp_path / "big.png", np.zeros((64, 32), np.uint16))
+    banded_need = bake_mod.memory_need(BakeOptions())(32, 64, 1, 2)
+    assert banded_need == banded.memory_need(32, 64, 1, 2, exr_itemsize=2)
+    monkeypatch.setattr(inputs, "available_memory", lambda: banded_need - 1)
+    with pytest.raises(BadInput,
+                       match=r"big\.png: a 32x64 bake needs about .* GiB of memory; .* available"):
+        bake_mod.bake(path, tmp_path / "out", BakeOptions())
+    monkeypatch.setattr(inputs, "available_memory", lambda: banded_need)
+    bake_mod.bake(path, tmp_path / "out", BakeOptions())
+    assert (tmp_path / "out" / "big.lean.json").is_file()
+
+
+def test_memory_model_of_a_16k_bake_fits_4_gib():
+    """The estimate the refusal uses for 16384^2 (16-bit height, EXR half + DDS): under 4 GiB,
+    dominated by the map (0.5 GiB) and the EXR levels 1.. kept for two textures (1.33 GiB);
+    docs/benchmarks.md gives the measured peak next to it."""
+    need = bake_mod.memory_need(BakeOptions())(16384, 16384, 1, 2)
+    assert need < 4 * 2**30
+    assert need < 16384 * 16384 * inputs.BAKE_BYTES_PER_TEXEL / 10

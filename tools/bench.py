@@ -47,12 +47,15 @@ HEIGHT_SCALE = 64
 def make_height_map(path: Path, size: int = SIZE, seed: int = 7) -> Path:
     """A deterministic tiling 16-bit height map: a seeded sum of 24 periodic waves, min-max scaled.
 
-    The same waves at every size (frequencies in cycles per map).  Made in bands of
-    rows (one pass for the extremes, one to write), so a 16384^2 map needs no more
-    than a few hundred MB; the pixels are those of the whole-array formula.
+    Up to 4096^2 the same waves at every size (frequencies in cycles per map), made in
+    bands of rows (one pass for the extremes, one to write); the pixels are those of
+    the whole-array formula.  Larger maps tile the 4096^2 one (it is periodic), band
+    by band, so a 16384^2 map takes seconds and a few hundred MB to make.
     """
     if path.exists():
         return path
+    if size > SIZE and size % SIZE == 0:
+        return _tile_map(path, make_height_map(path.with_name(f"bench_height_{SIZE}.png"), SIZE), size)
     rng = np.random.default_rng(seed)
     waves = []
     for _ in range(24):
@@ -88,10 +91,29 @@ def make_height_map(path: Path, size: int = SIZE, seed: int = 7) -> Path:
     return path
 
 
-def run_timed(cmd: list[str]) -> tuple[float, int]:
-    """Run ``cmd``; return (wall seconds, peak RSS in bytes) of that process alone."""
+def _tile_map(path: Path, tile_path: Path, size: int) -> Path:
+    inp = oiio.ImageInput.open(str(tile_path))
+    tile = np.asarray(inp.read_image(0, 0, 0, 1, oiio.UINT16))
+    inp.close()
+    reps = size // tile.shape[1]
+    tmp = path.with_suffix(".tmp.png")
+    out = oiio.ImageOutput.create(str(tmp))
+    spec = oiio.ImageSpec(size, size, 1, oiio.UINT16)
+    spec.attribute("png:compressionLevel", 1)
+    out.open(str(tmp), spec)
+    step = max(1, (1 << 20) // size)  # OpenImageIO 3.0 crashes on much larger PNG scanline writes
+    for r0 in range(0, size, step):
+        rows = np.arange(r0, min(size, r0 + step)) % tile.shape[0]
+        out.write_scanlines(r0, r0 + rows.size, 0, np.ascontiguousarray(np.tile(tile[rows], (1, reps, 1))))
+    out.close()
+    tmp.rename(path)
+    return path
+
+
+def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int]:
+    """Run ``cmd`` (in ``cwd``); return (wall seconds, peak RSS in bytes) of that process alone."""
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -131,12 +153,13 @@ def load() -> str:
     return f"load average {one:.2f}, {five:.2f}, {fifteen:.2f} on {os.cpu_count()} cores"
 
 
-def alternate(commands: dict[str, list[str]], rounds: int, label: str) -> dict[str, list[tuple[float, int]]]:
+def alternate(commands: dict[str, list[str]], rounds: int, label: str,
+              cwd: dict[str, str] | None = None) -> dict[str, list[tuple[float, int]]]:
     """Run every command once per round, in turn, ``rounds`` times; print each run."""
     runs: dict[str, list[tuple[float, int]]] = {k: [] for k in commands}
     for r in range(rounds):
         for name, cmd in commands.items():
-            wall, peak = run_timed(cmd)
+            wall, peak = run_timed(cmd, (cwd or {}).get(name))
             runs[name].append((wall, peak))
             print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB",
                   flush=True)
@@ -153,16 +176,23 @@ def row(name: str, runs: list[tuple[float, int]]) -> str:
             f"{max(p for _, p in runs) / 2**20:13.0f}")
 
 
-def bench_bake(workdir: Path, rounds: int) -> dict[str, list[tuple[float, int]]]:
-    """The 4096^2 comparison: full bake, maketx, EXR-only bake, alternating."""
-    src = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
+def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[str, list[tuple[float, int]]]:
+    """The 4096^2 comparison: full bake, maketx, EXR-only bake, alternating.
+
+    ``baseline``: a directory holding another leanbake checkout (its ``leanbake``
+    package is imported from there), run in the same alternation as ``before``.
+    """
+    src = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE).resolve()
+    workdir = workdir.resolve()
     commands = {
         "leanbake exr+dds": leanbake_cmd(src, workdir / "leanbake"),
         "maketx": maketx_cmd(src, workdir / "maketx_bumpslopes.exr"),
         "leanbake exr only": leanbake_cmd(src, workdir / "leanbake_exr", "exr"),
     }
+    if baseline:
+        commands["before exr+dds"] = leanbake_cmd(src, workdir / "leanbake_before")
     print(f"bake of a {SIZE}x{SIZE} 16-bit height map, {rounds} alternating rounds; {load()}", flush=True)
-    runs = alternate(commands, rounds, f"{SIZE}^2")
+    runs = alternate(commands, rounds, f"{SIZE}^2", {"before exr+dds": baseline} if baseline else None)
     print()
     print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s}")
     for k in commands:
@@ -170,6 +200,9 @@ def bench_bake(workdir: Path, rounds: int) -> dict[str, list[tuple[float, int]]]
     m = med(runs["maketx"])
     print(f"  ratio leanbake exr+dds / maketx: {med(runs['leanbake exr+dds']) / m:.2f}")
     print(f"  ratio leanbake exr only / maketx: {med(runs['leanbake exr only']) / m:.2f}")
+    if baseline:
+        print(f"  ratio before exr+dds / maketx: {med(runs['before exr+dds']) / m:.2f} "
+              f"(the checkout in {baseline})")
     per_round = [a[0] / b[0] for a, b in zip(runs["leanbake exr+dds"], runs["maketx"])]
     print(f"  per-round ratio exr+dds / maketx: median {statistics.median(per_round):.2f}, "
           f"{min(per_round):.2f}-{max(per_round):.2f}")
@@ -353,13 +386,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="sizes of the per-megatexel table")
     parser.add_argument("--workdir", default="bench_out", help="where inputs and outputs go")
     parser.add_argument("--no-report", action="store_true", help="skip the shader and report timings")
+    parser.add_argument("--baseline", metavar="DIR",
+                        help="another leanbake checkout to run alongside at 4096^2 (before/after)")
     args = parser.parse_args(argv)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     print(f"machine: {machine()}")
     print(f"start: {time.strftime('%Y-%m-%d %H:%M:%S')}, {load()}", flush=True)
     rounds = max(3, args.rounds)
-    known = bench_bake(workdir, rounds)
+    known = bench_bake(workdir, rounds, args.baseline)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     if sizes:
         bench_sizes(workdir, rounds, sizes, max(1, args.big_rounds), known)
