@@ -48,7 +48,7 @@ SIGNS = {"lean1": np.array([1.0, 1.0, -1.0, 1.0]), "lean2": np.ones(4)}
 
 #: Level-0 error of the float32 LEAN values, in units of eps * max|internal|
 #: of the channel (eps = 2^-24 for float32, 2^-53 for float64), from the
-#: float64 slopes.  Derived in docs/numerics.md ("float32 pipeline").
+#: float64 slopes.  Derived in docs/numerics.md ("The float32 bound").
 LEVEL0_ULPS = {"lean1": np.array([8.0, 8.0, 16.0, 4.0]), "lean2": np.array([2.0, 2.0, 4.0, 4.0])}
 #: The float64 reducers' error relative to max|internal|: each level adds at most
 #: 2 * 2^-53 (a 2x2 sum; the taps of a non-integer ratio at most K * 2^-53 with K <= 4),
