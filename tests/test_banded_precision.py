@@ -64,7 +64,7 @@ MAPS = {
     "1xN": (rng0.integers(0, 65536, (53, 1)).astype(np.uint16), 40.0),
     "Nx1": (rng0.integers(0, 65536, (1, 37)).astype(np.uint16), 40.0),
     "odd-15x15": (rng0.integers(0, 65536, (15, 15)).astype(np.uint16), 8.0),
-    "gentle": (gentle(64, 48), 1.0),
+    "gentle": (gentle(32, 24), 1.0),
 }
 OPTIONS = {
     "wrap-central": {},
