@@ -6,12 +6,12 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: bake test bench check stability clean
 
-# One install step for every target (package + test and report extras), so
+# One install step for every target (package + test, report and dask extras), so
 # `make -j` never runs two pip installs into the same venv at once.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,report,gpu]'
+	$(PY) -m pip install --quiet -e '.[test,report,gpu,dask]'
 	# The third-party KTX2 reader the tests cross-check against (npm ktx-parse).
 	if command -v npm >/dev/null; then npm install --silent --no-audit --no-fund --prefix $(VENV)/npm ktx-parse@2.0.0; fi
 	touch $@
@@ -29,6 +29,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) tools/bench.py
+	$(PY) tools/bench_scene.py
 
 # The precision table of docs/numerics.md.
 stability: $(STAMP)

@@ -47,3 +47,12 @@ def test_bad_preset_values(tmp_path):
     p.write_text("[bake\n")
     with pytest.raises(BadInput, match="bad.toml: invalid TOML"):
         presets.resolve(str(p), {})
+
+
+def test_shipped_preset_name_is_not_a_path(tmp_path, monkeypatch):
+    """A folder or file named like a shipped preset in the working directory does not hide it."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "unreal").mkdir()
+    (tmp_path / "godot").write_text("[bake]\nnormal_y = 'dx'\n")
+    assert presets.resolve("unreal", {})[0].normal_y == "dx"
+    assert presets.resolve("godot", {})[0].normal_y == "gl"

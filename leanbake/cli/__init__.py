@@ -22,9 +22,9 @@ from leanbake.cli import layers as cli_layers
 from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
 from leanbake.cli import shaders as cli_shaders
-from leanbake.formats import info as info_mod
+from leanbake.formats import info as info_mod, manifest
 from leanbake import fileio
-from leanbake.cli.util import (bake_options, check_name_option, emit_json, fail, json_option, lock_wait_message,
+from leanbake.cli.util import (bake_options, build_record_option, check_name_option, emit_json, fail, json_option, lock_wait_message,
                                quiet_option, resolve_options, user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
@@ -54,11 +54,12 @@ def main():
 @click.option("--precision-map", type=click.Path(dir_okay=False), metavar="FILE.exr",
               help="Write s_max per texel of level 0 (safe in every written container; +inf: unbounded).")
 @click.option("--precision-map-levels", is_flag=True, help="With --precision-map: every level, as a mip chain.")
+@build_record_option
 @quiet_option
 @json_option
 @user_errors
 def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, precision_map,
-         precision_map_levels, quiet, as_json, **kwargs):
+         precision_map_levels, build_record, quiet, as_json, **kwargs):
     """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
     if precision_mode not in precision.PRECISION_MODES:  # a usage error: exit 2, one line
         fail(f"--precision {precision_mode!r}: expected one of {', '.join(precision.PRECISION_MODES)}",
@@ -77,6 +78,10 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
     if name and len(inputs) > 1:
         raise click.UsageError("--name needs a single input")
     check_name_option("--name", name)
+    if build_record is not None:
+        if len(inputs) > 1:
+            raise click.UsageError("--build-record needs a single input")
+        build_record = manifest.parse_build_record(build_record)
     names = [name or bake_mod.default_name(p) for p in inputs]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
@@ -84,20 +89,20 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
                             "bake them into different directories or use --name")
     progress = Progress(quiet=quiet, total=len(inputs))
     with fileio.output_lock(outdir, on_wait=lock_wait_message):
-        results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks)
+        results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks, build_record)
                    for path, n in zip(inputs, names)]
     progress.finish()
     if as_json:
         emit_json({"ok": True, "results": results})
 
 
-def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks: dict) -> dict:
+def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks: dict, build_record=None) -> dict:
     """Bake one input of ``leanbake bake``; returns its --json record.
 
     ``checks``: the precision keywords of :func:`leanbake.core.bake.bake`
     (``precision_mode``, ``tau``, ``precision_map``, ``precision_map_levels``).
     """
-    doc = bake_mod.bake(path, outdir, options, name=n, progress=progress,
+    doc = bake_mod.bake(path, outdir, options, name=n, progress=progress, build=build_record,
                         shininess=shininess, allow_unsafe=allow_unsafe, **checks)
     progress.advance()
     shading = doc.get("shininess")

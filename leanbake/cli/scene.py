@@ -31,11 +31,21 @@ def _langs(text: str | None):
               help="Also show which outputs in OUTDIR are up to date (and reuse its cached measurements).")
 @click.option("--shaders", metavar="LIST",
               help="Shading languages for every output, replacing the scene's shaders key (see docs/shaders.md).")
+@click.option("--jobs", "as_jobs", is_flag=True,
+              help="Print the job list as JSON: one leanbake bake|mix|combine command per job with its "
+                   "dependencies, for a farm scheduler (outputs under OUTDIR, else the working directory).")
 @json_option
 @user_errors
-def plan(scene, outdir, shaders, as_json):
+def plan(scene, outdir, shaders, as_jobs, as_json):
     """Print the bake plan of SCENE: every output and every left-out output, with reasons."""
     p = plan_mod.make_plan(scene, outdir, _langs(shaders))
+    if as_jobs:
+        from pathlib import Path
+        from leanbake.cli import farm
+        where = None if outdir is None else str(Path(outdir).resolve())
+        emit_json({"ok": True, "scene": p.scene.name, "outdir": where,
+                   "jobs": farm.jobs(p, where, _langs(shaders))})
+        return
     status = None
     if outdir is not None:
         from pathlib import Path
@@ -59,20 +69,26 @@ def plan(scene, outdir, shaders, as_json):
               help="When another leanbake process is writing OUTDIR, fail at once (exit 75) instead of waiting.")
 @click.option("--shaders", metavar="LIST",
               help="Shading languages for every output, replacing the scene's shaders key (see docs/shaders.md).")
+@click.option("--scheduler", metavar="tcp://HOST:PORT|local:N",
+              help="Run the jobs on a Dask cluster: a running scheduler, or a LocalCluster of N processes "
+                   "(needs leanbake[dask]).")
 @quiet_option
 @json_option
 @user_errors
-def build(scene, outdir, jobs, prune, no_wait, shaders, quiet, as_json):
+def build(scene, outdir, jobs, prune, no_wait, shaders, scheduler, quiet, as_json):
     """Build SCENE into OUTDIR incrementally: only outputs whose sources, options or tool changed."""
+    if jobs is not None and scheduler is not None:
+        raise click.UsageError("-j and --scheduler exclude each other (the cluster's workers set the parallelism)")
     progress = Progress(quiet=quiet)
     res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress,
-                          wait=not no_wait, on_wait=lock_wait_message, shaders=_langs(shaders))
+                          wait=not no_wait, on_wait=lock_wait_message, shaders=_langs(shaders),
+                          scheduler=scheduler)
     if not res["built"]:
         progress.message(f"leanbake: nothing to do: all {len(res['up_to_date'])} outputs of scene "
                          f"{res['scene']} in {outdir} are up to date ({res['seconds']:.2f}s)")
     else:
         progress.message(f"leanbake: built {len(res['built'])} outputs, {len(res['up_to_date'])} up to date, "
-                         f"in {res['seconds']:.2f}s with {res['jobs']} jobs")
+                         f"in {res['seconds']:.2f}s " + (f"on {scheduler}" if scheduler else f"with {res['jobs']} jobs"))
     for f in res["prunable"]:
         progress.message(f"leanbake: not in the plan: {f} (remove with --prune)")
     for r in res["refused"]:  # a warning is shown even with --quiet

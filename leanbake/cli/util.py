@@ -119,6 +119,9 @@ def check_name_option(option: str, value: str | None) -> None:
 
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress on stderr.")
+build_record_option = click.option(
+    "--build-record", metavar="key=SHA256,scene=S,material=M,target=T",
+    help="Store this build record in the manifest, as a scene build does (`leanbake plan --jobs` writes it).")
 json_option = click.option("--json", "as_json", is_flag=True, help="Machine-readable result on stdout.")
 
 
@@ -154,6 +157,23 @@ def bake_options(fn):
                           help=option_help(name))(fn)
     return click.option("--preset", help=f"Preset name ({', '.join(presets.available())}) "
                                          "or a .toml path [default].")(fn)
+
+
+def options_argv(options: BakeOptions) -> list[str]:
+    """Flags that make :func:`resolve_options` (with the default preset) give exactly ``options``.
+
+    Fields that are None (no input Y convention, no baked roughness) are the
+    defaults too, and are left out; floats are written with ``repr``, which
+    reads back to the same double.
+    """
+    argv = []
+    for name in OPTION_FIELDS:
+        v = getattr(options, name)
+        if v is None:
+            continue
+        text = ",".join(v) if isinstance(v, tuple) else repr(v) if isinstance(v, float) else str(v)
+        argv += [option_flag(name), text]
+    return argv
 
 
 def resolve_options(kwargs: dict) -> tuple[BakeOptions, dict]:

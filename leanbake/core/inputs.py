@@ -169,6 +169,12 @@ def in_memory_need(w: int, h: int, c: int, itemsize: int) -> int:
     return w * h * BAKE_BYTES_PER_TEXEL
 
 
+def bake_memory(w: int, h: int) -> int:
+    """Peak bytes one bake of a w x h source may need, for scheduling scene jobs (an upper bound:
+    the in-memory float64 pipeline's)."""
+    return in_memory_need(w, h, 1, 2)
+
+
 def check_memory(path: str, w: int, h: int, need: int | None = None) -> None:
     """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory.
 

@@ -89,6 +89,34 @@ def dumps(doc: dict) -> str:
     return json.dumps(doc, indent=2, allow_nan=False) + "\n"
 
 
+#: The fields of a manifest's ``build`` record, in the order ``--build-record`` writes them.
+BUILD_FIELDS = ("key", "scene", "material", "target")
+
+
+def format_build_record(record: dict) -> str:
+    """``key=HEX,scene=NAME,material=NAME,target=NAME``: a build record with no shell-special characters.
+
+    Scene, material and target names are letters, digits, '_' and '-' (the
+    scene file checks them), so the text needs no quoting on any command line.
+    """
+    return ",".join(f"{k}={record[k]}" for k in BUILD_FIELDS if k in record)
+
+
+def parse_build_record(text: str, where: str = "--build-record") -> dict:
+    """The ``build`` record written as :func:`format_build_record` does, validated against the schema."""
+    doc = {}
+    for item in text.split(","):
+        k, eq, v = item.partition("=")
+        if not eq or k not in BUILD_FIELDS or k in doc:
+            raise BadInput(f"{where} {text!r}: expected key=SHA256[,scene=NAME][,material=NAME][,target=NAME]")
+        doc[k] = v
+    sub = {"$defs": schema()["$defs"], **schema()["properties"]["build"]}
+    error = jsonschema.exceptions.best_match(jsonschema.Draft202012Validator(sub).iter_errors(doc))
+    if error is not None:
+        raise BadInput(f"{where}: not a build record: {error.message}")
+    return doc
+
+
 #: Refuse JSON files (manifests, scene manifests) larger than this, in bytes.
 MAX_JSON_BYTES = 16 << 20
 #: Refuse JSON nested deeper than this (leanbake's own files nest about 6 deep).

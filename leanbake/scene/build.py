@@ -7,6 +7,10 @@
 * **Parallel.** Jobs run in worker processes (``jobs``, default: the number
   of cores); layer and single bakes first, mixtures (which link their layers'
   manifests) after them.  One progress display on stderr counts jobs.
+* **Distributed.** With ``scheduler`` (``tcp://HOST:PORT`` or ``local:N``)
+  the same jobs run as tasks on a Dask cluster instead (see
+  :mod:`leanbake.scene.distributed`), inside the same lock; everything else
+  here is the same.
 * **Scene manifest.** ``OUTDIR/leanbake-scene.json`` indexes every output
   (schema ``leanbake/data/schemas/scene.schema.json``, see :mod:`leanbake.scene.scene_manifest`), and caches the
   approximation errors the planner measured.
@@ -132,7 +136,8 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str
 
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
-          progress: Progress | None = None, wait: bool = True, on_wait=None, shaders=None) -> dict:
+          progress: Progress | None = None, wait: bool = True, on_wait=None, shaders=None,
+          scheduler: str | None = None) -> dict:
     """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds).
 
     Every build, whatever runs its jobs, goes through here: the scene is
@@ -161,18 +166,25 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         Called once before waiting for the lock.
     shaders : sequence of str, optional
         Shading languages replacing the scene's ``shaders`` key (None: the scene's).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler, or ``local:N`` for a
+        LocalCluster of N processes (see :mod:`leanbake.scene.distributed`);
+        None (the default) runs the jobs in local worker processes.
 
     Returns
     -------
     dict
         ``built`` (id, why), ``up_to_date``, ``prunable``, ``pruned``,
-        ``left_out``, ``seconds``, ``jobs``, ``stale_temps_removed``.
+        ``left_out``, ``seconds``, ``jobs``, ``scheduler``, ``stale_temps_removed``.
     """
+    if scheduler is not None:
+        from leanbake.scene import distributed
+        distributed.parse_scheduler(scheduler)  # a bad address fails before any work
     scene = scene_mod.load(scene_path, shaders)  # a bad scene fails before OUTDIR exists
     with fileio.output_lock(outdir, wait=wait, on_wait=on_wait):
         removed = fileio.remove_stale_temps(outdir)
         try:
-            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress)
+            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress, scheduler=scheduler)
         finally:
             fileio.remove_stale_temps(outdir)  # those of workers killed by this run
     res["stale_temps_removed"] = [Path(p).relative_to(outdir).as_posix() for p in removed]
@@ -180,7 +192,7 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
 
 
 def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, prune: bool = False,
-                  progress: Progress | None = None) -> dict:
+                  progress: Progress | None = None, scheduler: str | None = None) -> dict:
     """:func:`build`'s work, while holding the output lock."""
     start = time.monotonic()
     progress = progress or Progress(quiet=True)
@@ -199,7 +211,12 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
     todo = [j for j in p.jobs if j.id in stale_ids]
     extra, refused = prunable(p, outdir, old)
     jobs = max(1, jobs or os.cpu_count() or 1)
-    if todo:
+    if todo and scheduler is not None:
+        from leanbake.scene import distributed
+        progress.total = len(todo)
+        with distributed.connect(scheduler) as client:
+            distributed.run_jobs(client, todo, outdir, p.scene.name, progress, where=scheduler)
+    elif todo:
         progress.total = len(todo)
         waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]
         workers = min(jobs, max(len(w) for w in waves))
@@ -226,4 +243,4 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
             "up_to_date": [j.id for j in p.jobs if j.id not in stale_ids],
             "prunable": [] if prune else extra, "pruned": pruned, "refused": refused,
             "left_out": [x.record() for x in p.left_out],
-            "seconds": round(time.monotonic() - start, 3), "jobs": jobs}
+            "seconds": round(time.monotonic() - start, 3), "jobs": jobs, "scheduler": scheduler}

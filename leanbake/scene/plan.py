@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
 from leanbake import __version__
+from leanbake.core import inputs
 from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
 from leanbake.options import BakeOptions
@@ -56,6 +57,7 @@ class Job:
     shininess: float = precision.DEFAULT_SHININESS
     key: str = ""
     reason: str = ""
+    memory: int = 0             # peak bytes the job needs (see job_memory)
 
     @property
     def manifest(self) -> str:
@@ -102,6 +104,23 @@ class Plan:
                 "outputs": [j.record() for j in self.jobs], "left_out": [x.record() for x in self.left_out]}
 
 
+#: Extra bytes per texel for each layer a combined bake holds beyond the first (its slopes), measured.
+LAYER_BYTES_PER_TEXEL = 64
+
+
+def job_memory(kind: str, size: tuple[int, int], layers: int = 1) -> int:
+    """Peak bytes of memory a job needs, from leanbake's own estimate of a bake.
+
+    ``kind``: lean | combined | mixture; ``size``: (width, height) of its
+    sources in texels; ``layers``: how many sources a combined bake reads.
+    A mixture holds both layers' LEAN chains: two bakes' worth.
+    """
+    w, h = size
+    if kind == "mixture":
+        return 2 * inputs.bake_memory(w, h)
+    return inputs.bake_memory(w, h) + max(0, layers - 1) * w * h * LAYER_BYTES_PER_TEXEL
+
+
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, allow_nan=False).encode()).hexdigest()
 
@@ -126,14 +145,15 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     owners: dict[str, str] = {}
 
     def add(job: Job, dep_keys: list[str] = ()) -> Job:
+        mat = next(m for m in scene.materials if m.name == job.material)
         for f in job.files():
             if f in owners:
-                mat = next(m for m in scene.materials if m.name == job.material)
                 raise error_at(scene, ("materials", mat.name),
                                f"writes {f}, which material {owners[f]!r} writes too; give one of them "
                                "another output = \"...\"")
             owners[f] = job.material
         job.key = _key(job, sha, list(dep_keys))
+        job.memory = job_memory(job.kind, mat.size, len(job.sources))
         jobs.append(job)
         return job
 

@@ -28,7 +28,10 @@ def available() -> list[str]:
 
 def _read(name_or_path: str) -> tuple[str, str]:
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    shipped = path.suffix != ".toml" and name_or_path in available()
+    # A shipped name is never a path: a folder ``unreal/`` in the working directory
+    # (a scene's output target, say) does not hide the ``unreal`` preset.
+    if not shipped and (path.suffix == ".toml" or path.exists()):
         try:
             with open_regular(path, "preset") as f:  # a FIFO or device is refused, never opened blocking
                 return str(path), f.read().decode("utf-8")
