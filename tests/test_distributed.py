@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import height_png, run_cli
+from leanbake import fileio
 from leanbake.scene import plan as plan_mod
 from test_build import snapshot
 from test_scene import SCENE, make_sources
@@ -49,6 +50,11 @@ def two_workers():
 def leanbake(*args, env=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "leanbake", *map(str, args)], capture_output=True, text=True,
                           timeout=TIMEOUT, env=env or FAST)
+
+
+def outputs(out) -> dict[str, str]:
+    """Every output file under ``out`` with its sha256 (lock files are no outputs)."""
+    return {k: v for k, v in snapshot(out).items() if os.path.basename(k) != fileio.LOCK_NAME}
 
 
 def staged_files(out) -> list[str]:
@@ -86,12 +92,12 @@ def test_cluster_build_is_byte_identical_to_local_build(tmp_path, two_workers):
     assert res["scheduler"] == address and len(res["built"]) == 18
     kinds = {j.kind for j in plan_mod.make_plan(s).jobs}
     assert kinds == {"lean", "combined", "mixture"}  # every kind of job ran on the cluster
-    assert snapshot(remote) == snapshot(local)
+    assert outputs(remote) == outputs(local)
     assert staged_files(remote) == []
     assert leanbake("check", remote, "--scene", s).returncode == 0
     # incremental on the cluster too: nothing to do, nothing touched
     p = leanbake("build", s, "-o", remote, "--scheduler", address, "--json")
-    assert json.loads(p.stdout)["built"] == [] and snapshot(remote) == snapshot(local)
+    assert json.loads(p.stdout)["built"] == [] and outputs(remote) == outputs(local)
 
 
 def test_local_cluster_scheduler(tmp_path):
@@ -101,7 +107,7 @@ def test_local_cluster_scheduler(tmp_path):
     p = leanbake("build", s, "-o", dask_out, "--scheduler", "local:2")
     assert p.returncode == 0, p.stderr
     assert "on local:2" in p.stderr
-    assert snapshot(dask_out) == snapshot(local)
+    assert outputs(dask_out) == outputs(local)
 
 
 def test_worker_killed_mid_job_reruns_elsewhere(tmp_path):
@@ -133,7 +139,7 @@ def test_worker_killed_mid_job_reruns_elsewhere(tmp_path):
     assert build.returncode == 0, stderr
     assert not os.path.exists(killed[1])  # the build removed the dead worker's staged file
     assert staged_files(out) == []
-    assert snapshot(out) == snapshot(local)
+    assert outputs(out) == outputs(local)
     assert leanbake("check", out, "--scene", s).returncode == 0
 
 
@@ -213,32 +219,37 @@ def test_bad_or_unreachable_scheduler_is_one_line(tmp_path, spec, message):
 
 
 def test_two_cluster_builds_into_one_outdir_never_interleave(tmp_path, two_workers):
-    """A second build (Dask or local) waits for the first's lock, then finds everything up to date."""
+    """Dask builds take OUTDIR's lock: while it is held they write nothing; of two, one builds everything."""
     address, _client = two_workers
-    s = many_maps_scene(tmp_path, 6, 256)
+    s = many_maps_scene(tmp_path, 4, 64)
     local, out = tmp_path / "local", tmp_path / "out"
     run_cli("build", s, "-o", local, "-j", 1, "-q", check=True)
-    first = subprocess.Popen([sys.executable, "-m", "leanbake", "build", s, "-o", out, "--scheduler", address,
-                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST)
+    logs = [tmp_path / f"build{i}.err" for i in range(2)]
+    builds = []
     try:
-        deadline = time.monotonic() + TIMEOUT
-        while not staged_files(out) and first.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.005)  # a job is writing: the first build holds the lock
-        assert first.poll() is None, "the first build ended before a second could start"
-        busy = leanbake("build", s, "-o", out, "--scheduler", address, "--no-wait")
-        second = leanbake("build", s, "-o", out, "--scheduler", address, "--json")
-        stdout, stderr = first.communicate(timeout=TIMEOUT)
+        with fileio.output_lock(out):  # another writer holds OUTDIR
+            for i, log in enumerate(logs):
+                with open(log, "w") as err, open(tmp_path / f"build{i}.json", "w") as res:
+                    builds.append(subprocess.Popen([sys.executable, "-m", "leanbake", "build", s, "-o", out,
+                                                    "--scheduler", address, "--json"],
+                                                   stdout=res, stderr=err, env=FAST))
+            deadline = time.monotonic() + TIMEOUT
+            while not all("waiting for another leanbake process" in log.read_text() for log in logs):
+                assert time.monotonic() < deadline and all(b.poll() is None for b in builds)
+                time.sleep(0.02)
+            busy = leanbake("build", s, "-o", out, "--scheduler", address, "--no-wait")
+            assert sorted(p.name for p in out.iterdir()) == [fileio.LOCK_NAME]  # nothing written meanwhile
+        for b in builds:
+            b.wait(timeout=TIMEOUT)
     finally:
-        if first.poll() is None:
-            first.kill()
-    assert first.returncode == 0, stderr
-    assert len(json.loads(stdout)["built"]) == 12
+        for b in builds:
+            if b.poll() is None:
+                b.kill()
     assert busy.returncode == 75 and len(busy.stderr.strip().splitlines()) == 1
-    assert second.returncode == 0, second.stderr
-    assert "waiting" in second.stderr
-    # it planned only after the first build had finished: nothing left to do, nothing rewritten
-    assert json.loads(second.stdout)["built"] == []
-    assert snapshot(out) == snapshot(local)
+    assert [b.returncode for b in builds] == [0, 0], [log.read_text() for log in logs]
+    built = sorted(len(json.loads((tmp_path / f"build{i}.json").read_text())["built"]) for i in range(2))
+    assert built == [0, 8]  # the second planned only after the first had finished everything
+    assert outputs(out) == outputs(local)
     assert leanbake("check", out, "--scene", s).returncode == 0
 
 

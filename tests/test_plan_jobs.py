@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 from conftest import run_cli
+from leanbake import fileio
 from test_build import snapshot
 from test_scene import SCENE, make_sources
 
@@ -36,7 +37,10 @@ def test_plan_jobs_commands_run_in_a_shell_give_the_build(tmp_path):
         assert r.returncode == 0, f"{j['command']}\n{r.stderr}"
         seen.add(j["id"])
     run_cli("build", s, "-o", ref, "-j", 1, "-q", check=True)
-    assert snapshot(out) == snapshot(ref)
+    def outputs(d):  # lock files are no outputs: each job locks nothing (--no-lock), the build locks OUTDIR
+        return {k: v for k, v in snapshot(d).items() if os.path.basename(k) != fileio.LOCK_NAME}
+    assert outputs(out) == outputs(ref)
+    assert all("--no-lock" in j["argv"] for j in jobs if j["kind"] != "index")
     assert run_cli("check", out, "--scene", s).returncode == 0
 
 

@@ -24,8 +24,9 @@ from leanbake.cli import scene as cli_scene
 from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod, manifest
 from leanbake import fileio
-from leanbake.cli.util import (bake_options, build_record_option, check_name_option, emit_json, fail, json_option, lock_wait_message,
-                               quiet_option, resolve_options, user_errors)
+from leanbake.cli.util import (bake_options, build_record_option, check_name_option, command_lock, emit_json, fail,
+                               json_option, lock_wait_message, no_lock_option, quiet_option, resolve_options,
+                               user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
 
@@ -55,11 +56,12 @@ def main():
               help="Write s_max per texel of level 0 (safe in every written container; +inf: unbounded).")
 @click.option("--precision-map-levels", is_flag=True, help="With --precision-map: every level, as a mip chain.")
 @build_record_option
+@no_lock_option
 @quiet_option
 @json_option
 @user_errors
 def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, precision_map,
-         precision_map_levels, build_record, quiet, as_json, **kwargs):
+         precision_map_levels, build_record, no_lock, quiet, as_json, **kwargs):
     """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
     if precision_mode not in precision.PRECISION_MODES:  # a usage error: exit 2, one line
         fail(f"--precision {precision_mode!r}: expected one of {', '.join(precision.PRECISION_MODES)}",
@@ -88,7 +90,7 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
         raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
                             "bake them into different directories or use --name")
     progress = Progress(quiet=quiet, total=len(inputs))
-    with fileio.output_lock(outdir, on_wait=lock_wait_message):
+    with command_lock(outdir, no_lock):
         results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks, build_record)
                    for path, n in zip(inputs, names)]
     progress.finish()

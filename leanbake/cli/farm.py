@@ -60,7 +60,7 @@ def job_argv(job: plan_mod.Job, scene_name: str, outdir: str | None = None) -> l
     dest = ["-o", _out(outdir, parent), "--name", target.name]
     record = manifest.format_build_record({"key": job.key, "scene": scene_name, "material": job.material,
                                            "target": job.target})
-    tail = ["--build-record", record, "--quiet"]
+    tail = ["--build-record", record, "--no-lock", "--quiet"]  # jobs of one directory run at once
     if job.kind == "lean":  # a bake takes its one layer's own options
         return [PROGRAM, "bake", job.sources[0], *dest, *options_argv(job.layer_options[0]), *tail]
     if job.kind == "combined":

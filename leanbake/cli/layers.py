@@ -13,11 +13,10 @@ import click
 from leanbake.layers import mixture as layers_mod
 from leanbake.core import precision
 from leanbake.options import LAYER_FIELDS, OPTION_FIELDS
-from leanbake import fileio
 from leanbake.formats import manifest
 from leanbake.cli.util import (click_type, option_flag, option_help, bake_options, build_record_option,
-                               check_name_option, emit_json, json_option, lock_wait_message, parse_floats,
-                               quiet_option, resolve_options, user_errors)
+                               check_name_option, command_lock, emit_json, json_option, no_lock_option,
+                               parse_floats, quiet_option, resolve_options, user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -100,10 +99,11 @@ def format_report(rep: dict) -> str:
 @layer_options
 @bake_options
 @build_record_option
+@no_lock_option
 @quiet_option
 @json_option
 @user_errors
-def mix(a, b, outdir, name, report, report_weights, shininess, build_record, quiet, as_json, **kwargs):
+def mix(a, b, outdir, name, report, report_weights, shininess, build_record, no_lock, quiet, as_json, **kwargs):
     """Bake the mixture texture NAME.mix (cross terms of layers A and B) into OUTDIR.
 
     A and B are height or normal maps of one size, or .lean.json manifests of
@@ -122,7 +122,7 @@ def mix(a, b, outdir, name, report, report_weights, shininess, build_record, qui
     else:
         progress = Progress(quiet=quiet)
         build = None if build_record is None else manifest.parse_build_record(build_record)
-        with fileio.output_lock(outdir, on_wait=lock_wait_message):
+        with command_lock(outdir, no_lock):
             doc = layers_mod.mix(lay, outdir, options, name=name, shininess=shininess,
                                  report_weights=weights, progress=progress, build=build)
         progress.finish()
@@ -146,10 +146,11 @@ def mix(a, b, outdir, name, report, report_weights, shininess, build_record, qui
 @layer_options
 @bake_options
 @build_record_option
+@no_lock_option
 @quiet_option
 @json_option
 @user_errors
-def combine(inputs, weights, outdir, name, build_record, quiet, as_json, **kwargs):
+def combine(inputs, weights, outdir, name, build_record, no_lock, quiet, as_json, **kwargs):
     """Bake one LEAN pair of the layered surface T*A + U*B (+ ...) into OUTDIR.
 
     For height maps this is the height field T*f + U*g; for normal maps the
@@ -162,7 +163,7 @@ def combine(inputs, weights, outdir, name, build_record, quiet, as_json, **kwarg
     w = parse_weights(weights, len(inputs))
     progress = Progress(quiet=quiet)
     build = None if build_record is None else manifest.parse_build_record(build_record)
-    with fileio.output_lock(outdir, on_wait=lock_wait_message):
+    with command_lock(outdir, no_lock):
         doc = layers_mod.combine(lay, w, outdir, options, name=name, progress=progress, build=build)
     progress.finish()
     progress.message(f"leanbake: combined -> {', '.join(t['path'] for t in doc['textures'])}")

@@ -7,6 +7,7 @@ status 1, ``--quiet`` and ``--json``, and the same bake options.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -46,6 +47,18 @@ def lock_wait_message(lock) -> None:
     """Say (even with --quiet, so a wait never looks like a hang) that we wait for another writer."""
     click.echo(f"leanbake: waiting for another leanbake process writing {Path(lock).parent} "
                f"(it holds {lock}); Ctrl-C to give up", err=True)
+
+
+no_lock_option = click.option(
+    "--no-lock", is_flag=True,
+    help="Do not take OUTDIR's lock. For the jobs of `leanbake plan --jobs`, which a farm runs at once "
+         "into one directory, each writing files no other job writes.")
+
+
+def command_lock(outdir, no_lock: bool = False):
+    """OUTDIR's lock for one writing command (:func:`leanbake.fileio.output_lock`), or none (``--no-lock``)."""
+    from leanbake import fileio
+    return contextlib.nullcontext() if no_lock else fileio.output_lock(outdir, on_wait=lock_wait_message)
 
 
 def _interrupted(as_json: bool):
