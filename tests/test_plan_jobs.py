@@ -48,12 +48,17 @@ def test_plan_jobs_with_outdir_uses_absolute_paths(tmp_path):
     make_sources(tmp_path, 16)
     s = tmp_path / "scene.toml"
     s.write_text(SCENE.format(targets='["godot"]'))
-    doc = json.loads(run_cli("plan", s, "--jobs", "-o", tmp_path / "out", check=True).stdout)
+    p = subprocess.run([sys.executable, "-m", "leanbake", "plan", "scene.toml", "--jobs", "-o", "out"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=120)  # relative paths given
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
     assert doc["outdir"] == str((tmp_path / "out").resolve())
     for j in doc["jobs"]:
         dest = j["argv"][j["argv"].index("-o") + 1]
         assert dest.startswith(doc["outdir"]), j["command"]
         assert j["memory"] > 0
+        if j["kind"] in ("lean", "combined"):
+            assert all(os.path.isabs(a) for a in j["argv"][2:4] if a.endswith(".png")), j["command"]
     mix = next(j for j in doc["jobs"] if j["kind"] == "mixture")
     assert all(a.startswith(doc["outdir"]) for a in mix["argv"][2:4])
 

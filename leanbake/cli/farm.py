@@ -61,11 +61,12 @@ def job_argv(job: plan_mod.Job, scene_name: str, outdir: str | None = None) -> l
     record = manifest.format_build_record({"key": job.key, "scene": scene_name, "material": job.material,
                                            "target": job.target})
     tail = ["--build-record", record, "--no-lock", "--quiet"]  # jobs of one directory run at once
+    sources = [os.path.abspath(src) for src in job.sources]  # the farm runs elsewhere
     if job.kind == "lean":  # a bake takes its one layer's own options
-        return [PROGRAM, "bake", job.sources[0], *dest, *options_argv(job.layer_options[0]), *tail]
+        return [PROGRAM, "bake", sources[0], *dest, *options_argv(job.layer_options[0]), *tail]
     if job.kind == "combined":
         weights = ",".join(repr(float(w)) for w in job.weights)
-        return [PROGRAM, "combine", *job.sources, "--weights", weights, *dest, *options_argv(job.options),
+        return [PROGRAM, "combine", *sources, "--weights", weights, *dest, *options_argv(job.options),
                 *_layer_argv(job), *tail]
     layers = [_out(outdir, m) for m in job.layer_manifests]
     return [PROGRAM, "mix", *layers, "--shininess", repr(float(job.shininess)), *dest,

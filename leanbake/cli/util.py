@@ -175,14 +175,14 @@ def bake_options(fn):
 def options_argv(options: BakeOptions) -> list[str]:
     """Flags that make :func:`resolve_options` (with the default preset) give exactly ``options``.
 
-    Fields that are None (no input Y convention, no baked roughness) are the
-    defaults too, and are left out; floats are written with ``repr``, which
-    reads back to the same double.
+    Fields that are None or empty (no input Y convention, no baked roughness,
+    no shaders) are the defaults too, and are left out; floats are written
+    with ``repr``, which reads back to the same double.
     """
     argv = []
     for name in OPTION_FIELDS:
         v = getattr(options, name)
-        if v is None:
+        if v is None or v == ():
             continue
         text = ",".join(v) if isinstance(v, tuple) else repr(v) if isinstance(v, float) else str(v)
         argv += [option_flag(name), text]
