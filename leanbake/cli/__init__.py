@@ -23,9 +23,8 @@ from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
 from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod, manifest
-from leanbake import fileio
 from leanbake.cli.util import (bake_options, build_record_option, check_name_option, command_lock, emit_json, fail,
-                               json_option, lock_wait_message, no_lock_option, quiet_option, resolve_options,
+                               json_option, no_lock_option, quiet_option, resolve_options,
                                user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
