@@ -263,11 +263,13 @@ def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig,
 
 
 @pytest.mark.parametrize("delay", [0.3, 0.7])
-def test_interrupt_while_starting_exits_130_with_one_line(tmp_path, delay):
+def test_interrupt_while_starting_exits_130_with_one_line(tmp_path, delay, held):
     """Ctrl-C while the command line is still importing (its first second; the interpreter's own
-    first few milliseconds are out of reach): one line and exit 130, no traceback."""
+    first few milliseconds are out of reach): one line and exit 130, no traceback.  The job is
+    held, so on a fast machine the build cannot have finished before the interrupt arrives."""
+    env, _pids = held
     scene = write_scene(tmp_path, names=("a",))
-    proc = start_build(scene, tmp_path / "out", None, "-q")
+    proc = start_build(scene, tmp_path / "out", env, "-q")
     time.sleep(delay)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = finish(proc, timeout=30)
