@@ -39,6 +39,7 @@ import numpy as np
 
 from leanbake import __version__
 from leanbake.errors import BadInput, LeanbakeError
+from leanbake.formats import dds
 
 IDENTIFIER = b"\xabKTX 20\xbb\r\n\x1a\n"
 
@@ -58,7 +59,7 @@ FORMAT_LAYOUT = {
     109: (np.dtype("<f4"), 4),
 }
 
-MAX_SIDE = 16384  # the same limit as the DDS container, for one room of checks
+MAX_SIDE = dds.MAX_SIDE  # the same limit as the DDS container, for one room of checks
 MAX_LEVELS = 15
 HEADER_SIZE = 80
 LEVEL_ENTRY = struct.Struct("<QQQ")

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from leanbake import __version__
 from leanbake.formats import manifest as manifest_mod
+from leanbake.core.precision import DEFAULT_SHININESS
 from leanbake.errors import BadInput
 from leanbake.shaders.codegen import literal, translate
 from leanbake.shaders.lobe import LOBE
@@ -325,7 +326,7 @@ def godot_material(manifest: dict, include_path: str, *, container: str | None =
         "",
         *uniforms, *weights,
         "uniform vec3 albedo = vec3(0.5);",
-        "uniform float shininess = 1000.0;",
+        f"uniform float shininess = {DEFAULT_SHININESS:.1f};",
         "uniform float f0 = 0.04;",
         "",
         "varying vec3 lean_tangent;",
