@@ -35,6 +35,19 @@ class Source:
 
     ``slopes`` (float64, the whole map) are made on first use, by the
     in-memory tools (layers, reports); a bake streams them in bands instead.
+
+    Parameters
+    ----------
+    path : str
+        The input file.
+    image : leanbake.core.inputs.SourceImage
+        The decoded image, (H, W, C) in the file's type.
+    kind : str
+        ``height`` or ``normal``.
+    record : dict
+        The manifest's ``source`` entry (path, sha256, kind, size, pixel type).
+    options : BakeOptions
+        The options the slopes are made with.
     """
     path: str
     image: inputs.SourceImage
@@ -44,11 +57,25 @@ class Source:
 
     @property
     def size(self) -> tuple[int, int]:
+        """The image size.
+
+        Returns
+        -------
+        tuple of int
+            (width, height) in texels.
+        """
         h, w = self.image.shape[:2]
         return w, h
 
     @cached_property
     def slopes(self) -> inputs.Slopes:
+        """The level-0 slopes, decoded once; BadInput on too much clamping.
+
+        Returns
+        -------
+        leanbake.core.inputs.Slopes
+            (H, W, 2) float64 texel-space slopes in the ``options.normal_y`` frame.
+        """
         o = self.options
         slopes = inputs.source_slopes(self.image, self.kind, height_scale=o.height_scale,
                                       normal_y=o.normal_y, edge=o.edge, slope_filter=o.slope_filter,
@@ -63,6 +90,16 @@ def memory_need(options: BakeOptions) -> inputs.MemoryNeed:
     The box filter runs the banded pipeline (:func:`banded.memory_need`: the
     decoded map, the EXR levels kept until level 0 is written, a few bands);
     the tent filter the in-memory float64 one.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        The bake's options (mip filter, formats, EXR pixel type).
+
+    Returns
+    -------
+    leanbake.core.inputs.MemoryNeed
+        ``need(width, height, channels, bytes per channel) -> bytes``.
     """
     if options.mip_filter != "box":
         return inputs.in_memory_need
@@ -79,6 +116,22 @@ def load_source(path, options: BakeOptions, base_dir, *, slopes: bool = True) ->
     ``base_dir``: the manifest's directory, which the recorded path is relative to.
     ``slopes=False`` (a bake): the memory check is the bake's own
     (:func:`memory_need`), and slopes and clamping are left to the bake.
+
+    Parameters
+    ----------
+    path : str or Path
+        The height or normal map.
+    options : BakeOptions
+        Kind, slope and clamping options.
+    base_dir : str or Path
+        The directory the recorded path is made relative to.
+    slopes : bool
+        Decode the slopes now.
+
+    Returns
+    -------
+    Source
+        The decoded input and its manifest record.
     """
     img = inputs.read_image(path, inputs.in_memory_need if slopes else memory_need(options))
     kind = inputs.detect_kind(img, options.kind)
@@ -97,6 +150,20 @@ def lean_levels(b: np.ndarray, options: BakeOptions,
     """The float64 LEAN mip chain of level-0 slopes ``b``: (h, w, len(channels)) per level.
 
     ``--bake-roughness`` S adds 1/S to the M.xx and M.yy channels.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes.
+    options : BakeOptions
+        Mip filter, edge mode and ``bake_roughness`` (a Blinn-Phong exponent S).
+    channels : tuple of str
+        Names from :data:`leanbake.core.maths.CHANNELS`.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, len(channels)) float64 per level, level 0 first, down to 1x1.
     """
     levels = maths.mip_chain(maths.moments(b, channels), mip_filter=options.mip_filter,
                              edge=options.edge)
@@ -108,7 +175,21 @@ def lean_levels(b: np.ndarray, options: BakeOptions,
 
 
 def lean_roles(b: np.ndarray, options: BakeOptions) -> dict[str, list[np.ndarray]]:
-    """The LEAN pair's float64 mip chains, role -> (h, w, 4) levels, one role per thread."""
+    """The LEAN pair's float64 mip chains, role -> (h, w, 4) levels, one role per thread.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes.
+    options : BakeOptions
+        As for :func:`lean_levels`.
+
+    Returns
+    -------
+    dict
+        ``lean1`` (N.x, N.y, N.z, M.xy) and ``lean2`` (B.x, B.y, M.xx, M.yy) ->
+        (h, w, 4) float64 per level.
+    """
     with ThreadPoolExecutor(max_workers=2) as pool:
         chains = pool.map(lambda channels: lean_levels(b, options, channels), LEAN_LAYOUT.values())
         return dict(zip(LEAN_LAYOUT, chains))
@@ -116,7 +197,15 @@ def lean_roles(b: np.ndarray, options: BakeOptions) -> dict[str, list[np.ndarray
 
 @dataclass
 class WrittenTextures:
-    """Records for a manifest, and what each container decodes to per role."""
+    """Records for a manifest, and what each container decodes to per role.
+
+    Parameters
+    ----------
+    records : list of dict
+        The manifest's texture records, in write order.
+    encoded : dict
+        Container -> role -> :class:`EncodedTexture` (``stored`` freed once written).
+    """
     records: list[dict] = field(default_factory=list)
     encoded: dict[str, dict[str, EncodedTexture]] = field(default_factory=dict)
 
@@ -186,11 +275,36 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
 
 
 def default_name(path) -> str:
-    """Output base name of an input: its file name without extension."""
+    """Output base name of an input: its file name without extension.
+
+    Parameters
+    ----------
+    path : str or Path
+        The input file.
+
+    Returns
+    -------
+    str
+        The name up to its first ``.``, or ``texture`` if that is empty.
+    """
     return Path(path).name.split(".")[0] or "texture"
 
 
 def manifest_path(outdir, name: str) -> Path:
+    """Where the manifest of ``name`` goes in ``outdir``.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+    name : str
+        The output base name.
+
+    Returns
+    -------
+    Path
+        ``outdir / (name + manifest.SUFFIX)``.
+    """
     return Path(outdir) / f"{name}{manifest.SUFFIX}"
 
 
@@ -217,6 +331,40 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
     criterion's tolerance (see :func:`leanbake.core.precision.texel_safe_shininess_of`).
     ``precision_map``: an EXR path to write s_max per texel of level 0 to
     (every level as a mip chain with ``precision_map_levels``).
+
+    Parameters
+    ----------
+    source : str or Path
+        The height or normal map.
+    outdir : str or Path
+        The output directory.
+    options : BakeOptions
+        Bake options.
+    name : str, optional
+        Output base name (default :func:`default_name` of ``source``).
+    progress : Progress, optional
+        Progress lines on stderr (default quiet).
+    build : dict, optional
+        Stored as the manifest's ``build`` entry.
+    shininess : float, optional
+        Blinn-Phong exponent to check the written encodings against.
+    allow_unsafe : bool
+        Write even above the safe limit (recorded).
+    loaded : Source, optional
+        ``source`` already decoded.
+    precision_mode : str
+        ``global``, ``texel`` or ``texel:QUANTILE``.
+    tau : float
+        Per-texel tolerance (> 0).
+    precision_map : str or Path, optional
+        An ``.exr`` for s_max per texel.
+    precision_map_levels : bool
+        Write every level of the precision map.
+
+    Returns
+    -------
+    dict
+        The manifest as written (``NAME.lean.json`` in ``outdir``).
     """
     with OutputSet() as out:
         return stage_bake(out, source, outdir, options, name=name, progress=progress, build=build,
@@ -231,7 +379,22 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
                loaded: Source | None = None, precision_mode: str = "global",
                tau: float = precision.DEFAULT_TAU, precision_map=None,
                precision_map_levels: bool = False) -> dict:
-    """:func:`bake`, staging every file in ``out`` (the caller commits it with the rest of its set)."""
+    """:func:`bake`, staging every file in ``out`` (the caller commits it with the rest of its set).
+
+    Parameters
+    ----------
+    out : OutputSet
+        Where every file is staged; nothing is committed here.
+    source, outdir, options
+        As for :func:`bake`.
+    name, progress, build, shininess, allow_unsafe, loaded, precision_mode, tau, precision_map, precision_map_levels
+        As for :func:`bake`.
+
+    Returns
+    -------
+    dict
+        The manifest staged.
+    """
     progress = progress or Progress(quiet=True)
     name = name or default_name(source)
     why = base_name_problem(name)

@@ -67,18 +67,53 @@ FIXED_BYTES = 160 << 20
 
 
 def bases(options) -> dict[str, np.ndarray]:
-    """value - sign * internal per role channel: 1 for N.z, 1/S on M.xx, M.yy with --bake-roughness S."""
+    """value - sign * internal per role channel: 1 for N.z, 1/S on M.xx, M.yy with --bake-roughness S.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        Its ``bake_roughness`` S (a Blinn-Phong exponent) or None.
+
+    Returns
+    -------
+    dict
+        ``lean1``/``lean2`` -> (4,) float64 bases (see :data:`SIGNS`).
+    """
     r = 0.0 if options.bake_roughness is None else 1.0 / options.bake_roughness
     return {"lean1": np.array([0.0, 0.0, 1.0, 0.0]), "lean2": np.array([0.0, 0.0, r, r])}
 
 
 def band_rows(width: int) -> int:
-    """Rows per band for maps ``width`` texels wide: a multiple of 64, about BAND_TEXELS texels."""
+    """Rows per band for maps ``width`` texels wide: a multiple of 64, about BAND_TEXELS texels.
+
+    Parameters
+    ----------
+    width : int
+        Level-0 width in texels.
+
+    Returns
+    -------
+    int
+        Rows per band, at least :data:`TILE_ROWS`.
+    """
     return max(TILE_ROWS, (BAND_TEXELS // max(1, width)) // TILE_ROWS * TILE_ROWS)
 
 
 def exr_pending_bytes(width: int, height: int, itemsize: int) -> int:
-    """Bytes of the EXR levels 1 and down that one 4-channel texture keeps until level 0 is written."""
+    """Bytes of the EXR levels 1 and down that one 4-channel texture keeps until level 0 is written.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    itemsize : int
+        Bytes per EXR channel (2 half, 4 float; 0 when no EXR is written).
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
     return sum(w * h for w, h in maths.level_sizes(width, height)[1:]) * 4 * itemsize
 
 
@@ -89,6 +124,24 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
     ``channels`` x ``itemsize``: the decoded map's bytes per texel (kept);
     ``exr_itemsize``: 2 (half) or 4 (float) when EXR files are written, else 0.
     The map is refused only when this exceeds the memory available.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    channels : int
+        Channels of the decoded map.
+    itemsize : int
+        Bytes per stored channel of the decoded map.
+    exr_itemsize : int
+        Bytes per EXR channel, 0 without EXR output.
+    roles : int
+        Textures written per container (2 for the LEAN pair).
+
+    Returns
+    -------
+    int
+        Bytes.
     """
     band = min(height, band_rows(width)) * width
     return (width * height * channels * itemsize
@@ -105,6 +158,18 @@ def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
 
     lean1 = (N.x, N.y, Z = 1 - N.z, M.xy), lean2 = (B.x, B.y, M.xx, M.yy), without
     the bases (see :func:`bases`).  Channel planes keep every operation contiguous.
+
+    Parameters
+    ----------
+    b : ndarray
+        (2, n, W) float64 texel-space slope planes (b.x, b.y).
+    dtype : numpy dtype
+        The working type, float32 or float64.
+
+    Returns
+    -------
+    dict
+        ``lean1``/``lean2`` -> (4, n, W) internal planes in ``dtype``.
     """
     l1 = np.empty((4,) + b.shape[1:], dtype)
     l2 = np.empty((4,) + b.shape[1:], dtype)
@@ -238,6 +303,19 @@ class Target:
 
     ``writer``: has ``write_rows(level, r0, stored_rows)``; None to measure the
     error only (the --shininess table of encodings that are not written).
+
+    Parameters
+    ----------
+    encoding : Encoding
+        The storage encoding.
+    role : str
+        ``lean1`` or ``lean2``.
+    writer : object or None
+        Receives ``write_rows(level, r0, stored)`` with stored (n, w, 4) texels.
+    scale, offset : ndarray
+        (4,) decode constants, set by :func:`run`.
+    error : ndarray
+        (4,) largest rounding error, in stored units (set by :func:`run`).
     """
     encoding: Encoding
     role: str
@@ -314,7 +392,20 @@ class _Collect:
 
 @dataclass
 class Stats:
-    """What the statistics pass found: per role (4,) extremes of the internal and stored values."""
+    """What the statistics pass found: per role (4,) extremes of the internal and stored values.
+
+    Parameters
+    ----------
+    texels : int
+        Level-0 texels.
+    clamped, invalid : int
+        Texels clamped to ``MAX_SLOPE`` and invalid normal texels.
+    lo, hi : dict or None
+        ``lean1``/``lean2`` -> (4,) float64 extremes of the internal values over
+        level 0 (which bound every level); None until gathered.
+    dtype : numpy dtype
+        The working type the pass ran in.
+    """
     texels: int
     clamped: int
     invalid: int
@@ -324,21 +415,57 @@ class Stats:
 
     @property
     def complete(self) -> bool:
-        """False until the write pass has gathered them (a half-only bake has no statistics pass)."""
+        """False until the write pass has gathered them (a half-only bake has no statistics pass).
+
+        Returns
+        -------
+        bool
+        """
         return self.lo is not None
 
     def value_range(self, role: str, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) of the stored values base + sign * internal, each (4,)."""
+        """(lo, hi) of the stored values base + sign * internal, each (4,).
+
+        Parameters
+        ----------
+        role : str
+            ``lean1`` or ``lean2``.
+        base : ndarray
+            (4,) the role's bases (:func:`bases`).
+
+        Returns
+        -------
+        lo, hi : ndarray
+            (4,) float64 per-channel extremes of the values.
+        """
         a = base + SIGNS[role] * self.lo[role]
         b = base + SIGNS[role] * self.hi[role]
         return np.minimum(a, b), np.maximum(a, b)
 
     def max_internal(self, role: str) -> np.ndarray:
+        """Largest |internal value| per channel of ``role``.
+
+        Parameters
+        ----------
+        role : str
+            ``lean1`` or ``lean2``.
+
+        Returns
+        -------
+        ndarray
+            (4,) float64.
+        """
         return np.maximum(np.abs(self.lo[role]), np.abs(self.hi[role]))
 
     @property
     def b_max(self) -> float:
-        """Largest |B.x|, |B.y| (the mean slope never exceeds level 0's)."""
+        """Largest |B.x|, |B.y| (the mean slope never exceeds level 0's).
+
+        Returns
+        -------
+        float
+            Slope units (height per texel).
+        """
         return float(self.max_internal("lean2")[:2].max())
 
 
@@ -348,7 +475,17 @@ def _bands(height: int, width: int):
 
 
 class ImageBands:
-    """Level-0 slopes of a decoded image, band by band: ``bands(r0, r1)`` -> (planes (2, n, W), clamped, invalid)."""
+    """Level-0 slopes of a decoded image, band by band: ``bands(r0, r1)`` -> (planes (2, n, W), clamped, invalid).
+
+    Parameters
+    ----------
+    img : leanbake.core.inputs.SourceImage
+        The decoded image, (H, W, C).
+    kind : str
+        ``height`` or ``normal``.
+    options : BakeOptions
+        Slope options (see :func:`leanbake.core.inputs.band_slopes`).
+    """
 
     def __init__(self, img: inputs.SourceImage, kind: str, options) -> None:
         self.img, self.kind, self.options = img, kind, options
@@ -362,7 +499,14 @@ class ImageBands:
 
 
 class SlopeBands:
-    """Level-0 slopes already in memory, (H, W, 2) float64 (tools and tests), band by band."""
+    """Level-0 slopes already in memory, (H, W, 2) float64 (tools and tests), band by band.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) float64 texel-space slopes; calls return (2, n, W) planes and
+        zero counts.
+    """
 
     def __init__(self, b: np.ndarray) -> None:
         self.b = b
@@ -373,7 +517,22 @@ class SlopeBands:
 
 
 def statistics(bands, options, dtype=np.float32) -> Stats:
-    """The statistics pass over ``bands`` (:class:`ImageBands`), two bands at a time on two threads."""
+    """The statistics pass over ``bands`` (:class:`ImageBands`), two bands at a time on two threads.
+
+    Parameters
+    ----------
+    bands : ImageBands or SlopeBands
+        Level-0 slopes band by band, with ``shape`` = (H, W).
+    options : BakeOptions
+        The bake's options.
+    dtype : numpy dtype
+        Working type, float32 or float64.
+
+    Returns
+    -------
+    Stats
+        Counts and internal extremes of every role channel.
+    """
     h, w = bands.shape
 
     def one(band):
@@ -399,6 +558,26 @@ def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, b
     arithmetic: 1.5 eps * (2 max|internal| + |base - offset| + scale) for the integer
     encodings (first order 1 eps; 0.5 covers the higher orders with room), eps * max|value|
     for the float ones.  See docs/numerics.md.
+
+    Parameters
+    ----------
+    stats : Stats
+        A complete statistics pass.
+    role : str
+        ``lean1`` or ``lean2``.
+    encoding : Encoding
+        The target encoding.
+    scale, offset : ndarray
+        (4,) its decode constants.
+    base : ndarray
+        (4,) the role's bases.
+    dtype : numpy dtype, optional
+        Working type (default ``stats.dtype``).
+
+    Returns
+    -------
+    ndarray
+        (4,) float64 bound in value units.
     """
     dtype = np.dtype(stats.dtype if dtype is None else dtype)
     eps = EPS[dtype]
@@ -411,7 +590,22 @@ def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, b
 
 
 def quantization_step(encoding: Encoding, scale, max_value) -> np.ndarray:
-    """The step (4,) of ``encoding`` per channel: scale / levels, or for floats one ulp at max|value|."""
+    """The step (4,) of ``encoding`` per channel: scale / levels, or for floats one ulp at max|value|.
+
+    Parameters
+    ----------
+    encoding : Encoding
+        The storage encoding.
+    scale : ndarray
+        (4,) decode scale (integer encodings).
+    max_value : ndarray
+        (4,) largest |value| per channel (float encodings).
+
+    Returns
+    -------
+    ndarray
+        (4,) float64 step in value units.
+    """
     if encoding.name == "half":
         return 2.0 ** -10 * max_value
     if encoding.name == "float":
@@ -420,7 +614,21 @@ def quantization_step(encoding: Encoding, scale, max_value) -> np.ndarray:
 
 
 def float32_is_enough(stats: Stats, encodings, options) -> bool:
-    """True when the float32 pipeline's proven error is <= 1/8 of every step of every encoding."""
+    """True when the float32 pipeline's proven error is <= 1/8 of every step of every encoding.
+
+    Parameters
+    ----------
+    stats : Stats
+        A complete statistics pass.
+    encodings : iterable of Encoding
+        The encodings to be written or measured.
+    options : BakeOptions
+        For the bases.
+
+    Returns
+    -------
+    bool
+    """
     base = bases(options)
     for enc in encodings:
         for role in LEAN_LAYOUT:
@@ -435,14 +643,39 @@ def float32_is_enough(stats: Stats, encodings, options) -> bool:
 
 @dataclass
 class PairResult:
-    """A banded LEAN pair: the statistics and (encoding name, role) -> EncodedTexture (no texels kept)."""
+    """A banded LEAN pair: the statistics and (encoding name, role) -> EncodedTexture (no texels kept).
+
+    Parameters
+    ----------
+    stats : Stats
+        The statistics (gathered by the write pass for half-only bakes).
+    coded : dict
+        (encoding name, role) -> EncodedTexture with empty ``stored`` and
+        ``decoded``; ``bound`` and ``error`` include :func:`pipeline_error`.
+    levels : int
+        Mip levels of the chain.
+    """
     stats: Stats
     coded: dict[tuple[str, str], EncodedTexture]
     levels: int
 
 
 def check_range(stats: Stats, encodings, options) -> None:
-    """Fail (BadInput) before anything is written when a value overflows a half encoding."""
+    """Fail (BadInput) before anything is written when a value overflows a half encoding.
+
+    Parameters
+    ----------
+    stats : Stats
+        A complete statistics pass.
+    encodings : iterable of Encoding
+        The encodings asked for (nothing is checked without a half one).
+    options : BakeOptions
+        For the bases.
+
+    Returns
+    -------
+    None
+    """
     if not any(e.name == "half" for e in encodings):
         return
     base = bases(options)
@@ -460,6 +693,20 @@ def plan(bands, options, encodings) -> Stats:
     Half encodings need no ranges, and float32 is always enough for them (its
     proven error is below 2^-13 of max|value|, docs/numerics.md), so a
     half-only bake skips the pass: :func:`run` gathers the statistics as it goes.
+
+    Parameters
+    ----------
+    bands : ImageBands or SlopeBands
+        Level-0 slopes band by band.
+    options : BakeOptions
+        The bake's options.
+    encodings : iterable of Encoding
+        The encodings to be written.
+
+    Returns
+    -------
+    Stats
+        Complete, or empty (``lo``/``hi`` None) for a half-only bake.
     """
     if all(e.name == "half" for e in encodings):
         h, w = bands.shape
@@ -477,6 +724,24 @@ def measure(bands, options, stats: Stats, encodings, done: dict | None = None) -
 
     ``stats``: a statistics pass of ``bands`` (either type).  Used for the
     max-safe-shininess table of encodings a bake does not write.
+
+    Parameters
+    ----------
+    bands : ImageBands or SlopeBands
+        Level-0 slopes band by band.
+    options : BakeOptions
+        The bake's options.
+    stats : Stats
+        A complete statistics pass of ``bands``.
+    encodings : iterable of Encoding
+        The encodings wanted.
+    done : dict, optional
+        Results already known, (encoding name, role) -> EncodedTexture.
+
+    Returns
+    -------
+    dict
+        ``done`` extended with every encoding wanted, both roles.
     """
     done = dict(done or {})
     todo = [e for e in dict.fromkeys(encodings) if (e.name, "lean1") not in done]
@@ -499,6 +764,27 @@ def run(bands, options, stats: Stats, targets: list[Target],
     measured.  Scales and offsets come from ``stats``.  With ``collect`` the
     float64 values of every level are returned too (tests only: it keeps
     the whole chain).
+
+    Parameters
+    ----------
+    bands : ImageBands or SlopeBands
+        Level-0 slopes band by band.
+    options : BakeOptions
+        Edge mode and bases.
+    stats : Stats
+        From :func:`plan`; an incomplete one is filled in (float encodings only).
+    targets : list of Target
+        The textures to write or measure; their ``scale``, ``offset`` and
+        ``error`` are set.
+    collect : bool
+        Also return every level's float64 values.
+    progress : callable, optional
+        Called with a ``band i/n`` line about eight times.
+
+    Returns
+    -------
+    PairResult or (PairResult, dict)
+        The result and, with ``collect``, role -> (h, w, 4) float64 levels.
     """
     h, w = bands.shape
     sizes = maths.level_sizes(w, h)

@@ -35,6 +35,15 @@ class Encoding:
     ``name``: half | float | unorm16 | snorm16.  ``dtype``: numpy storage
     dtype (little-endian).  ``levels``: quantization steps of ``stored`` for the
     integer encodings (65535 or 32767), 0 for floats.
+
+    Parameters
+    ----------
+    name : str
+        ``half``, ``float``, ``unorm16`` or ``snorm16``.
+    dtype : str
+        Little-endian numpy storage dtype (``<f2``, ``<f4``, ``<u2``, ``<i2``).
+    levels : int
+        Steps of the normalized stored value (65535, 32767), 0 for floats.
     """
     name: str
     dtype: str
@@ -42,17 +51,48 @@ class Encoding:
 
     @property
     def is_float(self) -> bool:
+        """Whether texels are stored raw as floating point.
+
+        Returns
+        -------
+        bool
+            True for ``half`` and ``float`` (``levels == 0``).
+        """
         return self.levels == 0
 
     def choose_range(self, levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Per-channel (scale, offset), each shape (C,), for (h, w, C) float64 levels."""
+        """Per-channel (scale, offset), each shape (C,), for (h, w, C) float64 levels.
+
+        Parameters
+        ----------
+        levels : list of ndarray
+            A float64 mip chain, (h, w, C) per level.
+
+        Returns
+        -------
+        scale, offset : ndarray
+            (C,) float64 decode constants, ``value = stored * scale + offset``;
+            1 and 0 for the float encodings.
+        """
         if self.is_float:  # raw values: no extremes needed
             c = levels[0].shape[-1]
             return np.ones(c), np.zeros(c)
         return self.range_for(*channel_extremes(levels))
 
     def range_for(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-channel (scale, offset) for channel extremes ``lo``, ``hi`` (C,)."""
+        """Per-channel (scale, offset) for channel extremes ``lo``, ``hi`` (C,).
+
+        Parameters
+        ----------
+        lo, hi : ndarray
+            (C,) smallest and largest value of each channel over all levels.
+
+        Returns
+        -------
+        scale, offset : ndarray
+            (C,) float64: unorm16 ``hi - lo`` and ``lo``; snorm16 ``max(|lo|, |hi|)``
+            and 0; floats 1 and 0.  A zero scale (constant channel) becomes 1.
+        """
         if self.is_float:
             return np.ones(lo.shape), np.zeros(lo.shape)
         if self.name == "unorm16":
@@ -63,7 +103,26 @@ class Encoding:
         return scale, offset
 
     def quantize(self, values: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
-        """Stored texels (dtype ``self.dtype``) for float64 ``values`` (..., C)."""
+        """Stored texels (dtype ``self.dtype``) for float64 ``values`` (..., C).
+
+        Parameters
+        ----------
+        values : ndarray
+            (..., C) float64 values.
+        scale, offset : ndarray
+            (C,) decode constants from :meth:`range_for`.
+
+        Returns
+        -------
+        ndarray
+            (..., C) in ``self.dtype``: the raw float, or the integer rounded to
+            nearest and clipped to [0, levels] (unorm) or [-levels, levels] (snorm).
+
+        Raises
+        ------
+        BadInput
+            A finite value overflows half float (|v| > 65504).
+        """
         if self.is_float:
             q = values.astype(self.dtype)
             if self.name == "half" and np.isinf(q).any():  # finite input overflowed
@@ -76,7 +135,20 @@ class Encoding:
         return np.rint(unit, out=unit).astype(self.dtype)
 
     def decode(self, stored: np.ndarray, scale, offset) -> np.ndarray:
-        """float64 values from stored texels: ``stored_normalized * scale + offset``."""
+        """float64 values from stored texels: ``stored_normalized * scale + offset``.
+
+        Parameters
+        ----------
+        stored : ndarray
+            (..., C) texels in ``self.dtype``.
+        scale, offset : array_like
+            (C,) decode constants (or broadcastable scalars).
+
+        Returns
+        -------
+        ndarray
+            (..., C) float64 decoded values (snorm -32768 decodes as -1).
+        """
         s = stored.astype(np.float64)
         if not self.is_float:
             s *= 1.0 / self.levels
@@ -94,6 +166,18 @@ class Encoding:
         Floats: half an ulp (relative 2^-11 for half, 2^-24 for float, with the
         subnormal floor).  Integers: half a step, ``scale / (2 * levels)``,
         plus the float32 rounding of a shader's ``stored * scale + offset``.
+
+        Parameters
+        ----------
+        values : ndarray
+            (..., C) float64 values (or their largest magnitudes, shape (C,)).
+        scale, offset : ndarray
+            (C,) decode constants.
+
+        Returns
+        -------
+        ndarray
+            (..., C) float64 bound, in the units of ``values``.
         """
         a = np.abs(values)
         if self.name == "half":
@@ -121,6 +205,21 @@ class EncodedTexture:
     ``scale``/``offset``: (C,) decode constants.  ``bound``: (C,) largest
     per-texel error bound over all levels; ``error``: (C,) largest actual
     |decoded - value| over all levels.
+
+    Parameters
+    ----------
+    encoding : Encoding
+        The storage encoding.
+    stored : list of ndarray
+        (h, w, C) per level in ``encoding.dtype``, level 0 first.
+    decoded : list of ndarray
+        (h, w, C) float64 per level, or empty when not kept.
+    scale, offset : ndarray
+        (C,) float64 decode constants.
+    bound : ndarray
+        (C,) largest per-texel error bound over all levels (value units).
+    error : ndarray
+        (C,) largest actual |decoded - value| over all levels (value units).
     """
     encoding: Encoding
     stored: list[np.ndarray]
@@ -132,7 +231,18 @@ class EncodedTexture:
 
 
 def channel_extremes(levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest and largest value of each channel over (h, w, C) levels, each (C,)."""
+    """Smallest and largest value of each channel over (h, w, C) levels, each (C,).
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) arrays, e.g. a mip chain.
+
+    Returns
+    -------
+    lo, hi : ndarray
+        (C,) per-channel minimum and maximum over every texel of every level.
+    """
     lo = np.min([_channel_min(lv) for lv in levels], axis=0)
     hi = np.max([_channel_max(lv) for lv in levels], axis=0)
     return lo, hi
@@ -156,6 +266,21 @@ def encode_levels(levels: list[np.ndarray], encoding: Encoding, keep_decoded: bo
     Works in chunks of rows to keep temporaries small.  ``keep_decoded=False``
     saves memory: ``decoded`` is then left empty (the actual errors are still
     measured).
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) float64 per level, level 0 first.
+    encoding : Encoding
+        The storage encoding (one of :data:`ENCODINGS`).
+    keep_decoded : bool
+        Keep the decoded float64 levels in the result.
+
+    Returns
+    -------
+    EncodedTexture
+        The stored levels, decode constants (range over the whole chain), error
+        bound and measured error.
     """
     lo, hi = channel_extremes(levels)
     scale, offset = encoding.range_for(lo, hi)

@@ -49,6 +49,19 @@ class SourceImage:
     per texel and channel.  ``pixels``: the same as float64, unorm types
     scaled to [0, 1] (``c / (2^bits - 1)``), made on first use.
     ``pixel_type``: the file's stored type (uint8, uint16, half, float...).
+
+    Parameters
+    ----------
+    path : str
+        The file read.
+    raw : ndarray
+        (H, W, C) pixels in the file's type, row 0 at the top.
+    pixel_type : str
+        OpenImageIO's name of the stored type.
+    channel_names : tuple of str
+        The file's channel names.
+    alpha_channel : int
+        Index of the alpha channel, -1 for none.
     """
     path: str
     raw: np.ndarray
@@ -58,36 +71,91 @@ class SourceImage:
 
     @cached_property
     def pixels(self) -> np.ndarray:
+        """All channels as float64, made on first use.
+
+        Returns
+        -------
+        ndarray
+            (H, W, C) float64; unorm types scaled to [0, 1].
+        """
         return to_float64(self.raw)
 
     @property
     def colour_index(self) -> list[int]:
-        """The channels other than alpha (alpha never affects a bake)."""
+        """The channels other than alpha (alpha never affects a bake).
+
+        Returns
+        -------
+        list of int
+            Channel indices into ``raw``, in file order.
+        """
         return [k for k in range(self.raw.shape[2]) if k != self.alpha_channel]
 
     @property
     def colour(self) -> np.ndarray:
-        """(H, W, C') the pixels without the alpha channel (alpha never affects a bake)."""
+        """(H, W, C') the pixels without the alpha channel (alpha never affects a bake).
+
+        Returns
+        -------
+        ndarray
+            (H, W, C') float64, unorm types scaled to [0, 1].
+        """
         if self.alpha_channel < 0:
             return self.pixels
         return np.delete(self.pixels, self.alpha_channel, axis=-1)
 
     def rows(self, index) -> np.ndarray:
-        """float64 colour pixels (alpha left out) of the rows ``index`` (a slice or an index array), (n, W, C')."""
+        """float64 colour pixels (alpha left out) of the rows ``index`` (a slice or an index array), (n, W, C').
+
+        Parameters
+        ----------
+        index : slice or ndarray
+            Rows of ``raw`` (an index array may repeat or reorder rows).
+
+        Returns
+        -------
+        ndarray
+            (n, W, C') float64, unorm types scaled to [0, 1].
+        """
         rows = self.raw[index]
         return to_float64(rows if self.alpha_channel < 0 else rows[..., self.colour_index])
 
     @property
     def unorm(self) -> bool:
+        """Whether the stored type is an unsigned integer (unorm).
+
+        Returns
+        -------
+        bool
+            True for uint8, uint16, uint32.
+        """
         return self.pixel_type in INTEGER_TYPES
 
     @property
     def shape(self) -> tuple[int, int, int]:
+        """The image shape.
+
+        Returns
+        -------
+        tuple of int
+            (H, W, C) of ``raw``, alpha included.
+        """
         return self.raw.shape
 
 
 def to_float64(raw: np.ndarray) -> np.ndarray:
-    """float64 copy of native pixels; unsigned integers scaled to [0, 1] exactly as ``c / (2^bits - 1)``."""
+    """float64 copy of native pixels; unsigned integers scaled to [0, 1] exactly as ``c / (2^bits - 1)``.
+
+    Parameters
+    ----------
+    raw : ndarray
+        Pixels of any shape in their stored dtype.
+
+    Returns
+    -------
+    ndarray
+        Same shape, float64 (floats unchanged in value).
+    """
     out = raw.astype(np.float64)
     if raw.dtype.kind == "u":
         out /= np.iinfo(raw.dtype).max
@@ -100,6 +168,17 @@ class Slopes:
 
     ``clamped``: texels whose slope was limited to ``MAX_SLOPE`` (n.z < NZ_MIN).
     ``invalid``: normal texels with n.z <= 0 or zero length (also clamped).
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) float64 texel-space slopes (b.x, b.y), height per texel.
+    kind : str
+        ``height`` or ``normal``.
+    clamped : int
+        Texels limited to ``MAX_SLOPE``.
+    invalid : int
+        Normal texels with n.z <= 0 or zero length.
     """
     b: np.ndarray
     kind: str
@@ -108,6 +187,13 @@ class Slopes:
 
     @property
     def texels(self) -> int:
+        """The number of texels.
+
+        Returns
+        -------
+        int
+            H * W.
+        """
         return self.b.shape[0] * self.b.shape[1]
 
 
@@ -149,7 +235,13 @@ BAKE_BYTES_PER_TEXEL = 220
 
 
 def available_memory() -> int | None:
-    """Bytes of memory available now (Linux MemAvailable), or None when unknown."""
+    """Bytes of memory available now (Linux MemAvailable), or None when unknown.
+
+    Returns
+    -------
+    int or None
+        Bytes, None where ``/proc/meminfo`` cannot be read.
+    """
     try:
         with open("/proc/meminfo", encoding="ascii") as f:
             for line in f:
@@ -165,13 +257,39 @@ MemoryNeed = Callable[[int, int, int, int], int]
 
 
 def in_memory_need(w: int, h: int, c: int, itemsize: int) -> int:
-    """Peak bytes of the in-memory float64 pipeline for a w x h map."""
+    """Peak bytes of the in-memory float64 pipeline for a w x h map.
+
+    Parameters
+    ----------
+    w, h : int
+        Size in texels.
+    c : int
+        Channels (unused: the float64 pipeline's peak does not depend on it).
+    itemsize : int
+        Bytes per stored channel (unused, as ``c``).
+
+    Returns
+    -------
+    int
+        ``w * h * BAKE_BYTES_PER_TEXEL`` bytes.
+    """
     return w * h * BAKE_BYTES_PER_TEXEL
 
 
 def bake_memory(w: int, h: int) -> int:
     """Peak bytes one bake of a w x h source may need, for scheduling scene jobs (an upper bound:
-    the in-memory float64 pipeline's)."""
+    the in-memory float64 pipeline's).
+
+    Parameters
+    ----------
+    w, h : int
+        Source size in texels.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
     return in_memory_need(w, h, 1, 2)
 
 
@@ -179,6 +297,20 @@ def check_memory(path: str, w: int, h: int, need: int | None = None) -> None:
     """Fail clearly, before reading pixels, when a bake of w x h would not fit in memory.
 
     ``need``: the bake's peak bytes (default: the in-memory float64 pipeline's).
+
+    Parameters
+    ----------
+    path : str
+        The input, for the message.
+    w, h : int
+        Size in texels.
+    need : int, optional
+        Peak bytes of the bake.
+
+    Returns
+    -------
+    None
+        BadInput when ``need`` exceeds the memory available (no check when unknown).
     """
     need = w * h * BAKE_BYTES_PER_TEXEL if need is None else need
     have = available_memory()
@@ -194,6 +326,18 @@ def read_image(path: str, memory_need: MemoryNeed = in_memory_need) -> SourceIma
     oversized (> 16384 per side, or more than ``memory_need`` says fits in
     memory) image, an unsupported channel count, or NaN/Inf pixels.
     Pixels stay in the file's type (:attr:`SourceImage.raw`).
+
+    Parameters
+    ----------
+    path : str or Path
+        A regular file (FIFOs and devices are refused).
+    memory_need : MemoryNeed
+        ``need(width, height, channels, bytes per channel) -> bytes`` of the bake.
+
+    Returns
+    -------
+    SourceImage
+        The single image of the file, (H, W, C) with C in 1..4.
     """
     notes: list[str] = []
     try:
@@ -275,6 +419,18 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
     map; any other 2-, 3- or 4-channel image is a normal map.  An alpha
     channel (as the file declares it) is not counted: grey + alpha is a
     height map, RGBA a normal map or, with R == G == B, a height map.
+
+    Parameters
+    ----------
+    img : SourceImage
+        The decoded image.
+    requested : str
+        ``auto``, ``height`` or ``normal``.
+
+    Returns
+    -------
+    str
+        ``height`` or ``normal``; BadInput when the image cannot be the kind requested.
     """
     if requested not in KINDS:
         raise BadInput(f"unknown kind {requested!r}; expected one of {', '.join(KINDS)}")
@@ -301,12 +457,40 @@ def decode_normals(img: SourceImage) -> tuple[np.ndarray, np.ndarray]:
 
     Invalid: zero length or n.z <= 0 after renormalization.  Alpha is ignored
     (read unassociated, so it never scales the stored normal).
+
+    Parameters
+    ----------
+    img : SourceImage
+        A normal map, 2 colour channels (n.z reconstructed) or 3.
+
+    Returns
+    -------
+    normals : ndarray
+        (H, W, 3) float64 unit tangent-space normals in the file's y convention
+        (zero-length texels become (0, 0, -1)).
+    invalid : ndarray
+        (H, W) bool.
     """
     return decode_normal_pixels(img.colour, img.unorm)
 
 
 def decode_normal_pixels(colour: np.ndarray, unorm: bool) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`decode_normals` of float64 colour pixels (..., C'), unorm-scaled to [0, 1] when ``unorm``."""
+    """:func:`decode_normals` of float64 colour pixels (..., C'), unorm-scaled to [0, 1] when ``unorm``.
+
+    Parameters
+    ----------
+    colour : ndarray
+        (n, W, C') float64 colour pixels, C' >= 2.
+    unorm : bool
+        The pixels are unorm in [0, 1] (mapped to [-1, 1]); else signed as stored.
+
+    Returns
+    -------
+    normals : ndarray
+        (n, W, 3) float64 unit normals.
+    invalid : ndarray
+        (n, W) bool, zero length or n.z <= 0.
+    """
     p = colour[..., :3] if colour.shape[-1] >= 3 else colour[..., :2]
     v = 2.0 * p - 1.0 if unorm else p.copy()
     if v.shape[2] == 2:
@@ -323,6 +507,20 @@ def normal_map_slopes(n: np.ndarray, invalid: np.ndarray) -> tuple[np.ndarray, i
     """Slopes of unit normals with n.z clamped to NZ_MIN; returns (b, clamped count).
 
     Invalid normals (n.z <= 0) keep their xy direction at the largest slope.
+
+    Parameters
+    ----------
+    n : ndarray
+        (..., 3) unit normals.
+    invalid : ndarray
+        (...) bool mask of invalid normals.
+
+    Returns
+    -------
+    b : ndarray
+        (..., 2) float64 texel-space slopes (n.x / n.z, n.y / n.z), |b| <= MAX_SLOPE.
+    clamped : int
+        Texels clamped (n.z < NZ_MIN, invalid ones included).
     """
     b = n[..., :2] / np.maximum(n[..., 2:3], maths.NZ_MIN)
     if np.any(invalid):
@@ -341,6 +539,28 @@ def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
 
     A normal map is read in ``input_normal_y`` (default: ``normal_y``); when the
     two differ its y is flipped.  Height-map slopes are computed in ``normal_y``.
+
+    Parameters
+    ----------
+    img : SourceImage
+        The decoded image.
+    kind : str
+        ``height`` or ``normal``.
+    height_scale : float
+        Texels of height per stored unit (height maps).
+    normal_y : {"gl", "dx"}
+        The output tangent frame's y convention.
+    edge : {"wrap", "clamp"}
+        Edge handling of the height derivative.
+    slope_filter : {"central", "sobel"}
+        The height derivative filter.
+    input_normal_y : {"gl", "dx"}, optional
+        The normal map's own y convention.
+
+    Returns
+    -------
+    Slopes
+        (H, W, 2) float64 texel-space slopes and the clamp counts.
     """
     if kind == "height":
         b = maths.slopes_from_height(img.colour[..., 0], height_scale, edge=edge,
@@ -362,6 +582,24 @@ def band_slopes(img: SourceImage, kind: str, r0: int, r1: int, *, height_scale: 
     The same arithmetic as the whole-image functions (a height band reads one
     row more on each side, wrapped or clamped by ``edge``), so the slopes are
     the same numbers; only one band of float64 temporaries exists at a time.
+
+    Parameters
+    ----------
+    img, kind
+        As for :func:`source_slopes`.
+    r0, r1 : int
+        The band's rows, 0 <= r0 < r1 <= H.
+    height_scale, normal_y, edge, slope_filter, input_normal_y
+        As for :func:`source_slopes`.
+
+    Returns
+    -------
+    b : ndarray
+        (2, r1 - r0, W) float64 texel-space slope planes (b.x, b.y).
+    clamped : int
+        Texels of the band clamped.
+    invalid : int
+        Invalid normal texels of the band (0 for height maps).
     """
     if kind == "height":
         h = img.raw.shape[0]
@@ -378,12 +616,42 @@ def band_slopes(img: SourceImage, kind: str, r0: int, r1: int, *, height_scale: 
 
 
 def check_clamping(path: str, s: Slopes, max_clamped: float) -> None:
-    """Fail when too many texels are invalid or had to be clamped."""
+    """Fail when too many texels are invalid or had to be clamped.
+
+    Parameters
+    ----------
+    path : str
+        The input, for the message.
+    s : Slopes
+        The slopes and their counts.
+    max_clamped : float
+        Largest fraction of texels (0..1) that may be clamped.
+
+    Returns
+    -------
+    None
+        BadInput when more than half the texels are invalid or more than
+        ``max_clamped`` were clamped.
+    """
     check_clamp_counts(path, s.texels, s.clamped, s.invalid, max_clamped)
 
 
 def check_clamp_counts(path: str, texels: int, clamped: int, invalid: int, max_clamped: float) -> None:
-    """:func:`check_clamping` from the counts: ``texels`` in all, ``clamped``, ``invalid``."""
+    """:func:`check_clamping` from the counts: ``texels`` in all, ``clamped``, ``invalid``.
+
+    Parameters
+    ----------
+    path : str
+        The input, for the message.
+    texels, clamped, invalid : int
+        Texel counts.
+    max_clamped : float
+        Largest fraction of texels (0..1) that may be clamped.
+
+    Returns
+    -------
+    None
+    """
     if invalid > 0.5 * texels:
         raise BadInput(f"{path}: n.z <= 0 at {invalid} of {texels} texels; "
                        "this is not a tangent-space normal map")

@@ -78,6 +78,24 @@ def slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = 
     ``h``: (H, W) heights in stored units; ``height_scale`` converts them to
     texels.  Returns (H, W, 2) float64 slopes (dimensionless) in the
     tangent frame of ``normal_y``.
+
+    Parameters
+    ----------
+    h : ndarray
+        (H, W) heights in stored units, row 0 at the top.
+    height_scale : float
+        Texels of height per stored unit.
+    edge : {"wrap", "clamp"}
+        How samples past the image edge are taken (:data:`EDGE_MODES`).
+    slope_filter : {"central", "sobel"}
+        The derivative filter (:data:`SLOPE_FILTERS`).
+    normal_y : {"gl", "dx"}
+        Tangent-space +y up (``gl``, decreasing row) or down (``dx``).
+
+    Returns
+    -------
+    ndarray
+        (H, W, 2) float64 texel-space slopes (b.x, b.y), height per texel.
     """
     h = np.asarray(h, dtype=np.float64) * float(height_scale)
     dh_dcol = _derivative(h, 1, edge, slope_filter)
@@ -129,6 +147,24 @@ def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: s
     of rows r0 .. r1 - 1 as planes, (2, n, W) float64 = (b.x, b.y): the same
     numbers as the whole-image function gives for those rows (the same
     operations in the same order).
+
+    Parameters
+    ----------
+    h : ndarray
+        (n + 2, W) heights in stored units, halo rows included.
+    height_scale : float
+        Texels of height per stored unit.
+    edge : {"wrap", "clamp"}
+        Column edge handling (the row halo is already resolved).
+    slope_filter : {"central", "sobel"}
+        The derivative filter.
+    normal_y : {"gl", "dx"}
+        Tangent-space +y convention.
+
+    Returns
+    -------
+    ndarray
+        (2, n, W) float64 planes (b.x, b.y), texel-space slopes.
     """
     if slope_filter not in SLOPE_FILTERS:
         raise ValueError(f"unknown slope filter {slope_filter!r}")
@@ -156,6 +192,19 @@ def clamp_slope_planes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> int:
 
     The same test and scaling (``hypot > max_slope``), evaluated only where
     b.x^2 + b.y^2 comes near max_slope^2.
+
+    Parameters
+    ----------
+    b : ndarray
+        (2, ...) float64 slope planes (b.x, b.y), texel space; modified in place.
+        Each plane must be contiguous (reshaped as a view).
+    max_slope : float
+        The longest slope kept (dimensionless, default :data:`MAX_SLOPE`).
+
+    Returns
+    -------
+    int
+        The number of texels whose slope was scaled back.
     """
     near = b[0] * b[0]
     near += b[1] * b[1]
@@ -176,6 +225,20 @@ def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarra
 
     This is the same as clamping n.z to ``NZ_MIN`` and renormalizing n.xy.
     Returns the clamped (H, W, 2) slopes and the number of texels clamped.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes (b.x, b.y); not modified.
+    max_slope : float
+        The longest slope kept (dimensionless, default :data:`MAX_SLOPE`).
+
+    Returns
+    -------
+    slopes : ndarray
+        (H, W, 2) slopes, ``b`` itself when nothing was clamped, else a copy.
+    count : int
+        The number of texels clamped.
     """
     length = np.hypot(b[..., 0], b[..., 1])
     over = length > max_slope
@@ -187,7 +250,18 @@ def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarra
 
 
 def normals_from_slopes(b: np.ndarray) -> np.ndarray:
-    """Unit normals normalize(b.x, b.y, 1), shape (H, W, 3)."""
+    """Unit normals normalize(b.x, b.y, 1), shape (H, W, 3).
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes (b.x, b.y).
+
+    Returns
+    -------
+    ndarray
+        (H, W, 3) float64 unit tangent-space normals (n.x, n.y, n.z), n.z > 0.
+    """
     inv = 1.0 / np.sqrt(1.0 + b[..., 0] ** 2 + b[..., 1] ** 2)
     return np.stack([b[..., 0] * inv, b[..., 1] * inv, inv], axis=-1)
 
@@ -196,6 +270,24 @@ def moments(b: np.ndarray, channels: tuple[str, ...] = CHANNELS) -> np.ndarray:
     """Level-0 LEAN quantities named ``channels`` (from :data:`CHANNELS`), (H, W, len).
 
     ``b``: (H, W, 2) slopes.  N = normalize(b.x, b.y, 1), B = b, M = b b^T.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes (b.x, b.y).
+    channels : tuple of str
+        Names from :data:`CHANNELS`, in the order wanted.
+
+    Returns
+    -------
+    ndarray
+        (H, W, len(channels)) float64: unit normal components, slopes (height per
+        texel) and second moments (their squares and product).
+
+    Raises
+    ------
+    ValueError
+        A name not in :data:`CHANNELS`.
     """
     bx, by = b[..., 0], b[..., 1]
     out = np.empty(b.shape[:2] + (len(channels),))
@@ -223,12 +315,34 @@ def moments(b: np.ndarray, channels: tuple[str, ...] = CHANNELS) -> np.ndarray:
 
 
 def base_moments(b: np.ndarray) -> np.ndarray:
-    """Level-0 LEAN array (H, W, 8) in :data:`CHANNELS` order from (H, W, 2) slopes."""
+    """Level-0 LEAN array (H, W, 8) in :data:`CHANNELS` order from (H, W, 2) slopes.
+
+    Parameters
+    ----------
+    b : ndarray
+        (H, W, 2) texel-space slopes (b.x, b.y).
+
+    Returns
+    -------
+    ndarray
+        (H, W, 8) float64: N.x, N.y, N.z, B.x, B.y, M.xx, M.xy, M.yy.
+    """
     return moments(b, CHANNELS)
 
 
 def cross_moments(bf: np.ndarray, bg: np.ndarray) -> np.ndarray:
-    """Level-0 mixture array (H, W, 4) in :data:`MIX_CHANNELS` order."""
+    """Level-0 mixture array (H, W, 4) in :data:`MIX_CHANNELS` order.
+
+    Parameters
+    ----------
+    bf, bg : ndarray
+        (H, W, 2) texel-space slopes of the two layers f and g.
+
+    Returns
+    -------
+    ndarray
+        (H, W, 4) float64: bf.x bg.x, bf.y bg.y, bf.x bg.y, bg.x bf.y.
+    """
     return np.stack([bf[..., 0] * bg[..., 0], bf[..., 1] * bg[..., 1],
                      bf[..., 0] * bg[..., 1], bg[..., 0] * bf[..., 1]], axis=-1)
 
@@ -238,7 +352,19 @@ def cross_moments(bf: np.ndarray, bg: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 def level_sizes(width: int, height: int) -> list[tuple[int, int]]:
-    """(width, height) of every level of a full ROUND_DOWN chain, down to 1x1."""
+    """(width, height) of every level of a full ROUND_DOWN chain, down to 1x1.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+
+    Returns
+    -------
+    list of tuple of int
+        (width, height) per level, level 0 first; each side halves, rounding
+        down, never below 1.
+    """
     sizes = [(width, height)]
     while sizes[-1] != (1, 1):
         w, h = sizes[-1]
@@ -318,7 +444,24 @@ def _resample_axis(a: np.ndarray, taps: _Taps, axis: int) -> np.ndarray:
 
 def downsample(a: np.ndarray, size: tuple[int, int], *, mip_filter: str = "box",
                edge: str = "wrap") -> np.ndarray:
-    """Filter (H, W, C) ``a`` down to ``size`` = (width, height) with non-negative weights."""
+    """Filter (H, W, C) ``a`` down to ``size`` = (width, height) with non-negative weights.
+
+    Parameters
+    ----------
+    a : ndarray
+        (H, W, C) linear quantity (float64).
+    size : tuple of int
+        Output (width, height) in texels, note the order (width first).
+    mip_filter : {"box", "tent"}
+        Exact-area box or tent of twice the box footprint (:data:`MIP_FILTERS`).
+    edge : {"wrap", "clamp"}
+        How the tent's taps past the edge are taken (the box never crosses it).
+
+    Returns
+    -------
+    ndarray
+        (height, width, C) float64; weights sum to 1 for every output texel.
+    """
     h, w = a.shape[:2]
     if mip_filter == "box" and h == 2 * size[1] and w == 2 * size[0]:
         # Fast path, the same exact-area box: mean of each 2x2 block.
@@ -340,6 +483,21 @@ def mip_chain(level0: np.ndarray, *, mip_filter: str = "box", edge: str = "wrap"
     box filters across a non-integer ratio (e.g. 15 -> 7 -> 3) would weight a
     straddling texel's whole footprint and is not an exact area average.
     The tent filter is always applied to the previous level.
+
+    Parameters
+    ----------
+    level0 : ndarray
+        (H, W, C) linear quantity, e.g. the (H, W, 8) LEAN array.
+    mip_filter : {"box", "tent"}
+        The downsampling filter.
+    edge : {"wrap", "clamp"}
+        Edge handling of the tent filter.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, C) per level as :func:`level_sizes` gives, ``level0`` itself first,
+        down to (1, 1, C).
     """
     h, w = level0.shape[:2]
     levels = [level0]
@@ -358,13 +516,37 @@ def mip_chain(level0: np.ndarray, *, mip_filter: str = "box", edge: str = "wrap"
 # --------------------------------------------------------------------------
 
 def covariance(B: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """Sigma = M - B B^T as (..., 3) = (S.xx, S.xy, S.yy) from B (..., 2) and M (..., 3) = (M.xx, M.xy, M.yy)."""
+    """Sigma = M - B B^T as (..., 3) = (S.xx, S.xy, S.yy) from B (..., 2) and M (..., 3) = (M.xx, M.xy, M.yy).
+
+    Parameters
+    ----------
+    B : ndarray
+        (..., 2) first moments (mean slopes, height per texel).
+    M : ndarray
+        (..., 3) second moments (M.xx, M.xy, M.yy), slope units squared.
+
+    Returns
+    -------
+    ndarray
+        (..., 3) covariance (S.xx, S.xy, S.yy), slope units squared.
+    """
     bx, by = B[..., 0], B[..., 1]
     return np.stack([M[..., 0] - bx * bx, M[..., 1] - bx * by, M[..., 2] - by * by], axis=-1)
 
 
 def sigma(moments: np.ndarray) -> np.ndarray:
-    """Covariance (..., 3) = (S.xx, S.xy, S.yy) from a (..., 8) LEAN array."""
+    """Covariance (..., 3) = (S.xx, S.xy, S.yy) from a (..., 8) LEAN array.
+
+    Parameters
+    ----------
+    moments : ndarray
+        (..., 8) LEAN array in :data:`CHANNELS` order.
+
+    Returns
+    -------
+    ndarray
+        (..., 3) covariance (S.xx, S.xy, S.yy), slope units squared.
+    """
     return covariance(moments[..., 3:5], moments[..., 5:8])
 
 
@@ -387,19 +569,57 @@ def eigen2(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     angle (radians, from +x toward +y) of lam1's eigenvector.  Closed form,
     no cancellation in the angle; ``lam2 = t - r`` is accurate to
     ``~1e-16 * |lam1|`` absolute, ample once ``1/s`` is added.
+
+    Parameters
+    ----------
+    s : ndarray
+        (..., 3) symmetric matrices (xx, xy, yy).
+
+    Returns
+    -------
+    lam1, lam2 : ndarray
+        (...) eigenvalues, lam1 >= lam2.
+    phi : ndarray
+        (...) angle of lam1's eigenvector in radians, in [-pi/2, pi/2].
     """
     t, r, dd, xy = _centre_radius(s)
     return t + r, t - r, 0.5 * np.arctan2(xy, dd)
 
 
 def from_eigen2(lam1: np.ndarray, lam2: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """The symmetric 2x2 matrices (..., 3) with eigenvalues lam1, lam2 and lam1's eigenvector at ``phi``."""
+    """The symmetric 2x2 matrices (..., 3) with eigenvalues lam1, lam2 and lam1's eigenvector at ``phi``.
+
+    The inverse of :func:`eigen2`.
+
+    Parameters
+    ----------
+    lam1, lam2 : ndarray
+        (...) eigenvalues (broadcastable).
+    phi : ndarray
+        (...) angle of lam1's eigenvector, radians from +x toward +y.
+
+    Returns
+    -------
+    ndarray
+        (..., 3) matrices (xx, xy, yy).
+    """
     c, s = np.cos(phi), np.sin(phi)
     return np.stack([lam1 * c * c + lam2 * s * s, (lam1 - lam2) * c * s, lam1 * s * s + lam2 * c * c], axis=-1)
 
 
 def spectral_norm2(s: np.ndarray) -> np.ndarray:
-    """Spectral norm max(|lam1|, |lam2|) = |t| + r of symmetric 2x2 matrices (..., 3)."""
+    """Spectral norm max(|lam1|, |lam2|) = |t| + r of symmetric 2x2 matrices (..., 3).
+
+    Parameters
+    ----------
+    s : ndarray
+        (..., 3) symmetric matrices (xx, xy, yy).
+
+    Returns
+    -------
+    ndarray
+        (...) spectral norms, in the units of ``s``.
+    """
     t, r, _, _ = _centre_radius(s)
     return np.abs(t) + r
 
@@ -410,6 +630,16 @@ def psd_violation(s: np.ndarray) -> np.ndarray:
     Returns, per texel, ``max(0, -lambda_min)``: the amount that must be added
     to the diagonal to make Sigma PSD (0 for a valid covariance).  Compare it
     against the stored-variance error bound.
+
+    Parameters
+    ----------
+    s : ndarray
+        (..., 3) covariances (S.xx, S.xy, S.yy), slope units squared.
+
+    Returns
+    -------
+    ndarray
+        (...) float64, non-negative, slope units squared.
     """
     t, r, _, _ = _centre_radius(s)
     return np.maximum(0.0, r - t)

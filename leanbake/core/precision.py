@@ -35,6 +35,11 @@ def check_shininess_value(s, what: str = "shininess") -> float:
         The exponent.
     what : str
         How the message names it (``--shininess``, a scene key).
+
+    Returns
+    -------
+    float
+        ``s`` as a positive, finite float.
     """
     try:
         value = float(s)
@@ -104,7 +109,18 @@ def safe_shininess(roles: dict[str, list[np.ndarray]], b_max: float) -> dict[str
 
 
 def format_shininess(s: float | None) -> str:
-    """A safe limit for messages, rounded *down* to 2 significant digits: 690, 27,000, 10⁸."""
+    """A safe limit for messages, rounded *down* to 2 significant digits: 690, 27,000, 10⁸.
+
+    Parameters
+    ----------
+    s : float or None
+        A Blinn-Phong exponent (> 0), None for unbounded.
+
+    Returns
+    -------
+    str
+        The rounded limit (``any s`` for None); from 10⁶ up in powers of ten.
+    """
     if s is None:
         return "any s"
     e = int(np.floor(np.log10(s)))
@@ -118,7 +134,23 @@ def format_shininess(s: float | None) -> str:
 
 
 def shininess_message(shininess: float, table: dict[str, float | None], unsafe: list[str]) -> str:
-    """One line: which written encodings cannot hold ``shininess``, what each encoding holds."""
+    """One line: which written encodings cannot hold ``shininess``, what each encoding holds.
+
+    Parameters
+    ----------
+    shininess : float
+        The requested Blinn-Phong exponent.
+    table : dict
+        Pixel-format label -> max safe shininess (None: unbounded), the first
+        label being the written map's.
+    unsafe : list of str
+        The written labels whose limit is below ``shininess``.
+
+    Returns
+    -------
+    str
+        The message, without a trailing newline.
+    """
     def key(label):
         return np.inf if table[label] is None else table[label]
     holds = "; ".join(f"{label} holds s ≤ {format_shininess(table[label])}"
@@ -219,6 +251,22 @@ def engine_entry(options, roles: dict[str, list[np.ndarray]] | None, b_max: floa
 
     ``options``: concrete pixel formats; ``precision``: the manifest's
     per-container precision of the files written.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        With concrete pixel formats and ``engine`` (None: no record).
+    roles : dict or None
+        ``lean1``/``lean2`` -> float64 mip chains, (h, w, 4) per level.
+    b_max : float
+        The largest |B.x|, |B.y| (slope units, height per texel).
+    precision : dict
+        Container -> its :func:`manifest_precision` record.
+
+    Returns
+    -------
+    dict
+        ``{"engine_precision": ...}`` or ``{}``.
     """
     if options.engine is None:
         return {}
@@ -228,7 +276,17 @@ def engine_entry(options, roles: dict[str, list[np.ndarray]] | None, b_max: floa
 
 
 def check_engine(options) -> None:
-    """BadInput, before anything is written, if ``options.engine`` does not import what is written."""
+    """BadInput, before anything is written, if ``options.engine`` does not import what is written.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        With concrete pixel formats; nothing is checked when ``engine`` is None.
+
+    Returns
+    -------
+    None
+    """
     if options.engine is None:
         return
     formats = options.pixel_formats()
@@ -341,6 +399,17 @@ def texel_summary(levels: list[np.ndarray]) -> dict:
     A quantile q is the k-th smallest value with k = floor(q n) (0-based, no
     interpolation), so at most a fraction q of the texels have a smaller s_max:
     shading at s <= p001, at most 0.1% of texels may show quantization artifacts.
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w) float64 s_max per level (inf: unbounded).
+
+    Returns
+    -------
+    dict
+        ``min`` and the :data:`TEXEL_QUANTILES` keys -> Blinn-Phong exponent, or
+        None where the value is infinite.
     """
     flat = np.concatenate([lv.ravel() for lv in levels])
     n = len(flat)
@@ -353,6 +422,15 @@ def texel_precision(roles: dict[str, list[np.ndarray]], encoding: str,
                     tau: float = DEFAULT_TAU) -> tuple[dict, list[np.ndarray]]:
     """The manifest's per-texel record of one container and the s_max levels.
 
+    Parameters
+    ----------
+    roles : dict
+        ``lean1``/``lean2`` -> float64 mip chains, (h, w, 4) per level.
+    encoding : str
+        An :data:`leanbake.core.encoding.ENCODINGS` name.
+    tau : float
+        Tolerance (> 0).
+
     Returns
     -------
     (dict, list)
@@ -364,20 +442,55 @@ def texel_precision(roles: dict[str, list[np.ndarray]], encoding: str,
 
 
 def parse_precision_mode(mode: str) -> str:
-    """``mode`` if it is one of :data:`PRECISION_MODES`, else BadInput."""
+    """``mode`` if it is one of :data:`PRECISION_MODES`, else BadInput.
+
+    Parameters
+    ----------
+    mode : str
+        ``global``, ``texel`` or ``texel:QUANTILE``.
+
+    Returns
+    -------
+    str
+        ``mode`` unchanged.
+    """
     if mode not in PRECISION_MODES:
         raise BadInput(f"--precision {mode!r}: expected one of {', '.join(PRECISION_MODES)}")
     return mode
 
 
 def texel_limit(record: dict, mode: str) -> float | None:
-    """The per-texel safe shininess a ``texel`` or ``texel:QUANTILE`` mode checks against."""
+    """The per-texel safe shininess a ``texel`` or ``texel:QUANTILE`` mode checks against.
+
+    Parameters
+    ----------
+    record : dict
+        A :func:`texel_precision` record.
+    mode : str
+        ``texel`` (the minimum) or ``texel:p001`` / ``p01`` / ``p50``.
+
+    Returns
+    -------
+    float or None
+        The Blinn-Phong exponent limit, None for unbounded.
+    """
     key = "min" if mode == "texel" else mode.split(":", 1)[1]
     return record["texel_safe_shininess"][key]
 
 
 def texel_mode_phrase(mode: str) -> str:
-    """What passing a ``--precision`` texel mode promises, for messages."""
+    """What passing a ``--precision`` texel mode promises, for messages.
+
+    Parameters
+    ----------
+    mode : str
+        ``texel`` or ``texel:QUANTILE``.
+
+    Returns
+    -------
+    str
+        A phrase such as ``at most 0.1% of texels may show quantization artifacts``.
+    """
     if mode == "texel":
         return "no texel shows quantization artifacts"
     q = TEXEL_QUANTILES[mode.split(":", 1)[1]]
@@ -425,13 +538,34 @@ def check_texel_shininess(texel: dict[str, dict], shininess: float, mode: str, a
 
 
 def precision_map_levels(texel_levels: dict[str, list[np.ndarray]]) -> list[np.ndarray]:
-    """Per level, s_max per texel safe in every written container: the minimum over them."""
+    """Per level, s_max per texel safe in every written container: the minimum over them.
+
+    Parameters
+    ----------
+    texel_levels : dict
+        Container -> per-level (h, w) s_max arrays (:func:`texel_safe_shininess`).
+
+    Returns
+    -------
+    list of ndarray
+        (h, w) float64 per level, the element-wise minimum (inf: unbounded).
+    """
     chains = list(texel_levels.values())
     return [np.minimum.reduce([chain[L] for chain in chains]) for L in range(len(chains[0]))]
 
 
 def check_precision_map_path(path) -> None:
-    """BadInput unless ``path`` names an ``.exr`` file (the precision map's container)."""
+    """BadInput unless ``path`` names an ``.exr`` file (the precision map's container).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``--precision-map`` path.
+
+    Returns
+    -------
+    None
+    """
     if not str(path).lower().endswith(".exr"):
         raise BadInput(f"--precision-map {path}: must be an .exr file")
 
@@ -450,6 +584,10 @@ def write_precision_map(out, path, texel_levels: dict[str, list[np.ndarray]], al
         map holds their minimum, the limit every written file meets.
     all_levels : bool
         Write every level as a mip chain, not just level 0.
+
+    Returns
+    -------
+    None
     """
     from leanbake.formats import exr
 
@@ -467,6 +605,22 @@ def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: 
 
     ``pixel_formats``: container -> :class:`leanbake.formats.registry.PixelFormat`
     (``BakeOptions.pixel_formats()``).
+
+    Parameters
+    ----------
+    roles : dict
+        ``lean1``/``lean2`` -> float64 mip chains, (h, w, 4) per level.
+    pixel_formats : dict
+        Container -> :class:`leanbake.formats.registry.PixelFormat`.
+    tau : float
+        Tolerance (> 0).
+
+    Returns
+    -------
+    records : dict
+        Container -> :func:`texel_precision` record.
+    levels : dict
+        Container -> per-level (h, w) s_max arrays.
     """
     items = list(pixel_formats.items())
     with ThreadPoolExecutor(max_workers=2) as pool:   # numpy releases the GIL
@@ -477,7 +631,22 @@ def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: 
 def manifest_precision(b_max: float, encoded: dict[str, dict[str, EncodedTexture]],
                        texel: dict[str, dict]) -> dict:
     """The manifest's ``precision``: per container Olano's record (:func:`lean_precision`)
-    and the per-texel one (:func:`texel_precision`)."""
+    and the per-texel one (:func:`texel_precision`).
+
+    Parameters
+    ----------
+    b_max : float
+        The largest |B.x|, |B.y| (slope units, height per texel).
+    encoded : dict
+        Container -> {``lean1``/``lean2`` -> :class:`EncodedTexture`}.
+    texel : dict
+        Container -> :func:`texel_precision` record.
+
+    Returns
+    -------
+    dict
+        Container -> the two records merged.
+    """
     return {c: {**lean_precision(b_max, coded), **texel[c]} for c, coded in encoded.items()}
 
 
@@ -490,6 +659,12 @@ def shininess_table(coded: dict, b_max: float) -> dict[str, float | None]:
         (encoding name, ``lean1``/``lean2``) -> EncodedTexture (its ``error`` is used).
     b_max : float
         The largest |B.x|, |B.y|.
+
+    Returns
+    -------
+    dict
+        Pixel-format label (:data:`leanbake.formats.registry.ENCODING_LABELS`) ->
+        1 / eps_V as a Blinn-Phong exponent, None for no quantization error.
     """
     per_encoding = {enc: lean_precision(b_max, {role: coded[(enc, role)] for role in ("lean1", "lean2")})
                     ["max_safe_shininess"] for enc in dict.fromkeys(registry.ENCODING_LABELS.values())}
