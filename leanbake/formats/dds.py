@@ -81,6 +81,18 @@ def dds_bytes(levels: list[np.ndarray], dxgi_format: int) -> bytes:
     Arrays must already hold the format's dtype and channel count (see FORMAT_LAYOUT);
     the chain may stop before 1x1 but must start at the base level.
     Raises LeanbakeError on any mismatch.
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) stored texels per level, each max(1, d // 2) of the one before.
+    dxgi_format : int
+        A DXGI format number of :data:`FORMAT_LAYOUT`.
+
+    Returns
+    -------
+    bytes
+        The whole file: the 148-byte header, then the levels tightly packed.
     """
     if dxgi_format not in FORMAT_LAYOUT:
         raise LeanbakeError(f"DDS: unsupported DXGI format {dxgi_format!r}")
@@ -117,7 +129,22 @@ def dds_bytes(levels: list[np.ndarray], dxgi_format: int) -> bytes:
 
 
 def header_bytes(width: int, height: int, levels: int, dxgi_format: int) -> bytes:
-    """The 148 bytes before the pixel data: magic, DDS_HEADER and DDS_HEADER_DXT10."""
+    """The 148 bytes before the pixel data: magic, DDS_HEADER and DDS_HEADER_DXT10.
+
+    Parameters
+    ----------
+    width, height : int
+        Base-level size in texels.
+    levels : int
+        Mip levels in the file.
+    dxgi_format : int
+        A DXGI format number of :data:`FORMAT_LAYOUT`.
+
+    Returns
+    -------
+    bytes
+        148 bytes, little-endian.
+    """
     dtype, chans = FORMAT_LAYOUT[dxgi_format]
     hdr = dict.fromkeys(_FIELDS, 0)
     hdr.update(size=124, flags=_FLAGS, height=height, width=width, mip_map_count=levels,
@@ -136,6 +163,17 @@ class DdsStreamWriter:
     :meth:`write_rows` puts rows ``r0 ..`` of one level in place with
     ``pwrite``, so no level has to be held in memory.  ``levels``: the
     number of levels of the full ROUND_DOWN chain to write.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to create (mode 0600, truncated).
+    width, height : int
+        Base-level size, 1..MAX_SIDE texels.
+    levels : int
+        Mip levels, at most :data:`MAX_LEVELS`.
+    dxgi_format : int
+        A DXGI format number of :data:`FORMAT_LAYOUT`.
     """
 
     def __init__(self, path, width: int, height: int, levels: int, dxgi_format: int) -> None:
@@ -161,7 +199,22 @@ class DdsStreamWriter:
             raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
 
     def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
-        """Rows r0 .. r0 + n of ``level``: (n, w, C) in the format's dtype and channel count."""
+        """Rows r0 .. r0 + n of ``level``: (n, w, C) in the format's dtype and channel count.
+
+        Parameters
+        ----------
+        level : int
+            Mip level, 0 the largest.
+        r0 : int
+            First row of the band.
+        rows : ndarray
+            (n, w, C) in the format's dtype.
+
+        Returns
+        -------
+        None
+            LeanbakeError when the rows do not fit the level or cannot be written.
+        """
         w, h = self.sizes[level]
         if rows.shape[1:] != (w, self.channels) or r0 + rows.shape[0] > h or rows.dtype != self.dtype:
             raise LeanbakeError(f"DDS: rows {rows.shape} {rows.dtype} at {r0} do not fit level {level} "
@@ -176,6 +229,12 @@ class DdsStreamWriter:
             raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
 
     def close(self) -> None:
+        """Close the file (also :meth:`abort`; safe to call twice).
+
+        Returns
+        -------
+        None
+        """
         fd, self._fd = getattr(self, "_fd", None), None
         if fd is not None:
             os.close(fd)
@@ -184,7 +243,19 @@ class DdsStreamWriter:
 
 
 def write_dds(path, levels: list[np.ndarray], dxgi_format: int) -> None:
-    """Write ``dds_bytes(levels, dxgi_format)`` to ``path`` (a plain, non-atomic write)."""
+    """Write ``dds_bytes(levels, dxgi_format)`` to ``path`` (a plain, non-atomic write).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    levels, dxgi_format
+        As for :func:`dds_bytes`.
+
+    Returns
+    -------
+    None
+    """
     data = dds_bytes(levels, dxgi_format)
     try:
         Path(path).write_bytes(data)
@@ -198,6 +269,23 @@ class DdsImage:
 
     ``level_sizes[k]`` is level k's (width, height); ``levels`` is empty when
     only the header was read (:func:`read_dds_header`).
+
+    Parameters
+    ----------
+    width, height : int
+        Base-level size in texels.
+    mip_count : int
+        Levels declared in the header.
+    dxgi_format : int
+        The DXGI format number.
+    format_name : str
+        Its name (``R16G16B16A16_UNORM`` ...).
+    header : dict
+        The header fields by name.
+    levels : list of ndarray
+        (h, w, C) stored texels per level.
+    level_sizes : list of (int, int)
+        (width, height) per level.
     """
 
     width: int
@@ -211,14 +299,37 @@ class DdsImage:
 
     @property
     def dtype(self) -> np.dtype:
+        """The format's numpy dtype (little-endian).
+
+        Returns
+        -------
+        numpy.dtype
+        """
         return FORMAT_LAYOUT[self.dxgi_format][0]
 
     @property
     def channels(self) -> int:
+        """Channels per texel of the format.
+
+        Returns
+        -------
+        int
+        """
         return FORMAT_LAYOUT[self.dxgi_format][1]
 
     def level_offset(self, k: int) -> int:
-        """Byte offset of level ``k``'s first texel in the file."""
+        """Byte offset of level ``k``'s first texel in the file.
+
+        Parameters
+        ----------
+        k : int
+            Mip level.
+
+        Returns
+        -------
+        int
+            Bytes from the start of the file.
+        """
         texel = self.channels * self.dtype.itemsize
         return DATA_OFFSET + sum(w * h * texel for w, h in self.level_sizes[:k])
 
@@ -302,7 +413,18 @@ def _open(path):
 
 
 def read_dds_header(path) -> DdsImage:
-    """The header of a DDS file (148 bytes read, however large the file); ``levels`` is empty."""
+    """The header of a DDS file (148 bytes read, however large the file); ``levels`` is empty.
+
+    Parameters
+    ----------
+    path : str or Path
+        The DDS file (a regular file).
+
+    Returns
+    -------
+    DdsImage
+        Header facts and ``level_sizes``; BadInput for an invalid header.
+    """
     try:
         with _open(path) as f:
             size = os.fstat(f.fileno()).st_size
@@ -313,7 +435,24 @@ def read_dds_header(path) -> DdsImage:
 
 
 def read_dds_rows(f, img: DdsImage, level: int, y0: int, y1: int) -> np.ndarray:
-    """Rows ``y0:y1`` of one level, (y1 - y0, w, C) in the format's dtype, from an open file ``f``."""
+    """Rows ``y0:y1`` of one level, (y1 - y0, w, C) in the format's dtype, from an open file ``f``.
+
+    Parameters
+    ----------
+    f : file
+        The DDS file open for binary reading.
+    img : DdsImage
+        Its header.
+    level : int
+        Mip level.
+    y0, y1 : int
+        Row range of that level.
+
+    Returns
+    -------
+    ndarray
+        (y1 - y0, w, C) stored texels; BadInput when the file is truncated.
+    """
     w, _h = img.level_sizes[level]
     row = w * img.channels
     f.seek(img.level_offset(level) + y0 * row * img.dtype.itemsize)
@@ -328,6 +467,16 @@ def read_dds(source) -> DdsImage:
 
     Raises BadInput("<path>: <problem>") for anything that is not a single 2D texture
     in one of DXGI_FORMATS with all of its declared levels present.
+
+    Parameters
+    ----------
+    source : str, Path or bytes
+        The file, or its whole contents.
+
+    Returns
+    -------
+    DdsImage
+        With every level, (h, w, C) in the format's dtype.
     """
     if isinstance(source, (bytes, bytearray, memoryview)):
         data = bytes(source)
@@ -348,7 +497,18 @@ def read_dds(source) -> DdsImage:
 
 
 def describe(img: DdsImage) -> dict:
-    """A JSON-serialisable summary of ``img`` for ``leanbake info``."""
+    """A JSON-serialisable summary of ``img`` for ``leanbake info``.
+
+    Parameters
+    ----------
+    img : DdsImage
+        A parsed file (the header is enough).
+
+    Returns
+    -------
+    dict
+        Container, format, dtype, channels, sizes, header flags and pitch.
+    """
     dtype, chans = FORMAT_LAYOUT[img.dxgi_format]
     return {
         "container": "DDS (DX10)",

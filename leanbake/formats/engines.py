@@ -34,6 +34,19 @@ class Import:
     name of what it stores.  ``mips``: "file" (the file's chain is kept) or
     "regenerated" (from level 0).  ``settings``: import settings the helpers
     in integrations/ apply.  ``note``: a caveat (e.g. a version limit).
+
+    Parameters
+    ----------
+    stored_as : str
+        ``file``, ``half`` or ``rejected``.
+    engine_format : str
+        The engine's name of what it stores.
+    mips : str
+        ``file`` or ``regenerated``.
+    settings : dict
+        Import settings.
+    note : str
+        A caveat, or empty.
     """
     stored_as: str
     engine_format: str
@@ -133,6 +146,18 @@ def imported_container(engine: str, formats) -> str:
     """The container ``engine`` imports among the written ``formats``.
 
     Raises BadInput when the engine imports none of them.
+
+    Parameters
+    ----------
+    engine : str
+        ``godot``, ``unreal`` or ``unity``.
+    formats : iterable of str
+        The written containers (a dict keyed by container will do).
+
+    Returns
+    -------
+    str
+        The first container of :data:`PREFERRED` that is written.
     """
     for c in PREFERRED[engine]:
         if c in formats:
@@ -142,7 +167,21 @@ def imported_container(engine: str, formats) -> str:
 
 
 def import_fact(engine: str, container: str, texel_format: str) -> Import:
-    """The :class:`Import` of a file; BadInput if the engine rejects it."""
+    """The :class:`Import` of a file; BadInput if the engine rejects it.
+
+    Parameters
+    ----------
+    engine : str
+        An engine of :data:`IMPORTS`.
+    container : str
+        ``dds``, ``ktx2`` or ``exr``.
+    texel_format : str
+        The texel format written (``float16``, ``unorm16`` ...; half/float for EXR).
+
+    Returns
+    -------
+    Import
+    """
     fact = IMPORTS[engine][(container, texel_format)]
     if fact.stored_as == "rejected":
         raise BadInput(f"engine {engine} does not import {container.upper()} {texel_format}: {fact.note}")
@@ -156,6 +195,18 @@ def converted_error(levels: list[np.ndarray], encoding_name: str) -> np.ndarray:
     ``levels``: the exact float64 chain, (h, w, C) per level.  The stored
     texels q become the sampler value q / levels (unorm/snorm) or the float
     value, are rounded to half, and decode with the file's scale and offset.
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) float64 per level.
+    encoding_name : str
+        An :data:`leanbake.core.encoding.ENCODINGS` name.
+
+    Returns
+    -------
+    ndarray
+        (C,) float64, in value units.
     """
     from leanbake.core.encoding import encode_levels  # the encoder the files are written with
     enc = ENCODINGS[encoding_name]
@@ -176,6 +227,18 @@ def variance_error(err1: np.ndarray, err2: np.ndarray, b_max: float) -> float:
     """Olano's eps_V = max(eps_M, 2 max|B| eps_B) of a LEAN pair's per-channel errors.
 
     lean1 = (N.x, N.y, N.z, M.xy); lean2 = (B.x, B.y, M.xx, M.yy).
+
+    Parameters
+    ----------
+    err1, err2 : ndarray
+        (4,) per-channel errors of lean1 and lean2, value units.
+    b_max : float
+        Largest |B.x|, |B.y| (slope units, height per texel).
+
+    Returns
+    -------
+    float
+        eps_V in slope units squared; 1 / eps_V is the max safe Blinn-Phong exponent.
     """
     return float(max(err1[3], err2[2], err2[3], 2.0 * b_max * max(err2[0], err2[1])))
 

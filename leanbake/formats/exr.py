@@ -69,6 +69,28 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     Each level is written in bands of :data:`BAND_TILE_ROWS` tile rows, so a
     failed write (a full disk) ends in OutputError instead of a hang.
     ``compression``: one of :data:`COMPRESSIONS` (all lossless).
+
+    Parameters
+    ----------
+    path : str
+        The file to write.
+    levels : list of ndarray
+        (h, w, C) per level, largest first (ROUND_DOWN sizes).
+    channel_names : tuple of str
+        C channel names (``R``, ``G`` ... or ``Y``).
+    pixel_type : {"half", "float"}
+        The stored pixel type.
+    wrap : {"periodic", "clamp"}
+        The recorded wrap mode.
+    attributes : dict, optional
+        Extra string header attributes.
+    compression : str
+        One of :data:`COMPRESSIONS`.
+
+    Returns
+    -------
+    None
+        OutputError on a failed write.
     """
     dtype = PIXEL_TYPES[pixel_type][1]
     out = oiio.ImageOutput.create(path)
@@ -112,6 +134,17 @@ class ExrStreamWriter:
     multiple of :data:`TILE`, rows in order); the smaller levels, a third of
     level 0's size together, are kept until :meth:`close` appends them.
     ``compression``: one of :data:`COMPRESSIONS`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    width, height : int
+        Level-0 size in texels.
+    levels : int
+        Mip levels (ROUND_DOWN chain).
+    channel_names, pixel_type, wrap, attributes, compression
+        As for :func:`write_exr`.
     """
 
     def __init__(self, path, width: int, height: int, levels: int, channel_names: tuple[str, ...],
@@ -141,7 +174,21 @@ class ExrStreamWriter:
             raise _write_failure(self.path, f"EXR level {level}", self._out.geterror())
 
     def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
-        """Rows r0 .. r0 + n of ``level`` as (n, w, C) in the file's pixel dtype."""
+        """Rows r0 .. r0 + n of ``level`` as (n, w, C) in the file's pixel dtype.
+
+        Parameters
+        ----------
+        level : int
+            Mip level, 0 the largest.
+        r0 : int
+            First row (level 0: a multiple of :data:`TILE`, in order).
+        rows : ndarray
+            (n, w, C) in the file's pixel dtype (float16 or float32).
+
+        Returns
+        -------
+        None
+        """
         if level > 0:
             self.pending[level - 1][r0:r0 + rows.shape[0]] = rows
             return
@@ -162,7 +209,13 @@ class ExrStreamWriter:
                 raise _write_failure(self.path, f"EXR level {level}", self._out.geterror())
 
     def close(self) -> None:
-        """Append the kept levels and close the file."""
+        """Append the kept levels and close the file.
+
+        Returns
+        -------
+        None
+            OutputError on a failed write.
+        """
         try:
             if self._next_row != self.sizes[0][1]:
                 raise OutputError(f"{self.path}: EXR level 0 incomplete ({self._next_row} rows written)")
@@ -178,7 +231,12 @@ class ExrStreamWriter:
             raise _write_failure(self.path, "EXR", out.geterror())
 
     def abort(self) -> None:
-        """Close without completing (the caller removes the partial file)."""
+        """Close without completing (the caller removes the partial file).
+
+        Returns
+        -------
+        None
+        """
         out, self._out = self._out, None
         if out is not None:
             out.close()
@@ -186,7 +244,32 @@ class ExrStreamWriter:
 
 @dataclass
 class ExrImage:
-    """An EXR mip chain as read back: header facts and (h, w, C) levels."""
+    """An EXR mip chain as read back: header facts and (h, w, C) levels.
+
+    Parameters
+    ----------
+    path : str
+        The file read.
+    pixel_type : str
+        ``half`` or ``float``.
+    channel_names : tuple of str
+        The file's channel names.
+    tiled : bool
+        Whether the file is tiled.
+    tile_size : tuple of int
+        (width, height) of a tile.
+    compression : str
+        The header's compression name.
+    level_mode : str
+        ``MIPMAP_LEVELS`` or ``ONE_LEVEL``.
+    rounding : str
+        ``down``, ``up`` or ``unknown``.
+    attributes : dict
+        Extra header attributes.
+    levels : list of ndarray
+        (h, w, C) stored texels per level, level 0 first ((h, w, 0) when only
+        the header was read).
+    """
     path: str
     pixel_type: str
     channel_names: tuple[str, ...]
@@ -200,10 +283,24 @@ class ExrImage:
 
     @property
     def width(self) -> int:
+        """Level-0 width.
+
+        Returns
+        -------
+        int
+            Texels.
+        """
         return self.levels[0].shape[1]
 
     @property
     def height(self) -> int:
+        """Level-0 height.
+
+        Returns
+        -------
+        int
+            Texels.
+        """
         return self.levels[0].shape[0]
 
 
@@ -211,6 +308,16 @@ def oiio_error(obj=None) -> str:
     """The last OpenImageIO error (of ``obj`` or global) as one line; never raises.
 
     A hostile file can put bytes that are not UTF-8 into the message.
+
+    Parameters
+    ----------
+    obj : object, optional
+        An OpenImageIO ImageInput/ImageOutput; None for the global error.
+
+    Returns
+    -------
+    str
+        The message's last line, or a fixed text when there is none or it cannot be decoded.
     """
     try:
         msg = obj.geterror() if obj is not None else oiio.geterror()
@@ -307,13 +414,31 @@ class ExrReader:
 
     @property
     def band(self) -> int:
-        """Row bands for :meth:`rows` start at multiples of this (the tile height)."""
+        """Row bands for :meth:`rows` start at multiples of this (the tile height).
+
+        Returns
+        -------
+        int
+            Rows; 1 for a scanline file.
+        """
         return self.tile_size[1] if self.tiled and self.tile_size[1] > 0 else 1
 
     def rows(self, level: int, y0: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1`` of mip level ``level``: (y1 - y0, w, C) in the stored pixel type.
 
         ``y0`` is a multiple of :attr:`band`, and so is ``y1`` unless it is the level's height.
+
+        Parameters
+        ----------
+        level : int
+            Mip level, 0 the largest.
+        y0, y1 : int
+            Row range of that level.
+
+        Returns
+        -------
+        ndarray
+            (y1 - y0, w, C) float16 or float32; BadInput on a failed or short read.
         """
         w, _h = self.level_sizes[level]
         ox, oy = self._origins[level]
@@ -330,6 +455,12 @@ class ExrReader:
         return a.reshape(y1 - y0, w, self.nchannels)
 
     def close(self) -> None:
+        """Close the file (safe to call twice).
+
+        Returns
+        -------
+        None
+        """
         if self._inp is not None:
             self._inp.close()
             self._inp = None
@@ -346,6 +477,18 @@ def read_exr(path: str, read_pixels: bool = True) -> ExrImage:
 
     With ``read_pixels=False`` only the header is read and each level is an
     empty (h, w, 0) array.
+
+    Parameters
+    ----------
+    path : str
+        The EXR file.
+    read_pixels : bool
+        Read the texels too.
+
+    Returns
+    -------
+    ExrImage
+        Header facts and (h, w, C) levels.
     """
     with ExrReader(path) as r:
         levels = [r.rows(k, 0, h) if read_pixels else np.empty((h, w, 0))

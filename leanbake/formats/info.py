@@ -15,6 +15,17 @@ def describe_file(path) -> dict:
 
     Reads headers only (see each container's ``describe`` in the registry);
     ``container`` is the registry's name (``exr``, ``dds``) or ``manifest``.
+
+    Parameters
+    ----------
+    path : str or Path
+        A regular file.
+
+    Returns
+    -------
+    dict
+        ``file``, ``container`` and the container's description, or for a
+        manifest ``manifest`` (the document) and ``path_problems``.
     """
     path = Path(path)
     try:
@@ -37,6 +48,18 @@ def path_problems(mpath, doc: dict) -> list[dict]:
     """The texture paths of a manifest that break the confinement rule, as {"path", "reason"}.
 
     Nothing is opened: ``info`` only shows a manifest.
+
+    Parameters
+    ----------
+    mpath : str or Path
+        The manifest file (its directory confines the paths).
+    doc : dict
+        The loaded manifest.
+
+    Returns
+    -------
+    list of dict
+        ``{"path", "reason"}`` per refused texture path, empty when all are fine.
     """
     out = []
     for t in doc["textures"]:
@@ -48,7 +71,18 @@ def path_problems(mpath, doc: dict) -> list[dict]:
 
 
 def format_text(d: dict) -> str:
-    """Human-readable form of :func:`describe_file`'s result."""
+    """Human-readable form of :func:`describe_file`'s result.
+
+    Parameters
+    ----------
+    d : dict
+        A :func:`describe_file` result.
+
+    Returns
+    -------
+    str
+        Lines of text.
+    """
     if d["container"] == "manifest":
         m = d["manifest"]
         lines = [f"{d['file']}: leanbake {m['kind']} manifest '{m['name']}' (tool {m['tool']['version']})"]

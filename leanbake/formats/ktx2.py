@@ -85,13 +85,36 @@ def _align(n: int, a: int) -> int:
 
 
 def level_alignment(vk_format: int) -> int:
-    """Byte alignment of each level's data: lcm(texel block size, 4)."""
+    """Byte alignment of each level's data: lcm(texel block size, 4).
+
+    Parameters
+    ----------
+    vk_format : int
+        A VkFormat number of :data:`FORMAT_LAYOUT`.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
     dtype, chans = FORMAT_LAYOUT[vk_format]
     return math.lcm(dtype.itemsize * chans, 4)
 
 
 def dfd_bytes(vk_format: int) -> bytes:
-    """The Data Format Descriptor (dfdTotalSize + one basic block) of ``vk_format``."""
+    """The Data Format Descriptor (dfdTotalSize + one basic block) of ``vk_format``.
+
+    Parameters
+    ----------
+    vk_format : int
+        A VkFormat number of :data:`FORMAT_LAYOUT`.
+
+    Returns
+    -------
+    bytes
+        Little-endian DFD: linear transfer, BT.709 primaries, straight alpha,
+        one sample per channel.
+    """
     dtype, chans = FORMAT_LAYOUT[vk_format]
     bits = dtype.itemsize * 8
     block_size = 24 + 16 * chans
@@ -125,6 +148,15 @@ def kvd_bytes(entries: dict[str, str]) -> bytes:
 
     Values are written as UTF-8 strings with a terminating NUL, as the spec
     asks of KTXorientation and KTXwriter.
+
+    Parameters
+    ----------
+    entries : dict
+        Key -> string value.
+
+    Returns
+    -------
+    bytes
     """
     out = b""
     for key in sorted(entries, key=lambda k: k.encode("utf-8")):
@@ -206,7 +238,22 @@ def ktx2_bytes(levels: list[np.ndarray], vk_format: int, writer: str | None = No
 
 
 def write_ktx2(path, levels: list[np.ndarray], vk_format: int) -> None:
-    """Write ``ktx2_bytes(levels, vk_format)`` to ``path`` (a plain, non-atomic write)."""
+    """Write ``ktx2_bytes(levels, vk_format)`` to ``path`` (a plain, non-atomic write).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    levels : list of ndarray
+        (h, w, C) stored texels per level, base first, in the format's dtype.
+    vk_format : int
+        A VkFormat number of :data:`FORMAT_LAYOUT`.
+
+    Returns
+    -------
+    None
+        LeanbakeError on a failed write.
+    """
     data = ktx2_bytes(levels, vk_format)
     try:
         Path(path).write_bytes(data)
@@ -220,6 +267,23 @@ class Ktx2Image:
 
     ``level_index``: (byteOffset, byteLength, uncompressedByteLength) per level,
     base first; ``key_values``: the key/value data, values without their NUL.
+
+    Parameters
+    ----------
+    width, height : int
+        Base-level size in texels.
+    vk_format : int
+        The VkFormat number.
+    format_name : str
+        Its name.
+    header : dict
+        The header fields by name.
+    level_index : list of tuple of int
+        (byteOffset, byteLength, uncompressedByteLength) per level, base first.
+    key_values : dict
+        Key -> value (without its NUL).
+    levels : list of ndarray
+        (h, w, C) stored texels per level, base first.
     """
 
     width: int
@@ -233,6 +297,12 @@ class Ktx2Image:
 
     @property
     def mip_count(self) -> int:
+        """Levels in the file.
+
+        Returns
+        -------
+        int
+        """
         return len(self.levels)
 
 
@@ -242,6 +312,16 @@ def read_ktx2(source) -> Ktx2Image:
     Raises BadInput("<path>: <problem>") for anything that is not a 2D texture
     in one of VK_FORMATS with its DFD matching the format and every level of
     the declared chain present, in range, and aligned.
+
+    Parameters
+    ----------
+    source : str, Path or bytes
+        The file, or its whole contents.
+
+    Returns
+    -------
+    Ktx2Image
+        With every level, (h, w, C) in the format's dtype.
     """
     if isinstance(source, (bytes, bytearray, memoryview)):
         label, data = "<bytes>", bytes(source)
@@ -325,7 +405,18 @@ def read_ktx2(source) -> Ktx2Image:
 
 
 def describe(img: Ktx2Image) -> dict:
-    """A JSON-serialisable summary of ``img`` for ``leanbake info``."""
+    """A JSON-serialisable summary of ``img`` for ``leanbake info``.
+
+    Parameters
+    ----------
+    img : Ktx2Image
+        A parsed file.
+
+    Returns
+    -------
+    dict
+        Container, format, dtype, channels, sizes, level index, key/values.
+    """
     dtype, chans = FORMAT_LAYOUT[img.vk_format]
     return {
         "container": "ktx2",

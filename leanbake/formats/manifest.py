@@ -36,7 +36,13 @@ SUFFIXES = (SUFFIX, MIX_SUFFIX)
 
 @lru_cache(maxsize=1)
 def schema() -> dict:
-    """The manifest JSON Schema shipped in the package."""
+    """The manifest JSON Schema shipped in the package.
+
+    Returns
+    -------
+    dict
+        The parsed ``manifest.schema.json`` (Draft 2020-12), cached.
+    """
     return json.loads(resources.files("leanbake.data.schemas").joinpath("manifest.schema.json").read_text())
 
 
@@ -46,7 +52,19 @@ def _validator() -> jsonschema.Draft202012Validator:
 
 
 def validate(doc: dict, where: str = "manifest") -> None:
-    """Raise BadInput naming the first schema violation of ``doc``."""
+    """Raise BadInput naming the first schema violation of ``doc``.
+
+    Parameters
+    ----------
+    doc : dict
+        A manifest.
+    where : str
+        What the message names (usually the manifest's path).
+
+    Returns
+    -------
+    None
+    """
     validator = _validator()
     errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
     if errors:
@@ -56,6 +74,13 @@ def validate(doc: dict, where: str = "manifest") -> None:
 
 
 def tool_record() -> dict:
+    """The manifest's ``tool`` entry.
+
+    Returns
+    -------
+    dict
+        ``{"name": "leanbake", "version": __version__}``.
+    """
     return {"name": "leanbake", "version": __version__}
 
 
@@ -64,6 +89,20 @@ def header(kind: str, name: str, build: dict | None = None) -> dict:
 
     ``kind``: lean | combined | mixture.  ``build``: a scene build's record
     (its key, scene, material, target), or None outside a scene build.
+
+    Parameters
+    ----------
+    kind : str
+        ``lean``, ``combined`` or ``mixture``.
+    name : str
+        The output base name.
+    build : dict, optional
+        A scene build's record.
+
+    Returns
+    -------
+    dict
+        The header entries, in manifest order.
     """
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind,
            "tool": tool_record(), "name": name}
@@ -73,19 +112,56 @@ def header(kind: str, name: str, build: dict | None = None) -> dict:
 
 
 def stage(out, path, doc: dict) -> dict:
-    """Validate ``doc`` and stage it as the manifest ``path`` in the OutputSet ``out``."""
+    """Validate ``doc`` and stage it as the manifest ``path`` in the OutputSet ``out``.
+
+    Parameters
+    ----------
+    out : leanbake.fileio.OutputSet
+        The staged outputs.
+    path : str or Path
+        The manifest's final path.
+    doc : dict
+        The manifest.
+
+    Returns
+    -------
+    dict
+        ``doc`` unchanged.
+    """
     validate(doc, str(path))
     out.write_text(path, dumps(doc))
     return doc
 
 
 def relpath(target, base_dir) -> str:
-    """``target`` relative to ``base_dir``, with '/' separators."""
+    """``target`` relative to ``base_dir``, with '/' separators.
+
+    Parameters
+    ----------
+    target, base_dir : str or Path
+        Made absolute first.
+
+    Returns
+    -------
+    str
+        A POSIX relative path (may start with ``..``).
+    """
     return Path(os.path.relpath(os.path.abspath(target), os.path.abspath(base_dir))).as_posix()
 
 
 def dumps(doc: dict) -> str:
-    """Canonical text of a manifest (stable key order as built, 2-space indent)."""
+    """Canonical text of a manifest (stable key order as built, 2-space indent).
+
+    Parameters
+    ----------
+    doc : dict
+        The manifest (no NaN or infinity).
+
+    Returns
+    -------
+    str
+        JSON text ending in a newline.
+    """
     return json.dumps(doc, indent=2, allow_nan=False) + "\n"
 
 
@@ -98,12 +174,34 @@ def format_build_record(record: dict) -> str:
 
     Scene, material and target names are letters, digits, '_' and '-' (the
     scene file checks them), so the text needs no quoting on any command line.
+
+    Parameters
+    ----------
+    record : dict
+        A ``build`` record (:data:`BUILD_FIELDS` keys).
+
+    Returns
+    -------
+    str
     """
     return ",".join(f"{k}={record[k]}" for k in BUILD_FIELDS if k in record)
 
 
 def parse_build_record(text: str, where: str = "--build-record") -> dict:
-    """The ``build`` record written as :func:`format_build_record` does, validated against the schema."""
+    """The ``build`` record written as :func:`format_build_record` does, validated against the schema.
+
+    Parameters
+    ----------
+    text : str
+        ``key=SHA256[,scene=NAME][,material=NAME][,target=NAME]``.
+    where : str
+        What the message names.
+
+    Returns
+    -------
+    dict
+        The record; BadInput if the text or the record is not valid.
+    """
     doc = {}
     for item in text.split(","):
         k, eq, v = item.partition("=")
@@ -125,7 +223,18 @@ _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
 
 
 def json_depth(data: bytes) -> int:
-    """The deepest nesting of ``[`` and ``{`` in JSON text, ignoring brackets inside strings."""
+    """The deepest nesting of ``[`` and ``{`` in JSON text, ignoring brackets inside strings.
+
+    Parameters
+    ----------
+    data : bytes
+        JSON text.
+
+    Returns
+    -------
+    int
+        0 for a scalar document.
+    """
     stripped = _JSON_STRING.sub(b'""', data)
     b = np.frombuffer(stripped, np.uint8)
     step = (b == ord("[")).astype(np.int64) + (b == ord("{")) - (b == ord("]")) - (b == ord("}"))
@@ -175,7 +284,18 @@ def read_json(path, what: str = "manifest"):
 
 
 def load(path) -> dict:
-    """Read and validate a manifest (see :func:`read_json` for the limits)."""
+    """Read and validate a manifest (see :func:`read_json` for the limits).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.lean.json`` or ``.mix.json`` file.
+
+    Returns
+    -------
+    dict
+        The manifest; BadInput if it is not a valid one.
+    """
     path = str(path)
     doc = read_json(path)
     if not isinstance(doc, dict):
@@ -186,7 +306,20 @@ def load(path) -> dict:
 
 def decode_levels(texture: dict, stored: list[np.ndarray]) -> list[np.ndarray]:
     """float64 values of a texture's stored levels: ``stored * scale + offset`` per channel,
-    with the encoding, scales and offsets of its manifest record ``texture``."""
+    with the encoding, scales and offsets of its manifest record ``texture``.
+
+    Parameters
+    ----------
+    texture : dict
+        A manifest's texture record.
+    stored : list of ndarray
+        (h, w, 4) stored texels per level.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, 4) float64 per level.
+    """
     enc = ENCODINGS[texture["encoding"]]
     scale = np.array([c["scale"] for c in texture["channels"]])
     offset = np.array([c["offset"] for c in texture["channels"]])
@@ -198,6 +331,18 @@ def decode_texture(manifest_path, texture: dict) -> list[np.ndarray]:
 
     Uses only the manifest: the file named by ``texture["path"]``, its
     encoding and each channel's scale and offset.
+
+    Parameters
+    ----------
+    manifest_path : str or Path
+        The manifest; ``texture["path"]`` is confined to its directory.
+    texture : dict
+        One of its texture records.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, 4) float64 per level, level 0 first.
     """
     path = confine(Path(manifest_path).parent, texture["path"])  # PathRefused (BadInput) if it escapes
     return decode_levels(texture, registry.read_levels(path, texture["container"]))
@@ -208,6 +353,16 @@ def semantic_levels(textures: list[tuple[dict, list[np.ndarray]]]) -> list[dict[
 
     ``textures``: (manifest texture record, its decoded (h, w, 4) levels) pairs.
     Only levels that every texture has are returned.
+
+    Parameters
+    ----------
+    textures : list of (dict, list of ndarray)
+        Texture records and their decoded levels.
+
+    Returns
+    -------
+    list of dict
+        Per level, semantic (``N.x``, ``M.xx`` ...) -> (h, w) float64 view.
     """
     if not textures:
         return []
@@ -221,6 +376,21 @@ def semantic_levels(textures: list[tuple[dict, list[np.ndarray]]]) -> list[dict[
 
 
 def decoded_channels(manifest_path, doc: dict, container: str) -> list[dict[str, np.ndarray]]:
-    """Every level of a container's textures as {semantic name: (h, w) float64}."""
+    """Every level of a container's textures as {semantic name: (h, w) float64}.
+
+    Parameters
+    ----------
+    manifest_path : str or Path
+        The manifest file.
+    doc : dict
+        Its loaded contents.
+    container : str
+        ``exr``, ``dds`` ...
+
+    Returns
+    -------
+    list of dict
+        As :func:`semantic_levels`.
+    """
     return semantic_levels([(tex, decode_texture(manifest_path, tex))
                             for tex in doc["textures"] if tex["container"] == container])

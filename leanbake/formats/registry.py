@@ -56,16 +56,34 @@ class PixelFormat:
 
     @property
     def label(self) -> str:
-        """Name in messages and tables: ``EXR half``, ``DDS unorm16``."""
+        """Name in messages and tables: ``EXR half``, ``DDS unorm16``.
+
+        Returns
+        -------
+        str
+            The container's title and the format's option value.
+        """
         return f"{CONTAINERS[self.container].title} {self.name}"
 
     @property
     def key(self) -> str:
-        """Name in report options and file names: ``exr-half``, ``dds-unorm16``."""
+        """Name in report options and file names: ``exr-half``, ``dds-unorm16``.
+
+        Returns
+        -------
+        str
+            ``CONTAINER-NAME``.
+        """
         return f"{self.container}-{self.name}"
 
     def record(self) -> dict:
-        """The manifest's ``pixel_format`` record of a texture in this format."""
+        """The manifest's ``pixel_format`` record of a texture in this format.
+
+        Returns
+        -------
+        dict
+            The container's own record (:attr:`Container.pixel_record`).
+        """
         return CONTAINERS[self.container].pixel_record(self)
 
 
@@ -143,16 +161,40 @@ class Container:
 
     @property
     def pixel_formats(self) -> dict[str, PixelFormat]:
-        """This container's pixel formats by option value, in registry order."""
+        """This container's pixel formats by option value, in registry order.
+
+        Returns
+        -------
+        dict
+            Option value (``half``, ``unorm16``) -> :class:`PixelFormat`.
+        """
         return {pf.name: pf for pf in PIXEL_FORMATS if pf.container == self.name}
 
     @property
     def choices(self) -> tuple[str, ...]:
-        """The values its option accepts: every pixel format, and :data:`AUTO` where it has one."""
+        """The values its option accepts: every pixel format, and :data:`AUTO` where it has one.
+
+        Returns
+        -------
+        tuple of str
+        """
         return tuple(self.pixel_formats) + ((AUTO,) if self.auto else ())
 
     def resolve(self, value: str, wide: bool = False) -> PixelFormat:
-        """The pixel format an option value stands for (:data:`AUTO`: narrow, or wide if ``wide``)."""
+        """The pixel format an option value stands for (:data:`AUTO`: narrow, or wide if ``wide``).
+
+        Parameters
+        ----------
+        value : str
+            An option value from :attr:`choices`.
+        wide : bool
+            Resolve :data:`AUTO` to the wide format (the map needs more precision).
+
+        Returns
+        -------
+        PixelFormat
+            BadInput for an unknown value.
+        """
         if value == AUTO and self.auto:
             value = self.auto[1] if wide else self.auto[0]
         return pixel_format(self.name, value)
@@ -184,16 +226,46 @@ class TextureReader:
 
     ``band``: row bands start at multiples of this many rows (a tiled file's
     tile height).  Use as a context manager.
+
+    Parameters
+    ----------
+    header : TextureHeader
+        The file's header.
+    rows : callable
+        ``rows(level, y0, y1)`` -> (y1 - y0, w, C) stored texels.
+    close : callable
+        Releases the file.
+    band : int
+        Row-band alignment in rows.
     """
 
     def __init__(self, header: TextureHeader, rows: Callable, close: Callable = lambda: None, band: int = 1):
         self.header, self._rows, self._close, self.band = header, rows, close, band
 
     def rows(self, level: int, y0: int, y1: int) -> np.ndarray:
-        """Stored texels of rows ``y0:y1`` of ``level``: (y1 - y0, w, C) in the stored dtype."""
+        """Stored texels of rows ``y0:y1`` of ``level``: (y1 - y0, w, C) in the stored dtype.
+
+        Parameters
+        ----------
+        level : int
+            Mip level, 0 the largest.
+        y0, y1 : int
+            Row range of that level, row 0 at the top.
+
+        Returns
+        -------
+        ndarray
+            (y1 - y0, w, C) stored texels (not decoded).
+        """
         return self._rows(level, y0, y1)
 
     def close(self) -> None:
+        """Release the file.
+
+        Returns
+        -------
+        None
+        """
         self._close()
 
     def __enter__(self) -> "TextureReader":
@@ -213,6 +285,18 @@ def _chain(width: int, height: int, levels: int) -> list[tuple[int, int]]:
 
 def open_texture(path, container_name: str) -> TextureReader:
     """Open a texture file and read its header only; pixels follow through ``rows``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The texture file (a regular file).
+    container_name : str
+        A key of :data:`CONTAINERS`.
+
+    Returns
+    -------
+    TextureReader
+        Open on the file; close it (or use it as a context manager).
 
     Raises
     ------
@@ -357,7 +441,17 @@ ENCODING_LABELS = {pf.label: pf.encoding for pf in PIXEL_FORMATS}
 
 
 def container(name: str) -> Container:
-    """The registry entry of a container by name, or BadInput."""
+    """The registry entry of a container by name, or BadInput.
+
+    Parameters
+    ----------
+    name : str
+        ``exr``, ``dds``, ``ktx2`` ...
+
+    Returns
+    -------
+    Container
+    """
     try:
         return CONTAINERS[name]
     except KeyError:
@@ -365,7 +459,19 @@ def container(name: str) -> Container:
 
 
 def pixel_format(container_name: str, name: str) -> PixelFormat:
-    """The registry entry of one of a container's pixel formats, or BadInput."""
+    """The registry entry of one of a container's pixel formats, or BadInput.
+
+    Parameters
+    ----------
+    container_name : str
+        A key of :data:`CONTAINERS`.
+    name : str
+        The container's option value (``half``, ``unorm16``).
+
+    Returns
+    -------
+    PixelFormat
+    """
     formats = container(container_name).pixel_formats
     try:
         return formats[name]
@@ -375,7 +481,17 @@ def pixel_format(container_name: str, name: str) -> PixelFormat:
 
 
 def by_key(key: str) -> PixelFormat:
-    """A pixel format by its :attr:`PixelFormat.key` (``exr-half``), or BadInput."""
+    """A pixel format by its :attr:`PixelFormat.key` (``exr-half``), or BadInput.
+
+    Parameters
+    ----------
+    key : str
+        ``CONTAINER-NAME``.
+
+    Returns
+    -------
+    PixelFormat
+    """
     for pf in PIXEL_FORMATS:
         if pf.key == key:
             return pf
@@ -384,7 +500,17 @@ def by_key(key: str) -> PixelFormat:
 
 
 def sniff(path) -> Container | None:
-    """The container whose magic bytes start ``path`` (reads only those bytes), or None."""
+    """The container whose magic bytes start ``path`` (reads only those bytes), or None.
+
+    Parameters
+    ----------
+    path : str or Path
+        A regular file (never blocks on a FIFO).
+
+    Returns
+    -------
+    Container or None
+    """
     longest = max(len(c.magic) for c in CONTAINERS.values())
     with open_regular(path) as f:  # never blocks on a FIFO
         head = f.read(longest)
@@ -395,12 +521,38 @@ def sniff(path) -> Container | None:
 
 
 def read_levels(path, container_name: str) -> list[np.ndarray]:
-    """The stored texels of every level of a texture file, (h, w, 4) each."""
+    """The stored texels of every level of a texture file, (h, w, 4) each.
+
+    Parameters
+    ----------
+    path : str or Path
+        The texture file.
+    container_name : str
+        A key of :data:`CONTAINERS`.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, 4) stored texels (not decoded) per level, level 0 first.
+    """
     return container(container_name).read(Path(path))
 
 
 def manifest_format(container_name: str, record: dict) -> str | None:
-    """The pixel format name of a manifest's ``pixel_format`` record, or None if no entry has it."""
+    """The pixel format name of a manifest's ``pixel_format`` record, or None if no entry has it.
+
+    Parameters
+    ----------
+    container_name : str
+        A key of :data:`CONTAINERS`.
+    record : dict
+        A manifest texture's ``pixel_format`` record.
+
+    Returns
+    -------
+    str or None
+        The option value (``half``, ``unorm16``).
+    """
     for pf in container(container_name).pixel_formats.values():
         if pf.record() == record:
             return pf.name
@@ -408,7 +560,20 @@ def manifest_format(container_name: str, record: dict) -> str | None:
 
 
 def write_options(container_name: str, options) -> dict:
-    """The keyword arguments a container's ``write``/``stream`` takes from BakeOptions ``options``."""
+    """The keyword arguments a container's ``write``/``stream`` takes from BakeOptions ``options``.
+
+    Parameters
+    ----------
+    container_name : str
+        A key of :data:`CONTAINERS`.
+    options : BakeOptions
+        The bake's options.
+
+    Returns
+    -------
+    dict
+        Option name -> value, for :attr:`Container.write_options`.
+    """
     return {k: getattr(options, k) for k in container(container_name).write_options}
 
 
@@ -440,6 +605,28 @@ def open_stream(path, width: int, height: int, levels: int, pf: PixelFormat, sem
 
     ``rows``: (n, w, 4) stored texels of ``pf``'s encoding; level 0 arrives in
     row order.  ``options``: the BakeOptions whose :attr:`Container.write_options` apply.
+
+    Parameters
+    ----------
+    path : str or Path
+        The (staged) file to write.
+    width, height : int
+        Level-0 size in texels.
+    levels : int
+        Mip levels (ROUND_DOWN chain).
+    pf : PixelFormat
+        The pixel format written.
+    semantics : tuple of str
+        The 4 channel semantics (``N.x`` ...).
+    wrap : str
+        ``periodic`` or ``clamp``, recorded in the file.
+    options : BakeOptions, optional
+        Supplies the container's write options.
+
+    Returns
+    -------
+    object
+        The stream writer; ``close()`` completes the file, ``abort()`` drops it.
     """
     c = container(pf.container)
     kw = write_options(pf.container, options) if options is not None else {}
