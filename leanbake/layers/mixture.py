@@ -81,6 +81,20 @@ def recombine(lean_f: np.ndarray, lean_g: np.ndarray, cross: np.ndarray, t: floa
     mixture, or ``cross_moments(Bf, Bg)`` for the approximation).  B and M are
     exact; the N channels hold ``normalize(B.x, B.y, 1)`` (the true mean normal
     of the sum is not recoverable from the layers).
+
+    Parameters
+    ----------
+    lean_f, lean_g : ndarray
+        (..., 8) LEAN arrays of the layers (slopes in height per texel).
+    cross : ndarray
+        (..., 4) cross terms C.xx, C.yy, C.xy, C.yx.
+    t, u : float
+        Layer weights (dimensionless).
+
+    Returns
+    -------
+    ndarray
+        (..., 8) float64 LEAN array of ``t f + u g``.
     """
     b = t * lean_f[..., 3:5] + u * lean_g[..., 3:5]
     cxx, cyy, cxy, cyx = (cross[..., k] for k in range(4))
@@ -92,12 +106,35 @@ def recombine(lean_f: np.ndarray, lean_g: np.ndarray, cross: np.ndarray, t: floa
 
 
 def approximate_cross(lean_f: np.ndarray, lean_g: np.ndarray) -> np.ndarray:
-    """The uncorrelated approximation of the cross terms, (..., 4): C ~ Bf Bg^T."""
+    """The uncorrelated approximation of the cross terms, (..., 4): C ~ Bf Bg^T.
+
+    Parameters
+    ----------
+    lean_f, lean_g : ndarray
+        (..., 8) LEAN arrays of the layers.
+
+    Returns
+    -------
+    ndarray
+        (..., 4) in :data:`~leanbake.core.maths.MIX_CHANNELS` order.
+    """
     return maths.cross_moments(lean_f[..., 3:5], lean_g[..., 3:5])
 
 
 def check_metric(weights, shininess: float) -> None:
-    """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite."""
+    """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite.
+
+    Parameters
+    ----------
+    weights : iterable of float
+        (t, u).
+    shininess : float
+        Reference Blinn-Phong exponent.
+
+    Returns
+    -------
+    None
+    """
     if not all(np.isfinite(w) for w in weights):
         raise BadInput(f"weights {list(weights)} must be finite numbers")
     precision.check_shininess_value(shininess)
@@ -120,6 +157,24 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
     Each level reports the largest value over its texels; ``max_sigma_rel`` is
     the largest over all levels.  Inputs are float64 mip chains: (h, w, 8) LEAN
     levels of f and g and (h, w, 4) exact mixture levels.
+
+    Parameters
+    ----------
+    levels_f, levels_g : list of ndarray
+        (h, w, 8) float64 LEAN levels of the layers, without baked roughness.
+    levels_c : list of ndarray
+        (h, w, 4) float64 exact cross-term levels.
+    weights : tuple of float
+        (t, u).
+    shininess : float
+        Reference Blinn-Phong exponent s (> 0).
+
+    Returns
+    -------
+    dict
+        ``metric``, ``weights``, ``shininess``, ``max_sigma_rel``,
+        ``max_peak_rel`` and per level ``{level, width, height, sigma_rel,
+        peak_rel, not_pd_texels}``.
     """
     t, u = weights
     inv_s = 1.0 / shininess
@@ -155,7 +210,20 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
 # --------------------------------------------------------------------------
 
 def options_from_record(record: dict, where: str) -> BakeOptions:
-    """The :class:`BakeOptions` a manifest's ``options`` record was made with."""
+    """The :class:`BakeOptions` a manifest's ``options`` record was made with.
+
+    Parameters
+    ----------
+    record : dict
+        A manifest's ``options`` entry.
+    where : str
+        The manifest, for the message.
+
+    Returns
+    -------
+    BakeOptions
+        BadInput when this leanbake does not understand the record.
+    """
     values = {k: v for k, v in record.items() if k != "nz_min"}
     try:
         values["formats"] = tuple(values.get("formats", BakeOptions().formats))
@@ -169,6 +237,15 @@ class Layer:
     """One layer as given: an image ``path`` with its ``options``, or a ``.lean.json`` manifest.
 
     ``name``: the base name of its LEAN pair when it is baked (images only).
+
+    Parameters
+    ----------
+    path : str
+        An image or a ``.lean.json`` manifest.
+    options : BakeOptions
+        The options an image layer is decoded and baked with.
+    name : str, optional
+        Base name of its LEAN pair (images only).
     """
     path: str
     options: BakeOptions
@@ -176,12 +253,31 @@ class Layer:
 
     @property
     def is_manifest(self) -> bool:
+        """Whether ``path`` names a LEAN manifest.
+
+        Returns
+        -------
+        bool
+            True for a ``.lean.json`` path.
+        """
         return str(self.path).endswith(manifest.SUFFIX)
 
 
 @dataclass
 class LoadedLayer:
-    """A layer decoded to level-0 slopes, with the records a manifest needs."""
+    """A layer decoded to level-0 slopes, with the records a manifest needs.
+
+    Parameters
+    ----------
+    layer : Layer
+        The layer as given.
+    options : BakeOptions
+        The options it was decoded with (a manifest's recorded ones).
+    source : leanbake.core.bake.Source
+        The decoded source (its ``slopes`` are (H, W, 2) texel-space).
+    manifest_path : Path, optional
+        The layer's LEAN manifest, when it has one.
+    """
     layer: Layer
     options: BakeOptions
     source: bake_mod.Source
@@ -189,6 +285,13 @@ class LoadedLayer:
 
     @property
     def size(self) -> tuple[int, int]:
+        """The layer's size.
+
+        Returns
+        -------
+        tuple of int
+            (width, height) in texels.
+        """
         return self.source.size
 
 
@@ -208,6 +311,19 @@ def load_layer(layer: Layer, options: BakeOptions, base_dir) -> LoadedLayer:
 
     A manifest layer is re-read from its recorded source with its recorded
     options, and fails as stale when the source's sha256 changed.
+
+    Parameters
+    ----------
+    layer : Layer
+        The layer.
+    options : BakeOptions
+        Holds :data:`SHARED_OPTIONS`, which the layer must match.
+    base_dir : str or Path
+        The directory the source record's path is made relative to.
+
+    Returns
+    -------
+    LoadedLayer
     """
     if not layer.is_manifest:
         _check_shared(layer.path, layer.options, options)
@@ -255,16 +371,56 @@ def _layer_record(ll: LoadedLayer, outdir: Path, weight: float | None = None,
 # --------------------------------------------------------------------------
 
 def mix_manifest_path(outdir, name: str) -> Path:
+    """Where the mixture manifest of ``name`` goes in ``outdir``.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+    name : str
+        The mixture's base name.
+
+    Returns
+    -------
+    Path
+        ``outdir / (name + MIX_SUFFIX)``.
+    """
     return Path(outdir) / f"{name}{MIX_SUFFIX}"
 
 
 def mixture_levels(bf: np.ndarray, bg: np.ndarray, options: BakeOptions) -> list[np.ndarray]:
-    """Float64 mip chain (h, w, 4) of the cross terms of level-0 slopes ``bf``, ``bg`` (H, W, 2)."""
+    """Float64 mip chain (h, w, 4) of the cross terms of level-0 slopes ``bf``, ``bg`` (H, W, 2).
+
+    Parameters
+    ----------
+    bf, bg : ndarray
+        (H, W, 2) texel-space slopes of the layers.
+    options : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, 4) float64 per level in :data:`~leanbake.core.maths.MIX_CHANNELS` order.
+    """
     return maths.mip_chain(maths.cross_moments(bf, bg), mip_filter=options.mip_filter, edge=options.edge)
 
 
 def layer_levels(loaded: LoadedLayer, options: BakeOptions) -> list[np.ndarray]:
-    """The layer's float64 LEAN chain without baked roughness (which layers never carry)."""
+    """The layer's float64 LEAN chain without baked roughness (which layers never carry).
+
+    Parameters
+    ----------
+    loaded : LoadedLayer
+        The decoded layer.
+    options : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    list of ndarray
+        (h, w, 8) float64 per level in :data:`~leanbake.core.maths.CHANNELS` order.
+    """
     return bake_mod.lean_levels(loaded.source.slopes.b, options.replace(bake_roughness=None))
 
 
@@ -274,6 +430,16 @@ def layer_output_names(layers: list[Layer]) -> list[str | None]:
     Fails (BadInput) before anything is written when two different layers
     (other files, or other options) would be baked under one name, or a name
     is not a plain base name.
+
+    Parameters
+    ----------
+    layers : list of Layer
+        The layers.
+
+    Returns
+    -------
+    list of str or None
+        One entry per layer.
     """
     names: dict[str, tuple] = {}
     out: list[str | None] = []
@@ -301,6 +467,26 @@ def bake_image_layers(out: OutputSet, layers: list[Layer], outdir: Path, progres
     ``loaded``: the layers already decoded by :func:`load_layer` (with
     ``outdir`` as base), so their sources are not decoded again.  Names are
     checked by :func:`layer_output_names` before anything is staged.
+
+    Parameters
+    ----------
+    out : OutputSet
+        Where the pairs are staged.
+    layers : list of Layer
+        The layers.
+    outdir : Path
+        The output directory.
+    progress : Progress
+        Progress lines.
+    build : list of (dict or None), optional
+        Per layer, the ``build`` record of its pair.
+    loaded : list of LoadedLayer, optional
+        The layers already decoded.
+
+    Returns
+    -------
+    list of Layer
+        The layers with every image layer replaced by its staged ``.lean.json``.
     """
     names = layer_output_names(layers)
     done = set()
@@ -332,6 +518,32 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     :data:`SHARED_OPTIONS` of the mixture.  The manifest also records the
     recombination formulas and the :func:`approximation_error` at
     ``report_weights`` and ``shininess``.
+
+    Parameters
+    ----------
+    layers : list of Layer
+        Exactly two layers of one size.
+    outdir : str or Path
+        The output directory.
+    options : BakeOptions
+        Containers, encodings and shared options (no ``bake_roughness``).
+    name : str, optional
+        Base name (default: the layers' names joined, ``_mix``).
+    shininess : float
+        Reference Blinn-Phong exponent of the recorded approximation error.
+    report_weights : tuple of float
+        (t, u) of the recorded approximation error.
+    progress : Progress, optional
+        Progress lines (default quiet).
+    build : dict, optional
+        The mixture manifest's ``build`` record.
+    layer_build : list of (dict or None), optional
+        Per layer, the ``build`` record of its own pair.
+
+    Returns
+    -------
+    dict
+        The mixture manifest as written (``NAME.mix.json``).
     """
     if len(layers) != 2:
         raise BadInput(f"a mixture needs exactly two layers, got {len(layers)}")
@@ -396,6 +608,20 @@ def combined_slopes(loaded: list[LoadedLayer], weights: list[float]) -> tuple[np
 
     Slopes are linear in the heights, so for height layers this equals the
     slopes of the combined height field ``sum_i w_i * height_scale_i * f_i``.
+
+    Parameters
+    ----------
+    loaded : list of LoadedLayer
+        Layers of one size.
+    weights : list of float
+        One weight per layer.
+
+    Returns
+    -------
+    b : ndarray
+        (H, W, 2) float64 texel-space slopes, clamped to ``MAX_SLOPE``.
+    clamped : int
+        Texels clamped.
     """
     b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))
     return maths.clamp_slopes(b)
@@ -407,6 +633,28 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
 
     ``layers``: two or more images or LEAN manifests of one size; ``weights``:
     one real number per layer.  Writes ``NAME.lean1/.lean2`` and ``NAME.lean.json``.
+
+    Parameters
+    ----------
+    layers : list of Layer
+        Two or more layers of one size.
+    weights : list of float
+        One finite weight per layer.
+    outdir : str or Path
+        The output directory.
+    options : BakeOptions
+        Bake options.
+    name : str, optional
+        Base name (default: the layers' names joined, ``_combined``).
+    progress : Progress, optional
+        Progress lines (default quiet).
+    build : dict, optional
+        The manifest's ``build`` record.
+
+    Returns
+    -------
+    dict
+        The manifest as written.
     """
     if len(layers) < 2:
         raise BadInput(f"combining needs at least two layers, got {len(layers)}")
@@ -451,7 +699,24 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
 
 def report(layers: list[Layer], options: BakeOptions = BakeOptions(), *,
            weights: tuple[float, float] = (1.0, 1.0), shininess: float = precision.DEFAULT_SHININESS) -> dict:
-    """:func:`approximation_error` of two layers, computed without writing anything."""
+    """:func:`approximation_error` of two layers, computed without writing anything.
+
+    Parameters
+    ----------
+    layers : list of Layer
+        Exactly two layers of one size.
+    options : BakeOptions
+        Shared options, mip filter and edge mode.
+    weights : tuple of float
+        (t, u).
+    shininess : float
+        Reference Blinn-Phong exponent.
+
+    Returns
+    -------
+    dict
+        As :func:`approximation_error`.
+    """
     if len(layers) != 2:
         raise BadInput(f"the approximation error is measured for two layers, got {len(layers)}")
     check_metric(weights, shininess)
