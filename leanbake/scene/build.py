@@ -48,7 +48,22 @@ from leanbake.progress import Progress
 from leanbake.workers import WorkerPool
 
 def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
-    """Bake one planned job (in a worker process); returns its id."""
+    """Bake one planned job (in a worker process); returns its id.
+
+    Parameters
+    ----------
+    job : Job
+        A planned job.
+    outdir : str
+        The output directory.
+    scene_name : str
+        For the manifest's ``build`` record.
+
+    Returns
+    -------
+    str
+        ``job.id``.
+    """
     outdir = Path(outdir)
     target = outdir / job.name
     build = {"key": job.key, "scene": scene_name, "material": job.material, "target": job.target}
@@ -86,6 +101,15 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str
     Every path comes from a manifest or the scene manifest and must pass
     :func:`leanbake.paths.confine` (inside its manifest's directory and inside
     ``outdir``) and be a regular file.
+
+    Parameters
+    ----------
+    p : Plan
+        The current plan.
+    outdir : Path
+        The output directory.
+    old : dict or None
+        The previous scene manifest.
 
     Returns
     -------

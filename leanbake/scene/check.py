@@ -59,34 +59,88 @@ from leanbake.fileio import sha256_file
 
 @dataclass
 class Problem:
+    """One problem ``check`` found.
+
+    Parameters
+    ----------
+    file : str
+        The file it is about.
+    category : str
+        ``missing``, ``path``, ``format``, ``levels``, ``stale`` ... (one word).
+    detail : str
+        One line.
+    """
     file: str
     category: str
     detail: str
 
     def line(self) -> str:
+        """The problem as one output line.
+
+        Returns
+        -------
+        str
+            ``FILE: CATEGORY: DETAIL``.
+        """
         return f"{self.file}: {self.category}: {self.detail}"
 
     def record(self) -> dict:
+        """The problem in ``check --json``.
+
+        Returns
+        -------
+        dict
+            ``file``, ``category``, ``detail``.
+        """
         return {"file": self.file, "category": self.category, "detail": self.detail}
 
 
 @dataclass
 class Report:
+    """Everything ``check`` found.
+
+    Parameters
+    ----------
+    problems : list of Problem
+        In the order found.
+    manifests, textures : int
+        How many were checked.
+    """
     problems: list[Problem]
     manifests: int = 0
     textures: int = 0
 
     @property
     def ok(self) -> bool:
+        """Whether no problem was found.
+
+        Returns
+        -------
+        bool
+        """
         return not self.problems
 
     def summary(self) -> str:
+        """The last line of ``check``'s output.
+
+        Returns
+        -------
+        str
+            ``check: OK: ...`` or ``check: FAILED: ..., N problems``.
+        """
         what = f"{self.manifests} manifests, {self.textures} textures"
         if self.ok:
             return f"check: OK: {what}, no problems"
         return f"check: FAILED: {what}, {len(self.problems)} problem{'s' if len(self.problems) != 1 else ''}"
 
     def record(self) -> dict:
+        """The report as ``check --json`` prints it.
+
+        Returns
+        -------
+        dict
+            ``ok``, ``manifests``, ``textures``, ``problems`` and ``summary``.
+        """
         return {"ok": self.ok, "manifests": self.manifests, "textures": self.textures,
                 "problems": [p.record() for p in self.problems], "summary": self.summary()}
 
@@ -144,6 +198,13 @@ def _open_texture(mpath: Path, tex: dict, root: Path | None, out: list[Problem])
 
 def header_problems(texture: dict, header: registry.TextureHeader) -> list[tuple[str, str]]:
     """How a file's header disagrees with its manifest record ``texture``, before any pixel is read.
+
+    Parameters
+    ----------
+    texture : dict
+        A manifest's texture record.
+    header : leanbake.formats.registry.TextureHeader
+        The file's header.
 
     Returns
     -------
@@ -282,6 +343,10 @@ def check_manifest(mpath, report: Report, root=None) -> None:
     root : path-like, optional
         The output directory being checked: texture paths must stay inside it
         too (they always must stay inside the manifest's own directory).
+
+    Returns
+    -------
+    None
     """
     mpath = Path(mpath)
     report.manifests += 1
@@ -424,6 +489,19 @@ def check(path, scene=None, shaders=None) -> Report:
 
     ``shaders``: with ``scene``, the shading languages it was built with when they
     replaced the scene's own (``build --shaders``).
+
+    Parameters
+    ----------
+    path : str or Path
+        A manifest or an output directory.
+    scene : str or Path, optional
+        The scene file the directory was built from.
+    shaders : list of str, optional
+        The shading languages of ``build --shaders``.
+
+    Returns
+    -------
+    Report
     """
     path = Path(path)
     report = Report([])

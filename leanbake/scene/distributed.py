@@ -46,7 +46,18 @@ INSTALL_HINT = "pip install 'leanbake[dask]'"
 
 
 def parse_scheduler(spec: str) -> tuple[str, str | int]:
-    """``("local", N)`` for ``local:N``, ``("remote", address)`` for ``tcp://`` / ``tls://`` addresses."""
+    """``("local", N)`` for ``local:N``, ``("remote", address)`` for ``tcp://`` / ``tls://`` addresses.
+
+    Parameters
+    ----------
+    spec : str
+        The ``--scheduler`` value.
+
+    Returns
+    -------
+    tuple
+        ``("local", int)`` or ``("remote", str)``; BadInput otherwise.
+    """
     if spec.startswith("local:"):
         try:
             n = int(spec[len("local:"):])
@@ -69,14 +80,31 @@ def _distributed():
 
 
 def connect_timeout() -> float:
-    """Seconds to wait for the scheduler and for a first worker (Dask's ``comm.timeouts.connect``)."""
+    """Seconds to wait for the scheduler and for a first worker (Dask's ``comm.timeouts.connect``).
+
+    Returns
+    -------
+    float
+        Seconds.
+    """
     import dask
     from dask.utils import parse_timedelta
     return parse_timedelta(dask.config.get(TIMEOUT_KEY), default="s")
 
 
 def local_worker_memory(n: int) -> int:
-    """Bytes of ``MEMORY`` each of ``n`` local workers offers: the memory available now, shared out."""
+    """Bytes of ``MEMORY`` each of ``n`` local workers offers: the memory available now, shared out.
+
+    Parameters
+    ----------
+    n : int
+        Local worker processes (>= 1).
+
+    Returns
+    -------
+    int
+        Bytes per worker, at least 1.
+    """
     have = inputs.available_memory()
     if have is None:
         import os
@@ -103,7 +131,18 @@ def _restore_levels(levels: dict[str, int]) -> None:
 
 @contextlib.contextmanager
 def connect(spec: str):
-    """A :class:`distributed.Client` for ``spec`` (see :func:`parse_scheduler`), closed on exit."""
+    """A :class:`distributed.Client` for ``spec`` (see :func:`parse_scheduler`), closed on exit.
+
+    Parameters
+    ----------
+    spec : str
+        ``local:N`` or a ``tcp://`` / ``tls://`` scheduler address.
+
+    Yields
+    ------
+    distributed.Client
+        LeanbakeError in one line when the scheduler cannot be reached.
+    """
     kind, where = parse_scheduler(spec)
     distributed = _distributed()
     cluster = None
@@ -139,7 +178,18 @@ def _scheduler_resources(dask_scheduler) -> dict[str, dict]:
 
 
 def worker_memory(client) -> dict[str, float]:
-    """Worker address -> the ``MEMORY`` resource it offers (bytes); workers without one are left out."""
+    """Worker address -> the ``MEMORY`` resource it offers (bytes); workers without one are left out.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+
+    Returns
+    -------
+    dict
+        Address -> bytes.
+    """
     return {addr: res[MEMORY] for addr, res in client.run_on_scheduler(_scheduler_resources).items()
             if MEMORY in res}
 
@@ -156,6 +206,25 @@ def run_jobs(client, jobs: list[plan_mod.Job], outdir: Path, scene_name: str,
     Raises LeanbakeError with one line when no worker offers ``MEMORY``, when
     a job needs more than any worker offers, or when a job fails (its own
     error) or keeps killing its workers.  Returns when every job is done.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+    jobs : list of Job
+        The jobs to run, in plan order.
+    outdir : Path
+        The output directory (as the workers see it).
+    scene_name : str
+        For the manifests' ``build`` records.
+    progress : Progress, optional
+        Progress lines.
+    where : str
+        A prefix for messages.
+
+    Returns
+    -------
+    None
     """
     distributed = _distributed()
     progress = progress or Progress(quiet=True)

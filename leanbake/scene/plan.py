@@ -41,7 +41,41 @@ from leanbake.scene.scenefile import Material, Scene, Target, error_at, load as 
 
 @dataclass
 class Job:
-    """One bake: ``kind`` lean | combined | mixture, written as ``target/name`` (posix, relative)."""
+    """One bake: ``kind`` lean | combined | mixture, written as ``target/name`` (posix, relative).
+
+    Parameters
+    ----------
+    id : str
+        ``TARGET/OUTPUT`` (``_LAYER`` for a layer, ``.mix`` for a mixture).
+    target, material : str
+        The scene's target and material names.
+    kind : str
+        ``lean``, ``combined`` or ``mixture``.
+    name : str
+        Base path relative to OUTDIR, e.g. ``godot/water_swell``.
+    options : BakeOptions
+        The shared options of the outputs.
+    sources : list of str
+        Absolute source paths (lean, combined) in layer order.
+    layer_options : list of BakeOptions
+        Per source, its options.
+    layer_names : list of str
+        Per source, its layer name.
+    weights : list of float
+        A combined bake's layer weights.
+    depends : list of str
+        Ids of the layer jobs of a mixture.
+    layer_manifests : list of str
+        Their manifests, relative to OUTDIR.
+    shininess : float
+        The scene's Blinn-Phong exponent.
+    key : str
+        sha256 hex of everything the outputs depend on.
+    reason : str
+        Why the job is planned.
+    memory : int
+        Peak bytes the job needs (:func:`job_memory`).
+    """
     id: str
     target: str
     material: str
@@ -61,15 +95,35 @@ class Job:
 
     @property
     def manifest(self) -> str:
+        """The job's manifest, relative to OUTDIR.
+
+        Returns
+        -------
+        str
+            ``name`` + ``.mix.json`` (mixture) or ``.lean.json``.
+        """
         suffix = manifest.MIX_SUFFIX if self.kind == "mixture" else manifest.SUFFIX
         return self.name + suffix
 
     @property
     def roles(self) -> tuple[str, ...]:
+        """The texture roles the job writes.
+
+        Returns
+        -------
+        tuple of str
+            ``("mix",)`` or ``("lean1", "lean2")``.
+        """
         return ("mix",) if self.kind == "mixture" else ("lean1", "lean2")
 
     def files(self) -> list[str]:
-        """Every file this job writes, relative to OUTDIR, manifest last."""
+        """Every file this job writes, relative to OUTDIR, manifest last.
+
+        Returns
+        -------
+        list of str
+            POSIX relative paths: textures per container and role, shaders, manifest.
+        """
         folder, _, base = self.name.rpartition("/")
         shader_files = [f"{folder}/{f}" if folder else f for lang in self.options.shaders
                         for f in shaders_mod.file_names(base, lang)]
@@ -77,29 +131,74 @@ class Job:
                 + [self.manifest])
 
     def record(self) -> dict:
+        """The job's entry in ``plan --json`` and the scene manifest.
+
+        Returns
+        -------
+        dict
+            ``id``, ``target``, ``material``, ``kind``, ``manifest``, ``files``, ``key``, ``reason``.
+        """
         return {"id": self.id, "target": self.target, "material": self.material, "kind": self.kind,
                 "manifest": self.manifest, "files": self.files(), "key": self.key, "reason": self.reason}
 
 
 @dataclass
 class LeftOut:
+    """An output the plan leaves out, and why.
+
+    Parameters
+    ----------
+    target, material : str
+        The target and material (``*`` for every material).
+    output : str
+        The output left out, relative to OUTDIR.
+    reason : str
+        One line.
+    """
     target: str
     material: str
     output: str
     reason: str
 
     def record(self) -> dict:
+        """The entry in ``plan --json``.
+
+        Returns
+        -------
+        dict
+            ``target``, ``material``, ``output``, ``reason``.
+        """
         return {"target": self.target, "material": self.material, "output": self.output, "reason": self.reason}
 
 
 @dataclass
 class Plan:
+    """A planned scene: the jobs, what is left out, and the measured approximation errors.
+
+    Parameters
+    ----------
+    scene : Scene
+        The loaded scene.
+    jobs : list of Job
+        In dependency order (layer jobs before their mixture).
+    left_out : list of LeftOut
+        Outputs not built.
+    analysis : dict
+        Approximation-error cache: key -> summary.
+    """
     scene: Scene
     jobs: list[Job]
     left_out: list[LeftOut]
     analysis: dict            # approximation-error cache: key -> summary
 
     def record(self) -> dict:
+        """The plan as ``plan --json`` prints it.
+
+        Returns
+        -------
+        dict
+            ``scene``, ``targets``, ``outputs`` (job records) and ``left_out``.
+        """
         return {"scene": self.scene.name, "targets": [t.name for t in self.scene.targets],
                 "outputs": [j.record() for j in self.jobs], "left_out": [x.record() for x in self.left_out]}
 
@@ -114,6 +213,20 @@ def job_memory(kind: str, size: tuple[int, int], layers: int = 1) -> int:
     ``kind``: lean | combined | mixture; ``size``: (width, height) of its
     sources in texels; ``layers``: how many sources a combined bake reads.
     A mixture holds both layers' LEAN chains: two bakes' worth.
+
+    Parameters
+    ----------
+    kind : str
+        ``lean``, ``combined`` or ``mixture``.
+    size : tuple of int
+        (width, height) in texels.
+    layers : int
+        Sources a combined bake reads.
+
+    Returns
+    -------
+    int
+        Bytes.
     """
     w, h = size
     if kind == "mixture":
@@ -137,7 +250,20 @@ def _pct(x: float) -> str:
 
 
 def plan(scene: Scene, cache: dict | None = None) -> Plan:
-    """Plan ``scene``; ``cache`` holds approximation errors from an earlier build (key -> summary)."""
+    """Plan ``scene``; ``cache`` holds approximation errors from an earlier build (key -> summary).
+
+    Parameters
+    ----------
+    scene : Scene
+        The loaded scene.
+    cache : dict, optional
+        Approximation-error cache of an earlier build.
+
+    Returns
+    -------
+    Plan
+        BadInput (at the scene's material) when two materials write one file.
+    """
     cache = dict(cache or {})
     jobs: list[Job] = []
     left: list[LeftOut] = []
@@ -216,6 +342,24 @@ def approximation_error(scene: Scene, mat: Material, options: BakeOptions, sha: 
 
     Measured at weights (1, 1) and the scene's shininess; cached by a key of
     the sources' sha256 and every option that changes it.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (its shininess, and for messages).
+    mat : Material
+        A two-layer material.
+    options : BakeOptions
+        The target's options for the material.
+    sha : dict
+        Source path -> sha256 hex.
+    cache : dict
+        key -> summary; updated in place.
+
+    Returns
+    -------
+    float
+        sigma_rel, dimensionless.
     """
     key = _digest({"tool": __version__, "sources": [sha[str(d.source)] for d in mat.layers],
                    "options": [d.options(options).record() for d in mat.layers],
@@ -238,7 +382,20 @@ def _in_target(path: str) -> str:
 
 
 def format_table(p: Plan, status: dict[str, str] | None = None) -> str:
-    """The plan as a text table; ``status``: job id -> 'up to date' / 'build' (optional)."""
+    """The plan as a text table; ``status``: job id -> 'up to date' / 'build' (optional).
+
+    Parameters
+    ----------
+    p : Plan
+        The plan.
+    status : dict, optional
+        Job id -> status text (default ``planned``).
+
+    Returns
+    -------
+    str
+        Lines, the last a count of outputs planned and left out.
+    """
     rows = [("TARGET", "MATERIAL", "OUTPUT", "KIND", "STATUS", "REASON")]
     for j in p.jobs:
         files = ", ".join(_in_target(f) for f in j.files()[:-1])
@@ -255,6 +412,19 @@ def make_plan(scene_path, outdir=None, shaders=None) -> Plan:
     """Load and plan a scene, reusing the measured errors cached in ``outdir``'s scene manifest.
 
     ``shaders``: shading languages replacing the scene's own (see :func:`~leanbake.scene.scenefile.load`).
+
+    Parameters
+    ----------
+    scene_path : str or Path
+        The scene TOML file.
+    outdir : str or Path, optional
+        The output directory whose scene manifest holds the cache.
+    shaders : list of str, optional
+        Shading languages replacing the scene's own.
+
+    Returns
+    -------
+    Plan
     """
     old = load_scene_manifest(outdir) if outdir is not None else None
     return plan(load_scene(scene_path, shaders), (old or {}).get("analysis"))

@@ -21,7 +21,13 @@ EXTRA_KEYS = {"shininess"}
 
 
 def available() -> list[str]:
-    """Names of the presets shipped with leanbake."""
+    """Names of the presets shipped with leanbake.
+
+    Returns
+    -------
+    list of str
+        Sorted, without ``.toml``.
+    """
     return sorted(p.name[:-5] for p in resources.files("leanbake.data.presets").iterdir()
                   if p.name.endswith(".toml"))
 
@@ -47,6 +53,16 @@ def load(name_or_path: str) -> dict:
     """The ``[bake]`` table of a preset, checked for unknown keys.
 
     Returns a dict of option name -> value (lists become tuples).
+
+    Parameters
+    ----------
+    name_or_path : str
+        A shipped preset's name, or a ``.toml`` file.
+
+    Returns
+    -------
+    dict
+        Option name -> value; BadInput for unreadable TOML or unknown keys.
     """
     where, text = _read(name_or_path)
     try:
@@ -65,6 +81,19 @@ def resolve(preset: str | None, overrides: dict) -> tuple[BakeOptions, dict]:
 
     ``overrides`` holds only the flags the user gave (no None values).
     Returns the options and the preset's extra keys (e.g. shininess).
+
+    Parameters
+    ----------
+    preset : str or None
+        A preset name or file.
+    overrides : dict
+        Option name -> value given explicitly.
+
+    Returns
+    -------
+    options : BakeOptions
+    extra : dict
+        The preset's extra keys (``shininess``).
     """
     values = load(preset) if preset else {}
     values.update(overrides)

@@ -31,12 +31,28 @@ SCENE_FORMAT = "leanbake-scene"
 
 @lru_cache(maxsize=1)
 def scene_schema() -> dict:
-    """The scene manifest's JSON Schema shipped in the package."""
+    """The scene manifest's JSON Schema shipped in the package.
+
+    Returns
+    -------
+    dict
+        The parsed ``scene.schema.json``, cached.
+    """
     return json.loads(resources.files("leanbake.data.schemas").joinpath("scene.schema.json").read_text())
 
 
 def read_scene_manifest(outdir) -> dict:
     """The scene manifest in ``outdir``, schema-validated.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+
+    Returns
+    -------
+    dict
+        The scene manifest.
 
     Raises
     ------
@@ -56,7 +72,17 @@ def read_scene_manifest(outdir) -> dict:
 
 
 def load_scene_manifest(outdir) -> dict | None:
-    """The scene manifest in ``outdir``, or None when there is none (or it is not valid)."""
+    """The scene manifest in ``outdir``, or None when there is none (or it is not valid).
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+
+    Returns
+    -------
+    dict or None
+    """
     try:
         return read_scene_manifest(outdir)
     except BadInput:
@@ -64,7 +90,17 @@ def load_scene_manifest(outdir) -> dict | None:
 
 
 def find_manifests(outdir) -> list[str]:
-    """Every leanbake output manifest under ``outdir``, relative posix paths, sorted."""
+    """Every leanbake output manifest under ``outdir``, relative posix paths, sorted.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory (hidden files are skipped).
+
+    Returns
+    -------
+    list of str
+    """
     outdir = Path(outdir)
     found = []
     for root, _dirs, files in os.walk(outdir):
@@ -80,6 +116,18 @@ def job_status(job: "Job", outdir: Path) -> str:
     Every path read from the manifest must pass :func:`leanbake.paths.confine`
     (inside ``outdir``); a refused one makes the job run again, and nothing
     it names is opened.
+
+    Parameters
+    ----------
+    job : Job
+        A planned job.
+    outdir : Path
+        The output directory.
+
+    Returns
+    -------
+    str
+        ``up to date`` or a one-line reason.
     """
     try:
         mpath = paths.confine(outdir, job.manifest, root=outdir)
@@ -112,7 +160,21 @@ def job_status(job: "Job", outdir: Path) -> str:
 
 
 def scene_manifest(p: "Plan", outdir: Path) -> dict:
-    """The index of every output, for engine import."""
+    """The index of every output, for engine import.
+
+    Parameters
+    ----------
+    p : Plan
+        The plan built (every job's manifest exists in ``outdir``).
+    outdir : Path
+        The output directory.
+
+    Returns
+    -------
+    dict
+        The scene manifest: scene, targets, outputs (with texture paths
+        relative to ``outdir`` and sha256), left_out and the analysis cache.
+    """
     outputs = []
     for j in p.jobs:
         mpath = outdir / j.manifest

@@ -171,6 +171,15 @@ class LayerDecl:
 
     ``overrides``: the layer's own bake options (keys of
     :data:`leanbake.options.LAYER_FIELDS`), as a sorted tuple of pairs.
+
+    Parameters
+    ----------
+    name : str
+        The layer's name in its material.
+    source : Path
+        Absolute path of its height or normal map.
+    overrides : tuple of (str, object)
+        The layer's own bake options, sorted by key.
     """
     name: str
     source: Path
@@ -182,6 +191,15 @@ class LayerDecl:
         The options that belong to a source (kind, height scale, input Y
         convention) take their defaults when the layer does not set them,
         never a target preset's values.
+
+        Parameters
+        ----------
+        base : BakeOptions
+            The material's options for one target.
+
+        Returns
+        -------
+        BakeOptions
         """
         over = {f: getattr(DEFAULTS, f) for f in SOURCE_FIELDS}
         over.update(self.overrides)
@@ -194,6 +212,27 @@ MODES = ("single", "weights", "runtime_weights", "relative_motion")
 
 @dataclass(frozen=True)
 class Material:
+    """One material of a scene: its layers and how they are used at run time.
+
+    Parameters
+    ----------
+    name : str
+        The material's table name.
+    layers : tuple of LayerDecl
+        One layer (``single``) or more.
+    mode : str
+        One of :data:`MODES`.
+    output : str
+        Output base path relative to each target's directory.
+    weights : tuple of float
+        Fixed layer weights (mode ``weights``).
+    tolerance : float
+        sigma_rel below which a mixture is left out (dimensionless).
+    edge, mip_filter : str or None
+        The material's own edge mode and mip filter (None: the target's).
+    size : tuple of int
+        (width, height) of its sources in texels.
+    """
     name: str
     layers: tuple[LayerDecl, ...]
     mode: str
@@ -205,13 +244,34 @@ class Material:
     size: tuple[int, int] = (0, 0)
 
     def options(self, target_options: BakeOptions) -> BakeOptions:
+        """``target_options`` with the material's own edge mode and mip filter.
+
+        Parameters
+        ----------
+        target_options : BakeOptions
+            A target's options.
+
+        Returns
+        -------
+        BakeOptions
+        """
         over = {k: getattr(self, k) for k in ("edge", "mip_filter") if getattr(self, k) is not None}
         return target_options.replace(**over)
 
 
 @dataclass(frozen=True)
 class Target:
-    """A preset (or container) to bake for; outputs go to ``OUTDIR/name``."""
+    """A preset (or container) to bake for; outputs go to ``OUTDIR/name``.
+
+    Parameters
+    ----------
+    name : str
+        The target's directory name.
+    spec : str
+        As written in the scene (a preset name or file).
+    options : BakeOptions
+        The target's bake options.
+    """
     name: str
     spec: str
     options: BakeOptions
@@ -219,6 +279,23 @@ class Target:
 
 @dataclass(frozen=True)
 class Scene:
+    """A loaded, validated scene file.
+
+    Parameters
+    ----------
+    path : Path
+        The scene file.
+    sha256 : str
+        Hex digest of its bytes.
+    name : str
+        The scene's name.
+    targets : tuple of Target
+        What to bake for.
+    materials : tuple of Material
+        What to bake.
+    shininess : float
+        The Blinn-Phong exponent the outputs are checked and measured at.
+    """
     path: Path
     sha256: str
     name: str
@@ -239,7 +316,18 @@ def _image_size(path: Path) -> tuple[int, int] | None:
 
 
 def check_output_path(value: str) -> str | None:
-    """Why ``value`` may not be an output path inside the output directory (None: it may)."""
+    """Why ``value`` may not be an output path inside the output directory (None: it may).
+
+    Parameters
+    ----------
+    value : str
+        A material's ``output``.
+
+    Returns
+    -------
+    str or None
+        The reason (absolute, ``..``, empty ...), None when it is fine.
+    """
     if value.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", value):
         return "is absolute; outputs must stay inside the output directory"
     parts = PurePosixPath(value.replace("\\", "/")).parts
@@ -359,7 +447,22 @@ _TOML_AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)$|\s*\(at end of docum
 
 
 def toml_error(path: Path, text: str, e: tomllib.TOMLDecodeError) -> BadInput:
-    """``PATH:LINE:COL: invalid TOML: ...``, the position the other scene errors use."""
+    """``PATH:LINE:COL: invalid TOML: ...``, the position the other scene errors use.
+
+    Parameters
+    ----------
+    path : Path
+        The scene file.
+    text : str
+        Its contents.
+    e : tomllib.TOMLDecodeError
+        The parser's error.
+
+    Returns
+    -------
+    BadInput
+        To raise.
+    """
     msg = str(e)
     m = _TOML_AT.search(msg)
     if m and m.group(1):
@@ -375,6 +478,17 @@ def load(path, shaders=None) -> Scene:
 
     ``shaders``: shading languages that replace the scene's ``shaders`` key
     (``build --shaders``); None keeps the file's.
+
+    Parameters
+    ----------
+    path : str or Path
+        The scene TOML file (a regular file).
+    shaders : list of str, optional
+        Shading languages replacing the scene's own.
+
+    Returns
+    -------
+    Scene
     """
     path = Path(path)
     try:
@@ -422,5 +536,20 @@ def load(path, shaders=None) -> Scene:
 
 
 def error_at(scene: Scene, where: tuple, message: str) -> BadInput:
-    """A BadInput for ``scene`` pointing at the line of ``where`` (re-reads the file)."""
+    """A BadInput for ``scene`` pointing at the line of ``where`` (re-reads the file).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene.
+    where : tuple of str
+        Key path in the TOML document, e.g. ``("materials", NAME)``.
+    message : str
+        The problem.
+
+    Returns
+    -------
+    BadInput
+        ``PATH:LINE:COL: ...``, to raise.
+    """
     return _Checker(scene.path, scene.path.read_text(encoding="utf-8")).error(where, message)
