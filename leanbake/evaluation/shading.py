@@ -54,19 +54,52 @@ LOG_2PI = math.log(2.0 * math.pi)
 # --------------------------------------------------------------------------
 
 def normalize(v: np.ndarray) -> np.ndarray:
-    """``v / |v|`` along the last axis; zero vectors stay zero."""
+    """``v / |v|`` along the last axis; zero vectors stay zero.
+
+    Parameters
+    ----------
+    v : array_like
+        (..., n) vectors.
+
+    Returns
+    -------
+    ndarray
+        (..., n) float64 unit vectors (or zero).
+    """
     v = np.asarray(v, dtype=np.float64)
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
 
 
 def half_vector(l: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Unit half-vector ``normalize(normalize(l) + normalize(v))``, shape (..., 3)."""
+    """Unit half-vector ``normalize(normalize(l) + normalize(v))``, shape (..., 3).
+
+    Parameters
+    ----------
+    l, v : ndarray
+        (..., 3) directions to the light and the viewer, tangent space (any length).
+
+    Returns
+    -------
+    ndarray
+        (..., 3) float64 unit half-vectors.
+    """
     return normalize(normalize(l) + normalize(v))
 
 
 def direction_of(slope: np.ndarray) -> np.ndarray:
-    """Unit direction ``normalize(b.x, b.y, 1)`` (..., 3) of slopes (..., 2)."""
+    """Unit direction ``normalize(b.x, b.y, 1)`` (..., 3) of slopes (..., 2).
+
+    Parameters
+    ----------
+    slope : array_like
+        (..., 2) slopes (height per texel).
+
+    Returns
+    -------
+    ndarray
+        (..., 3) float64 unit tangent-space directions, z > 0.
+    """
     slope = np.asarray(slope, dtype=np.float64)
     return normalize(np.concatenate([slope, np.ones(slope.shape[:-1] + (1,))], axis=-1))
 
@@ -76,13 +109,37 @@ def direction_of(slope: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 def psd_project(cov: np.ndarray) -> np.ndarray:
-    """Nearest PSD matrix (Frobenius) of (..., 3) covariances: eigenvalues clamped at 0."""
+    """Nearest PSD matrix (Frobenius) of (..., 3) covariances: eigenvalues clamped at 0.
+
+    Parameters
+    ----------
+    cov : ndarray
+        (..., 3) symmetric matrices (S.xx, S.xy, S.yy), slope units squared.
+
+    Returns
+    -------
+    ndarray
+        (..., 3) float64 positive semi-definite covariances.
+    """
     lam1, lam2, phi = maths.eigen2(cov)
     return maths.from_eigen2(np.maximum(lam1, 0.0), np.maximum(lam2, 0.0), phi)
 
 
 def total_covariance(sigma: np.ndarray, s) -> np.ndarray:
-    """``psd_project(sigma) + I / s``, (..., 3): the covariance a lobe is shaded with."""
+    """``psd_project(sigma) + I / s``, (..., 3): the covariance a lobe is shaded with.
+
+    Parameters
+    ----------
+    sigma : ndarray
+        (..., 3) surface covariance (S.xx, S.xy, S.yy), without the 1/s.
+    s : float or array_like
+        Blinn-Phong exponent(s) > 0, broadcastable to (...).
+
+    Returns
+    -------
+    ndarray
+        (..., 3) float64, slope units squared.
+    """
     out = psd_project(sigma)
     inv_s = 1.0 / np.asarray(s, dtype=np.float64)
     out[..., 0] += inv_s
@@ -101,6 +158,22 @@ def log_ndf(h: np.ndarray, center: np.ndarray, sigma: np.ndarray, s) -> np.ndarr
     (..., 3) surface covariance (S.xx, S.xy, S.yy) *without* the 1/s;
     ``s``: Blinn-Phong exponent(s) > 0, scalar or broadcastable to (...).
     All arguments broadcast.  Returns log of D in 1/sr; -inf where h.z <= 0.
+
+    Parameters
+    ----------
+    h : ndarray
+        (..., 3) tangent-space directions (normalized here).
+    center : ndarray
+        (..., 2) lobe centre B, slopes (height per texel).
+    sigma : ndarray
+        (..., 3) surface covariance without the 1/s (projected onto PSD here).
+    s : float or array_like
+        Blinn-Phong exponent(s) > 0.
+
+    Returns
+    -------
+    ndarray
+        (...) float64 log D, D in 1/sr; -inf where h.z <= 0.
     """
     h = normalize(h)
     center = np.asarray(center, dtype=np.float64)
@@ -122,7 +195,18 @@ def log_ndf(h: np.ndarray, center: np.ndarray, sigma: np.ndarray, s) -> np.ndarr
 
 
 def ndf(h, center, sigma, s) -> np.ndarray:
-    """D(h) = exp(:func:`log_ndf`), in 1/sr (underflows to 0 far from the lobe)."""
+    """D(h) = exp(:func:`log_ndf`), in 1/sr (underflows to 0 far from the lobe).
+
+    Parameters
+    ----------
+    h, center, sigma, s
+        As for :func:`log_ndf`.
+
+    Returns
+    -------
+    ndarray
+        (...) float64 D in 1/sr, >= 0.
+    """
     return np.exp(log_ndf(h, center, sigma, s))
 
 
@@ -132,6 +216,20 @@ def log_blinn_phong(h: np.ndarray, n: np.ndarray, s) -> np.ndarray:
     ``n``: (..., 3) lobe axis (normalized here).  For n = z this integrates to
     1 against m.z over the hemisphere and tends to :func:`log_ndf` with
     Sigma = 0 as s grows.
+
+    Parameters
+    ----------
+    h : ndarray
+        (..., 3) directions (normalized here).
+    n : ndarray
+        (..., 3) lobe axis.
+    s : float or array_like
+        Blinn-Phong exponent(s).
+
+    Returns
+    -------
+    ndarray
+        (...) float64 log D, D in 1/sr; -inf where n.h <= 0.
     """
     s = np.asarray(s, dtype=np.float64)
     cos = np.sum(normalize(h) * normalize(n), axis=-1)
@@ -145,14 +243,38 @@ def log_blinn_phong(h: np.ndarray, n: np.ndarray, s) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 def fresnel_schlick(cos_theta: np.ndarray, f0) -> np.ndarray:
-    """Schlick's ``F0 + (1 - F0) (1 - cos)^5``; ``cos_theta`` = l.h (clamped to [0, 1])."""
+    """Schlick's ``F0 + (1 - F0) (1 - cos)^5``; ``cos_theta`` = l.h (clamped to [0, 1]).
+
+    Parameters
+    ----------
+    cos_theta : ndarray
+        (...) cosine l.h.
+    f0 : float or array_like
+        Reflectance at normal incidence, in [0, 1].
+
+    Returns
+    -------
+    ndarray
+        (...) reflectance, dimensionless.
+    """
     x = 1.0 - np.clip(cos_theta, 0.0, 1.0)
     return f0 + (1.0 - f0) * x**5
 
 
 def erfc(x: np.ndarray) -> np.ndarray:
     """Complementary error function, vectorized (Numerical Recipes' erfcc,
-    fractional error < 1.2e-7 everywhere)."""
+    fractional error < 1.2e-7 everywhere).
+
+    Parameters
+    ----------
+    x : array_like
+        Any shape.
+
+    Returns
+    -------
+    ndarray
+        erfc(x), float64, same shape, in [0, 2].
+    """
     x = np.asarray(x, dtype=np.float64)
     z = np.abs(x)
     t = 1.0 / (1.0 + 0.5 * z)
@@ -172,6 +294,22 @@ def smith_g1(w: np.ndarray, center: np.ndarray, sigma: np.ndarray, s) -> np.ndar
     ``sg^2 = u^T (Sigma + I/s) u``; with ``c = cot(theta)``,
     ``Lambda = E[max(0, q - c)] / c = sg (phi(z) - z Q(z)) / c``, z = (c - m)/sg.
     For B = 0 this is the exact Beckmann-Smith Lambda.  Returns 0 for w.z <= 0.
+
+    Parameters
+    ----------
+    w : ndarray
+        (..., 3) light or view direction, tangent space (normalized here).
+    center : ndarray
+        (..., 2) lobe centre B, slopes.
+    sigma : ndarray
+        (..., 3) surface covariance without the 1/s.
+    s : float or array_like
+        Blinn-Phong exponent(s) > 0.
+
+    Returns
+    -------
+    ndarray
+        (...) G1 in [0, 1].
     """
     w = normalize(w)
     cov = total_covariance(sigma, s)
@@ -196,6 +334,26 @@ def specular(l: np.ndarray, v: np.ndarray, center: np.ndarray, sigma: np.ndarray
     ``f0``: Schlick reflectance at normal incidence, or None for F = 1.
     ``shadowing``: apply the separable Smith G = G1(l) G1(v) (:func:`smith_g1`),
     else G = 1.  Zero when l.z <= 0, v.z <= 0 or h.z <= 0.
+
+    Parameters
+    ----------
+    l, v : ndarray
+        (..., 3) directions to the light and the viewer, tangent space.
+    center : ndarray
+        (..., 2) lobe centre B, slopes.
+    sigma : ndarray
+        (..., 3) surface covariance without the 1/s.
+    s : float or array_like
+        Blinn-Phong exponent(s) > 0.
+    f0 : float, optional
+        Schlick reflectance at normal incidence.
+    shadowing : bool
+        Apply Smith shadowing-masking.
+
+    Returns
+    -------
+    ndarray
+        (...) float64 BRDF value in 1/sr.
     """
     l, v = normalize(l), normalize(v)
     h = half_vector(l, v)
@@ -218,18 +376,63 @@ def specular(l: np.ndarray, v: np.ndarray, center: np.ndarray, sigma: np.ndarray
 # ``sigma`` returned here excludes 1/s, which log_ndf adds.
 
 def lean_lobe(B: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LEAN: centre B (..., 2), Sigma = M - B B^T from M (..., 3) = (M.xx, M.xy, M.yy)."""
+    """LEAN: centre B (..., 2), Sigma = M - B B^T from M (..., 3) = (M.xx, M.xy, M.yy).
+
+    Parameters
+    ----------
+    B : ndarray
+        (..., 2) first moments (mean slope).
+    M : ndarray
+        (..., 3) second moments.
+
+    Returns
+    -------
+    center : ndarray
+        (..., 2) ``B``.
+    sigma : ndarray
+        (..., 3) covariance without 1/s, slope units squared.
+    """
     return B, maths.covariance(B, M)
 
 
 def clean_lobe(B: np.ndarray, m2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CLEAN (isotropic LEAN): centre B, Sigma = I (m2 - |B|^2) / 2, m2 = E[|b|^2] (...)."""
+    """CLEAN (isotropic LEAN): centre B, Sigma = I (m2 - |B|^2) / 2, m2 = E[|b|^2] (...).
+
+    Parameters
+    ----------
+    B : ndarray
+        (..., 2) mean slope.
+    m2 : ndarray
+        (...) E[|b|^2], slope units squared.
+
+    Returns
+    -------
+    center : ndarray
+        (..., 2) ``B``.
+    sigma : ndarray
+        (..., 3) isotropic covariance without 1/s.
+    """
     var = 0.5 * (m2 - B[..., 0] ** 2 - B[..., 1] ** 2)
     return B, np.stack([var, np.zeros_like(var), var], axis=-1)
 
 
 def isotropic_lobe(n: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A lobe centred at the slope of normal ``n`` (..., 3) with Sigma = I * variance (...)."""
+    """A lobe centred at the slope of normal ``n`` (..., 3) with Sigma = I * variance (...).
+
+    Parameters
+    ----------
+    n : ndarray
+        (..., 3) (mipped) normals; n.z > 0 expected.
+    variance : array_like
+        (...) per-axis slope variance.
+
+    Returns
+    -------
+    center : ndarray
+        (..., 2) slope (n.x / n.z, n.y / n.z).
+    sigma : ndarray
+        (..., 3) isotropic covariance without 1/s.
+    """
     nz = np.maximum(n[..., 2:3], 1e-300)
     var = np.asarray(variance, dtype=np.float64) * np.ones(n.shape[:-1])
     return n[..., :2] / nz, np.stack([var, np.zeros_like(var), var], axis=-1)
@@ -240,6 +443,18 @@ def toksvig_variance(r: np.ndarray, s) -> np.ndarray:
 
     ``1/s' = 1/s + (1 - r)/r`` exactly, so the added variance is ``(1 - r) / r``
     (independent of s), with r = |N| the length of the mipped normal.
+
+    Parameters
+    ----------
+    r : ndarray
+        (...) length of the mipped normal, clipped to [1e-12, 1].
+    s : float or array_like
+        Blinn-Phong exponent (not used: the result does not depend on it).
+
+    Returns
+    -------
+    ndarray
+        (...) per-axis slope variance, slope units squared.
     """
     r = np.clip(r, 1e-12, 1.0)
     return (1.0 - r) / r
@@ -252,6 +467,16 @@ def vmf_variance(r: np.ndarray) -> np.ndarray:
     ``alpha'^2 = alpha^2 + 2 / kappa`` and a Beckmann alpha has per-axis slope
     variance alpha^2 / 2, so the added variance is ``1 / kappa``.  Isotropic,
     and the mean slope is not shifted (the lobe stays on the renormalized N).
+
+    Parameters
+    ----------
+    r : ndarray
+        (...) length of the mipped normal, clipped to [1e-12, 1].
+
+    Returns
+    -------
+    ndarray
+        (...) per-axis slope variance 1 / kappa, slope units squared.
     """
     r = np.clip(r, 1e-12, 1.0)
     return (1.0 - r * r) / (3.0 * r - r**3)
