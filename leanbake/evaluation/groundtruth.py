@@ -54,7 +54,18 @@ GROUP_ELLIPSE = 8
 
 
 def sqrt_cov(cov: np.ndarray) -> np.ndarray:
-    """Symmetric square roots (..., 2, 2) of PSD covariances (..., 3)."""
+    """Symmetric square roots (..., 2, 2) of PSD covariances (..., 3).
+
+    Parameters
+    ----------
+    cov : ndarray
+        (..., 3) covariances (S.xx, S.xy, S.yy); negative eigenvalues count as 0.
+
+    Returns
+    -------
+    ndarray
+        (..., 2, 2) float64 symmetric A with A A = cov (slope units).
+    """
     lam1, lam2, phi = maths.eigen2(cov)
     root = maths.from_eigen2(np.sqrt(np.maximum(lam1, 0.0)), np.sqrt(np.maximum(lam2, 0.0)), phi)
     out = np.empty(cov.shape[:-1] + (2, 2))
@@ -71,6 +82,22 @@ def stratified_disc(rng: np.random.Generator, shape: tuple, k: int, radius: floa
     each of k equal-area annuli and one in each of k equal sectors, matched
     by a random permutation, jittered uniformly inside its cell.  Independent
     for every index of ``shape``.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The random source.
+    shape : tuple of int
+        Leading shape.
+    k : int
+        Points per set.
+    radius : float
+        Disc radius (default :data:`RADIUS`).
+
+    Returns
+    -------
+    ndarray
+        (*shape, k, 2) float64 points.
     """
     u = rng.random(shape + (k, 2))
     perm = np.argsort(rng.random(shape + (k,)), axis=-1)
@@ -85,6 +112,22 @@ def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, z: np.ndarray) ->
 
     ``B``: (T, 2); ``sigma``: (T, 3) surface covariance (1/s is added here);
     ``z``: (T, ..., 2) points of the unit disc scaled to :data:`RADIUS`.
+
+    Parameters
+    ----------
+    B : ndarray
+        (T, 2) mean slopes.
+    sigma : ndarray
+        (T, 3) surface covariances without 1/s.
+    s : float
+        Blinn-Phong exponent.
+    z : ndarray
+        (T, ..., 2) disc points (:func:`stratified_disc`).
+
+    Returns
+    -------
+    ndarray
+        (T, ..., 2) slopes ``B + sqrt(Sigma + I/s) z``.
     """
     A = sqrt_cov(shading.total_covariance(sigma, s))
     zz = z.reshape(len(B), -1, 2)
@@ -98,6 +141,24 @@ def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
 
     ``q``: (T', ...) in [0, 1); ``texels``: (T',) indices into the sample's
     texels (all of them in order when None).
+
+    Parameters
+    ----------
+    b0 : ndarray
+        (H, W, 2) level-0 slopes.
+    sample : LevelSample
+        The level's sampled texels.
+    weights : tuple of ndarray
+        The level's (row, column) weights from :func:`footprints`.
+    q : ndarray
+        (T', ...) quantiles in [0, 1).
+    texels : ndarray, optional
+        (T',) indices into the sample's texels.
+
+    Returns
+    -------
+    ndarray
+        (T', ..., 2) base slopes.
     """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     if texels is not None:
@@ -120,6 +181,32 @@ def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndar
     ``B``, ``sigma``: (T', ...) exact moments of those texels; ``texels``: their
     indices into the sample (None: all, in order).  Per group: the
     :data:`GROUP_ELLIPSE` stratified ellipse points, then stratified mode points.
+
+    Parameters
+    ----------
+    b0 : ndarray
+        (H, W, 2) level-0 slopes.
+    sample : LevelSample
+        The level's sampled texels.
+    weights : tuple of ndarray
+        The level's (row, column) footprint weights.
+    B : ndarray
+        (T', 2) exact mean slopes.
+    sigma : ndarray
+        (T', 3) exact covariances without 1/s.
+    s : float
+        Blinn-Phong exponent.
+    groups : int
+        Groups of points per texel.
+    rng : numpy.random.Generator
+        The random source.
+    texels : ndarray, optional
+        (T',) indices into the sample's texels.
+
+    Returns
+    -------
+    ndarray
+        (T', groups, GROUP_POINTS, 2) slopes.
     """
     T = len(B)
     ke, km = GROUP_ELLIPSE, GROUP_POINTS - GROUP_ELLIPSE
@@ -142,6 +229,26 @@ def axis_weights(n: int, levels: int, rows: list[np.ndarray], *, mip_filter: str
     level-L index rows[L][i].  Built by running unit impulses through
     :func:`leanbake.core.maths.mip_chain` (``chunk`` impulses at a time); levels
     past the axis' own 1-texel level repeat it, as the 2-D chain does.
+
+    Parameters
+    ----------
+    n : int
+        Axis length at level 0.
+    levels : int
+        Levels wanted.
+    rows : list of ndarray
+        Per level, the indices wanted.
+    mip_filter : {"box", "tent"}
+        The chain's filter.
+    edge : {"wrap", "clamp"}
+        The chain's edge mode.
+    chunk : int
+        Impulses per pass.
+
+    Returns
+    -------
+    list of ndarray
+        Per level, (len(rows[L]), n) float64 weights, rows summing to 1.
     """
     out = [np.zeros((len(r), n)) for r in rows]
     for j0 in range(0, n, chunk):
@@ -183,6 +290,19 @@ class LevelSample:
     footprint weights are per row and per column); ``ri``, ``ci``: per
     sampled texel, its index into ``rows`` and ``cols``.  Texels are in the
     order they were drawn (later rounds append).
+
+    Parameters
+    ----------
+    level : int
+        Mip level.
+    width, height : int
+        The level's size in texels.
+    rows, cols : ndarray
+        Distinct sampled rows and columns, sorted.
+    ri, ci : ndarray
+        (T,) per texel, its index into ``rows`` and ``cols``.
+    footprint : float
+        Base texels per level-L texel, (W H) / (w h).
     """
     level: int
     width: int
@@ -195,18 +315,43 @@ class LevelSample:
 
     @property
     def texels(self) -> int:
+        """Texels sampled.
+
+        Returns
+        -------
+        int
+        """
         return len(self.ri)
 
     @property
     def population(self) -> int:
-        """Texels of the level."""
+        """Texels of the level.
+
+        Returns
+        -------
+        int
+            width * height.
+        """
         return self.width * self.height
 
     def grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """Row and column index (T,) of every sampled texel, in sample order."""
+        """Row and column index (T,) of every sampled texel, in sample order.
+
+        Returns
+        -------
+        rows, cols : ndarray
+            (T,) level-L indices.
+        """
         return self.rows[self.ri], self.cols[self.ci]
 
     def flat(self) -> np.ndarray:
+        """Row-major flat index of every sampled texel, in sample order.
+
+        Returns
+        -------
+        ndarray
+            (T,) ``row * width + col``.
+        """
         r, c = self.grid()
         return r * self.width + c
 
@@ -214,7 +359,22 @@ class LevelSample:
 def initial_texels(width: int, height: int, *, max_texels: int = 256,
                    footprint_budget: int = 1 << 18) -> list[int]:
     """Texels to draw per level: at most ``max_texels`` and about ``footprint_budget`` base
-    texels covered, at least 2 (all of a level of fewer)."""
+    texels covered, at least 2 (all of a level of fewer).
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    max_texels : int
+        Most texels per level.
+    footprint_budget : int
+        Base texels covered per level, roughly.
+
+    Returns
+    -------
+    list of int
+        Per level of the ROUND_DOWN chain.
+    """
     out = []
     for w, h in maths.level_sizes(width, height):
         foot = (width * height) // (w * h)
@@ -231,6 +391,24 @@ def select_texels(width: int, height: int, *, max_texels: int = 256,
     are drawn uniformly without replacement by a generator seeded with
     ``seed``, the level and the number already drawn; ``previous`` samples
     are kept and extended, so a sample only ever grows.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    max_texels, footprint_budget : int
+        As for :func:`initial_texels`.
+    seed : int
+        Random seed.
+    counts : list of int, optional
+        Texels per level.
+    previous : list of LevelSample, optional
+        Samples to extend.
+
+    Returns
+    -------
+    list of LevelSample
+        One per level.
     """
     counts = counts or initial_texels(width, height, max_texels=max_texels, footprint_budget=footprint_budget)
     out = []
@@ -247,7 +425,24 @@ def select_texels(width: int, height: int, *, max_texels: int = 256,
 
 def footprints(width: int, height: int, samples: list[LevelSample], *, mip_filter: str = "box",
                edge: str = "wrap") -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per level, the (row weights, column weights) of the sampled rows and columns."""
+    """Per level, the (row weights, column weights) of the sampled rows and columns.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    samples : list of LevelSample
+        One per level.
+    mip_filter : {"box", "tent"}
+        The chain's filter.
+    edge : {"wrap", "clamp"}
+        The chain's edge mode.
+
+    Returns
+    -------
+    list of (ndarray, ndarray)
+        Per level, (len(rows), H) and (len(cols), W) float64 weights.
+    """
     levels = len(samples)
     wr = axis_weights(height, levels, [s.rows for s in samples], mip_filter=mip_filter, edge=edge)
     wc = axis_weights(width, levels, [s.cols for s in samples], mip_filter=mip_filter, edge=edge)
@@ -289,6 +484,24 @@ def mixture_log_ndf(x: np.ndarray, b: np.ndarray, weight: np.ndarray, s: float, 
     ``log sum_i w_i exp(shading.log_ndf(h, b_i, 0, s))`` with h the direction
     of x.  Streaming log-sum-exp over footprint chunks, ``budget`` elements
     of (T, K, F) at a time: stable at any s.
+
+    Parameters
+    ----------
+    x : ndarray
+        (T, K, 2) evaluation slopes.
+    b : ndarray
+        (T, F, 2) base slopes.
+    weight : ndarray
+        (T, F) footprint weights.
+    s : float
+        Blinn-Phong exponent.
+    budget : int
+        Elements of (T, K, F) at a time.
+
+    Returns
+    -------
+    ndarray
+        (T, K) float64 log G, G in 1/sr.
     """
     T, K, _ = x.shape
     F = b.shape[1]
@@ -319,6 +532,28 @@ def ground_truth(b0: np.ndarray, sample: LevelSample, weights: tuple[np.ndarray,
     weights from :func:`footprints`; ``texels``: (T',) indices into the
     sample's texels (None: all, in order).  Texels are processed in batches so
     that no more than ``budget`` (texel, point, base texel) terms exist at once.
+
+    Parameters
+    ----------
+    b0 : ndarray
+        (H, W, 2) level-0 slopes.
+    sample : LevelSample
+        The level's sampled texels.
+    weights : tuple of ndarray
+        The level's (row, column) weights.
+    x : ndarray
+        (T', K, 2) evaluation slopes.
+    s : float
+        Blinn-Phong exponent.
+    texels : ndarray, optional
+        (T',) indices into the sample's texels.
+    budget : int
+        Terms at once.
+
+    Returns
+    -------
+    ndarray
+        (T', K) float64 log G, G in 1/sr.
     """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     if texels is not None:
@@ -340,6 +575,20 @@ def footprint_moments(b0: np.ndarray, sample: LevelSample,
     """Exact LEAN moments (T, 8) of the sampled texels from the footprint weights.
 
     Independent of the mip chain's own arithmetic; equal to it up to rounding.
+
+    Parameters
+    ----------
+    b0 : ndarray
+        (H, W, 2) level-0 slopes.
+    sample : LevelSample
+        The level's sampled texels.
+    weights : tuple of ndarray
+        The level's (row, column) weights.
+
+    Returns
+    -------
+    ndarray
+        (T, 8) float64 in :data:`leanbake.core.maths.CHANNELS` order.
     """
     m = maths.base_moments(b0)
     rows = np.einsum("rh,hwc->rwc", weights[0], m)
