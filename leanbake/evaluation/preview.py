@@ -49,7 +49,21 @@ GROUND_GREY = 0.08
 
 
 def camera_rays(width: int, height: int, jitter: tuple[float, float] = (0.5, 0.5)) -> np.ndarray:
-    """(height, width, 3) unit ray directions through pixel positions (+jitter in [0, 1))."""
+    """(height, width, 3) unit ray directions through pixel positions (+jitter in [0, 1)).
+
+    Parameters
+    ----------
+    width, height : int
+        Image size in pixels.
+    jitter : tuple of float
+        Offset (x, y) inside each pixel, in pixels.
+
+    Returns
+    -------
+    ndarray
+        (height, width, 3) float64 unit directions, tangent space of the plane
+        (z up), the camera pitched down by :data:`PITCH_DEG`.
+    """
     pitch = math.radians(PITCH_DEG)
     fwd = np.array([0.0, math.cos(pitch), -math.sin(pitch)])
     up = np.array([0.0, math.sin(pitch), math.cos(pitch)])
@@ -62,7 +76,18 @@ def camera_rays(width: int, height: int, jitter: tuple[float, float] = (0.5, 0.5
 
 
 def plane_hit(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Texel coordinates (col, row) (float, unwrapped) where rays hit z = 0; NaN above the horizon."""
+    """Texel coordinates (col, row) (float, unwrapped) where rays hit z = 0; NaN above the horizon.
+
+    Parameters
+    ----------
+    rays : ndarray
+        (..., 3) unit ray directions from the camera.
+
+    Returns
+    -------
+    col, row : ndarray
+        (...) float64 base-texel coordinates (unwrapped), NaN where a ray misses.
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(rays[..., 2] < -1e-6, CAMERA_HEIGHT / -rays[..., 2], np.nan)
     px, py = rays[..., 0] * t, rays[..., 1] * t
@@ -70,7 +95,18 @@ def plane_hit(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def level_of_detail(col: np.ndarray, row: np.ndarray) -> np.ndarray:
-    """log2 of the longer screen-space derivative of the texel coordinates (>= 0)."""
+    """log2 of the longer screen-space derivative of the texel coordinates (>= 0).
+
+    Parameters
+    ----------
+    col, row : ndarray
+        (height, width) base-texel coordinates per pixel.
+
+    Returns
+    -------
+    ndarray
+        (height, width) float64 mip level, >= 0.
+    """
     dcx, dcy = np.gradient(col, axis=1), np.gradient(col, axis=0)
     drx, dry = np.gradient(row, axis=1), np.gradient(row, axis=0)
     rho = np.maximum(np.hypot(dcx, drx), np.hypot(dcy, dry))
@@ -79,7 +115,22 @@ def level_of_detail(col: np.ndarray, row: np.ndarray) -> np.ndarray:
 
 
 def bilinear(level: np.ndarray, col: np.ndarray, row: np.ndarray, base: tuple[int, int]) -> np.ndarray:
-    """Bilinear, wrapping fetch from (h, w, C) ``level`` at base-texel coordinates (P,)."""
+    """Bilinear, wrapping fetch from (h, w, C) ``level`` at base-texel coordinates (P,).
+
+    Parameters
+    ----------
+    level : ndarray
+        (h, w, C) one mip level.
+    col, row : ndarray
+        (P,) base-texel coordinates (texel centres at +0.5).
+    base : tuple of int
+        Level-0 (width, height).
+
+    Returns
+    -------
+    ndarray
+        (P, C) float64.
+    """
     h, w = level.shape[:2]
     x = col * (w / base[0]) - 0.5
     y = row * (h / base[1]) - 0.5
@@ -92,7 +143,22 @@ def bilinear(level: np.ndarray, col: np.ndarray, row: np.ndarray, base: tuple[in
 
 
 def trilinear(levels: list[np.ndarray], col, row, lod) -> np.ndarray:
-    """Trilinear fetch (P, C) at base-texel coordinates and per-pixel ``lod`` (P,)."""
+    """Trilinear fetch (P, C) at base-texel coordinates and per-pixel ``lod`` (P,).
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) mip chain, level 0 first.
+    col, row : ndarray
+        (P,) base-texel coordinates.
+    lod : ndarray
+        (P,) mip level, clipped to the chain.
+
+    Returns
+    -------
+    ndarray
+        (P, C) float64.
+    """
     base = (levels[0].shape[1], levels[0].shape[0])
     lod = np.clip(lod, 0, len(levels) - 1)
     k = np.minimum(np.floor(lod).astype(int), len(levels) - 1)
@@ -107,19 +173,67 @@ def trilinear(levels: list[np.ndarray], col, row, lod) -> np.ndarray:
 
 
 def light_direction(width: int, height: int) -> np.ndarray:
-    """The mirror direction of the view ray at the centre column, HIGHLIGHT_ROW from the top."""
+    """The mirror direction of the view ray at the centre column, HIGHLIGHT_ROW from the top.
+
+    Parameters
+    ----------
+    width, height : int
+        Image size in pixels.
+
+    Returns
+    -------
+    ndarray
+        (3,) unit direction to the light, tangent space.
+    """
     d = camera_rays(width, height)[int(HIGHLIGHT_ROW * height), width // 2]
     return shading.normalize(np.array([d[0], d[1], -d[2]]))
 
 
 def radiance(l, v, center, sigma, s) -> np.ndarray:
-    """Reflected radiance per unit irradiance: BRDF * l.z (F = 1, G = 1)."""
+    """Reflected radiance per unit irradiance: BRDF * l.z (F = 1, G = 1).
+
+    Parameters
+    ----------
+    l, v : ndarray
+        (..., 3) directions to the light and the viewer.
+    center : ndarray
+        (..., 2) lobe centres, slopes.
+    sigma : ndarray
+        (..., 3) covariances without 1/s.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    ndarray
+        (...) float64, 1/sr.
+    """
     return shading.specular(l, v, center, sigma, s) * np.maximum(l[..., 2], 0.0)
 
 
 def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
            supersample: int = 8) -> dict[str, np.ndarray]:
-    """Linear radiance images (height, width) per panel key of :data:`PANELS`."""
+    """Linear radiance images (height, width) per panel key of :data:`PANELS`.
+
+    Parameters
+    ----------
+    surface : Surface
+        The input's level-0 slopes.
+    s : float
+        Blinn-Phong exponent.
+    options : BakeOptions
+        Mip filter, edge mode (the panels are stored as half floats).
+    width, height : int
+        Panel size in pixels.
+    supersample : int
+        Ground-truth samples per pixel along each axis.
+
+    Returns
+    -------
+    dict
+        Panel key -> (height, width) float64 radiance, and ``ground``: the
+        (height, width) bool mask of pixels on the plane.
+    """
     rays = camera_rays(width, height)
     col, row = plane_hit(rays)
     ground = np.isfinite(col)
@@ -168,7 +282,20 @@ def _label(text: str, width: int) -> np.ndarray:
 
 
 def read_precision_map(path, size: tuple[int, int]) -> np.ndarray:
-    """Level 0 of a ``bake --precision-map`` EXR: s_max per texel (H, W), for a map of ``size`` (w, h)."""
+    """Level 0 of a ``bake --precision-map`` EXR: s_max per texel (H, W), for a map of ``size`` (w, h).
+
+    Parameters
+    ----------
+    path : str or Path
+        The EXR.
+    size : tuple of int
+        (width, height) of the input it must match.
+
+    Returns
+    -------
+    ndarray
+        (H, W) float64 safe Blinn-Phong exponent per texel (+inf: unbounded).
+    """
     from pathlib import Path
     from leanbake.formats import exr
 
@@ -183,7 +310,22 @@ def read_precision_map(path, size: tuple[int, int]) -> np.ndarray:
 
 
 def flagged_pixels(smax: np.ndarray, s: float, width: int, height: int) -> np.ndarray:
-    """(height, width) mask of plane pixels whose level-0 texel (nearest, wrap) has s_max < s."""
+    """(height, width) mask of plane pixels whose level-0 texel (nearest, wrap) has s_max < s.
+
+    Parameters
+    ----------
+    smax : ndarray
+        (H, W) s_max per texel.
+    s : float
+        Blinn-Phong exponent.
+    width, height : int
+        Panel size in pixels.
+
+    Returns
+    -------
+    ndarray
+        (height, width) bool.
+    """
     rays = camera_rays(width, height)
     col, row = plane_hit(rays)
     ground = np.isfinite(col)
@@ -200,6 +342,19 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
 
     ``images["flagged"]`` (optional): a mask drawn in red over the LEAN panel
     (texels the per-texel precision criterion flags at this s).
+
+    Parameters
+    ----------
+    images : dict
+        As :func:`render` returns, optionally with ``flagged``.
+    labels : bool
+        Draw the panel labels.
+
+    Returns
+    -------
+    ndarray
+        (H, W, 3) float64 display values (gamma 2.2), white at the truth's
+        99.5th percentile.
     """
     truth = images["truth"]
     white = float(np.percentile(truth[truth > 0], 99.5)) if np.any(truth > 0) else 1.0
@@ -221,7 +376,20 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
 
 
 def write_png(path, rgb: np.ndarray) -> None:
-    """Write (H, W, 3) values in [0, 1] as an 8-bit PNG with OpenImageIO."""
+    """Write (H, W, 3) values in [0, 1] as an 8-bit PNG with OpenImageIO.
+
+    Parameters
+    ----------
+    path : str or Path
+        The PNG to write.
+    rgb : ndarray
+        (H, W, 3) display values in [0, 1] (clipped).
+
+    Returns
+    -------
+    None
+        OutputError on a failed write.
+    """
     path = str(path)
     data = np.ascontiguousarray(np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     h, w = data.shape[:2]
@@ -249,6 +417,31 @@ def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 
     ``precision_map``: a ``bake --precision-map`` EXR of this input; pixels
     whose level-0 texel has s_max < s are tinted red in the LEAN panel
     (``flagged_pixels`` in the summary counts them).
+
+    Parameters
+    ----------
+    surface : Surface
+        The input's level-0 slopes.
+    s : float
+        Blinn-Phong exponent.
+    options : BakeOptions
+        Mip filter and edge mode.
+    path : str or Path
+        The ``.png`` to write.
+    width, height : int
+        Panel size in pixels.
+    supersample : int
+        Ground-truth samples per pixel along each axis.
+    gpu : bool
+        Render on the GPU.
+    precision_map : str or Path, optional
+        A precision-map EXR of this input.
+
+    Returns
+    -------
+    dict
+        ``path``, ``shininess``, panel size, ``renderer``, ``rmse_vs_truth``
+        (dimensionless) and, with a precision map, ``flagged_pixels``.
     """
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
