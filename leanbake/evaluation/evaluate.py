@@ -64,6 +64,15 @@ class Surface:
     """What is shaded.  ``b``: (H, W, 2) level-0 slopes of the (combined) surface.
 
     ``layers``: None, or (bf, bg, t, u) for a layered surface with b = t bf + u bg.
+
+    Parameters
+    ----------
+    name : str
+        For reports.
+    b : ndarray
+        (H, W, 2) float64 texel-space slopes.
+    layers : tuple, optional
+        (bf, bg, t, u): the layers' (H, W, 2) slopes and their weights.
     """
     name: str
     b: np.ndarray
@@ -71,11 +80,34 @@ class Surface:
 
     @property
     def size(self) -> tuple[int, int]:
+        """The surface's size.
+
+        Returns
+        -------
+        tuple of int
+            (width, height) in texels.
+        """
         h, w = self.b.shape[:2]
         return w, h
 
 
 def layered(name: str, bf: np.ndarray, bg: np.ndarray, t: float, u: float) -> Surface:
+    """The layered surface ``t bf + u bg`` (slopes clamped to ``MAX_SLOPE``).
+
+    Parameters
+    ----------
+    name : str
+        For reports.
+    bf, bg : ndarray
+        (H, W, 2) texel-space slopes of the layers (one size).
+    t, u : float
+        Layer weights.
+
+    Returns
+    -------
+    Surface
+        With ``layers`` = (bf, bg, t, u).
+    """
     if bf.shape != bg.shape:
         raise BadInput(f"{name}: layers differ in size ({bf.shape[1]}x{bf.shape[0]} vs "
                        f"{bg.shape[1]}x{bg.shape[0]})")
@@ -107,17 +139,56 @@ def _unit(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def bake_plain(surface: Surface, opt: BakeOptions) -> Roles:
-    """The mipped normal map, renormalized per level (3 channels)."""
+    """The mipped normal map, renormalized per level (3 channels).
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    dict
+        Role -> float64 mip chain, (h, w, 4) per level.
+    """
     return {"normal": _pad4([_unit(lv)[0] for lv in _normal_chain(surface.b, opt)])}
 
 
 def bake_toksvig(surface: Surface, opt: BakeOptions) -> Roles:
-    """The mipped normal map, not renormalized (|N| < 1 carries the variance)."""
+    """The mipped normal map, not renormalized (|N| < 1 carries the variance).
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    dict
+        Role -> float64 mip chain, (h, w, 4) per level.
+    """
     return {"normal": _pad4(_normal_chain(surface.b, opt))}
 
 
 def bake_vmf(surface: Surface, opt: BakeOptions) -> Roles:
-    """Renormalized normal + the vMF variance 1/kappa from |N| (Filament prefilter)."""
+    """Renormalized normal + the vMF variance 1/kappa from |N| (Filament prefilter).
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    dict
+        Role -> float64 mip chain, (h, w, 4) per level.
+    """
     out = []
     for lv in _normal_chain(surface.b, opt):
         n, r = _unit(lv)
@@ -126,7 +197,20 @@ def bake_vmf(surface: Surface, opt: BakeOptions) -> Roles:
 
 
 def bake_clean(surface: Surface, opt: BakeOptions) -> Roles:
-    """CLEAN: B.x, B.y and m2 = M.xx + M.yy (3 channels)."""
+    """CLEAN: B.x, B.y and m2 = M.xx + M.yy (3 channels).
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    dict
+        Role -> float64 mip chain, (h, w, 4) per level.
+    """
     chain = bake_mod.lean_levels(surface.b, opt, ("B.x", "B.y", "M.xx", "M.yy"))
     return {"clean": _pad4([np.stack([lv[..., 0], lv[..., 1], lv[..., 2] + lv[..., 3]], axis=-1)
                             for lv in chain])}
@@ -137,12 +221,41 @@ def _lean_roles(b, opt, prefix: str = "") -> Roles:
 
 
 def bake_lean(surface: Surface, opt: BakeOptions) -> Roles:
-    """The LEAN pair (lean1, lean2) of the surface; for layers, per-frame generation."""
+    """The LEAN pair (lean1, lean2) of the surface; for layers, per-frame generation.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+
+    Returns
+    -------
+    dict
+        Role -> float64 mip chain, (h, w, 4) per level.
+    """
     return _lean_roles(surface.b, opt)
 
 
 def bake_mixture(surface: Surface, opt: BakeOptions, exact: bool = True) -> Roles:
-    """Both layers' LEAN pairs, plus the mixture (cross-term) texture when ``exact``."""
+    """Both layers' LEAN pairs, plus the mixture (cross-term) texture when ``exact``.
+
+    Parameters
+    ----------
+    surface : Surface
+        A layered surface.
+    opt : BakeOptions
+        Mip filter and edge mode.
+    exact : bool
+        Add the ``mix`` role.
+
+    Returns
+    -------
+    dict
+        ``f.lean1``, ``f.lean2``, ``g.lean1``, ``g.lean2`` (and ``mix``) ->
+        float64 mip chains, (h, w, 4) per level.
+    """
     bf, bg, _, _ = surface.layers
     roles = {**_lean_roles(bf, opt, "f."), **_lean_roles(bg, opt, "g.")}
     if exact:
@@ -164,24 +277,104 @@ def _lean_lobe_of(m8: np.ndarray):
 
 
 def lobe_plain(x: Texels, s):
+    """The plain normal map's lobe: the renormalized normal's slope, no variance.
+
+    Parameters
+    ----------
+    x : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     return shading.isotropic_lobe(_unit(x["normal"][..., :3])[0], 0.0)
 
 
 def lobe_toksvig(x: Texels, s):
+    """Toksvig's lobe: the normal's slope, variance (1 - |N|) / |N|.
+
+    Parameters
+    ----------
+    x : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     n, r = _unit(x["normal"][..., :3])
     return shading.isotropic_lobe(n, shading.toksvig_variance(r, s))
 
 
 def lobe_vmf(x: Texels, s):
+    """The vMF lobe: the normal's slope, the stored variance 1/kappa.
+
+    Parameters
+    ----------
+    x : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     n, _ = _unit(x["normal_rough"][..., :3])
     return shading.isotropic_lobe(n, np.maximum(x["normal_rough"][..., 3], 0.0))
 
 
 def lobe_clean(x: Texels, s):
+    """The CLEAN lobe: centre B, isotropic variance (m2 - |B|^2) / 2.
+
+    Parameters
+    ----------
+    x : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     return shading.clean_lobe(x["clean"][..., :2], x["clean"][..., 2])
 
 
 def lobe_lean(x: Texels, s):
+    """The LEAN lobe: centre B, Sigma = M - B B^T.
+
+    Parameters
+    ----------
+    x : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     return _lean_lobe_of(_lean8(x))
 
 
@@ -198,6 +391,19 @@ class Technique:
     ``bake(surface, options) -> {role: float64 levels (h, w, 4)}``;
     ``lobe(texels, s) -> (center (T, 2), sigma (T, 3))`` from decoded texels.
     ``layered``: applies to layered surfaces only; ``single``: to single maps.
+
+    Parameters
+    ----------
+    name : str
+        Short name (``lean``, ``toksvig`` ...).
+    label : str
+        Name in reports.
+    bake : callable
+        ``bake(surface, options)`` -> role -> levels.
+    lobe : callable
+        ``lobe(texels, s)`` (mixtures: ``lobe(texels, s, surface)``) -> (center, sigma).
+    single, layered : bool
+        Whether it applies to single maps and to layered surfaces.
     """
     name: str
     label: str
@@ -230,10 +436,41 @@ BY_NAME = {t.name: t for t in TECHNIQUES}
 
 
 def techniques_for(surface: Surface) -> list[Technique]:
+    """The techniques that apply to ``surface`` (layered or single).
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+
+    Returns
+    -------
+    list of Technique
+    """
     return [t for t in TECHNIQUES if (t.layered if surface.layers else t.single)]
 
 
 def technique_lobe(tech: Technique, texels: Texels, s, surface: Surface):
+    """``tech``'s lobe of decoded texels (mixtures also get the surface's weights).
+
+    Parameters
+    ----------
+    tech : Technique
+        The technique.
+    texels : dict
+        Role -> (T, 4) decoded texel values.
+    s : float
+        Blinn-Phong exponent.
+    surface : Surface
+        The surface.
+
+    Returns
+    -------
+    center : ndarray
+        (T, 2) lobe centre, slopes.
+    sigma : ndarray
+        (T, 3) covariance without 1/s.
+    """
     if tech.name.startswith("mixture"):
         return tech.lobe(texels, s, surface)
     return tech.lobe(texels, s)
@@ -244,7 +481,24 @@ def technique_lobe(tech: Technique, texels: Texels, s, surface: Surface):
 # --------------------------------------------------------------------------
 
 def moment_errors(center, sigma, B, sigma_true, s) -> tuple[np.ndarray, np.ndarray]:
-    """(mean error, covariance error) per texel; see the module docstring."""
+    """(mean error, covariance error) per texel; see the module docstring.
+
+    Parameters
+    ----------
+    center, sigma : ndarray
+        (T, 2) and (T, 3): a technique's lobe.
+    B, sigma_true : ndarray
+        (T, 2) and (T, 3): the exact footprint moments.
+    s : float
+        Blinn-Phong exponent.
+
+    Returns
+    -------
+    mean_error : ndarray
+        (T,) Mahalanobis distance of the centres under S = Sigma_true + I/s.
+    cov_error : ndarray
+        (T,) relative Frobenius error of Sigma + I/s.
+    """
     S = shading.total_covariance(sigma_true, s)
     S2 = shading.total_covariance(sigma, s)
     d = center - B
@@ -281,6 +535,16 @@ def lobe_texel_estimates(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, 
     group's half-vectors (J >= 2 independent groups).  The ratio
     ``sum num / sum den`` is biased by O(1/points); the leave-one-group-out
     jackknife removes that term.  Returns (estimate (T,), variance (T,)).
+
+    Parameters
+    ----------
+    num, den : ndarray
+        (T, J) per-group sums.
+
+    Returns
+    -------
+    estimate, variance : ndarray
+        (T,) each, dimensionless.
     """
     J = num.shape[1]
     N, D = num.sum(1), den.sum(1)
@@ -307,6 +571,22 @@ def level_figure(values: np.ndarray, variances: np.ndarray, population: int,
     estimate variance.  The RMS sqrt(Y) gets the delta-method variance
     V / (4 Y).  Returns value, var, its texel and half-vector parts, and the
     degrees of freedom of var (``groups_per_texel``: J of the estimates).
+
+    Parameters
+    ----------
+    values : ndarray
+        (T,) per-texel squared-error estimates.
+    variances : ndarray
+        (T,) their variances.
+    population : int
+        Texels of the level.
+    groups_per_texel : int
+        J of the estimates.
+
+    Returns
+    -------
+    dict
+        ``value`` (the RMS), ``var``, ``var_texels``, ``var_points``, ``dof``.
     """
     T = len(values)
     f = T / population
@@ -329,7 +609,17 @@ def level_figure(values: np.ndarray, variances: np.ndarray, population: int,
 
 def t95(dof: float) -> float:
     """Two-sided 95% quantile of Student's t with ``dof`` degrees of freedom (Cornish-Fisher
-    expansion in 1/dof; within 0.3% of the exact value for dof >= 3, 1.96 for dof -> inf)."""
+    expansion in 1/dof; within 0.3% of the exact value for dof >= 3, 1.96 for dof -> inf).
+
+    Parameters
+    ----------
+    dof : float
+        Degrees of freedom (values below 1 count as 1; inf allowed).
+
+    Returns
+    -------
+    float
+    """
     if not math.isfinite(dof):
         return Z95
     nu = max(dof, 1.0)
@@ -344,7 +634,18 @@ def t95(dof: float) -> float:
 
 
 def combine(levels: list[dict]) -> tuple[float, float, float]:
-    """(mean value, its ci95, dof) of the mean of independent level figures."""
+    """(mean value, its ci95, dof) of the mean of independent level figures.
+
+    Parameters
+    ----------
+    levels : list of dict
+        :func:`level_figure` results.
+
+    Returns
+    -------
+    tuple of float
+        (mean, ci95 half-width, Welch-Satterthwaite dof).
+    """
     n = len(levels)
     value = float(np.mean([lv["value"] for lv in levels]))
     var = sum(lv["var"] for lv in levels) / n ** 2
@@ -354,6 +655,18 @@ def combine(levels: list[dict]) -> tuple[float, float, float]:
 
 
 def ci95(level: dict) -> float:
+    """The 95% confidence half-width of one level figure.
+
+    Parameters
+    ----------
+    level : dict
+        A :func:`level_figure` result.
+
+    Returns
+    -------
+    float
+        ``t95(dof) * sqrt(var)``.
+    """
     return t95(level["dof"]) * math.sqrt(max(level["var"], 0.0))
 
 
@@ -362,6 +675,21 @@ def summarize_figures(levels: list[dict], samples, key: str) -> dict:
 
     ``levels``: one :func:`level_figure` per level.  Levels are sampled
     independently, so the variance of a mean of n levels is sum(var) / n^2.
+
+    Parameters
+    ----------
+    levels : list of dict
+        One :func:`level_figure` per level.
+    samples : list of LevelSample
+        The levels' samples (level and footprint).
+    key : str
+        Prefix of the result's keys.
+
+    Returns
+    -------
+    dict
+        ``KEY_levels``, ``KEY_levels_ci95``, ``KEY_overall[_ci95]`` and
+        ``KEY_coarse[_ci95]`` (None without coarse levels).
     """
     out = {f"{key}_levels": [lv["value"] for lv in levels],
            f"{key}_levels_ci95": [ci95(lv) for lv in levels]}
@@ -378,6 +706,17 @@ def summarize_figures(levels: list[dict], samples, key: str) -> dict:
 
 
 def coarse_levels(samples) -> list[int]:
+    """The levels whose footprint is at least :data:`COARSE_FOOTPRINT` base texels.
+
+    Parameters
+    ----------
+    samples : list of LevelSample
+        One per level.
+
+    Returns
+    -------
+    list of int
+    """
     return [smp.level for smp in samples if smp.footprint >= COARSE_FOOTPRINT]
 
 
@@ -393,6 +732,19 @@ class LevelState:
     ``den[si]`` = sum G^2; ``floor[si]`` = sum (D - G)^2 of the exact
     moment-matched Gaussian; ``num[(si, tech, enc)]`` = sum (D - G)^2 of a
     technique; ``moments[(si, tech, enc)]`` = (mean error, cov error) per texel (T,).
+
+    Parameters
+    ----------
+    sample : LevelSample
+        The level's texels.
+    weights : tuple of ndarray
+        Its (row, column) footprint weights.
+    exact : ndarray
+        (T, 8) exact LEAN moments of the texels.
+    groups : int
+        J.
+    den, floor, num, moments, worst : dict
+        The accumulators described above.
     """
     sample: groundtruth.LevelSample
     weights: tuple
@@ -414,6 +766,23 @@ class Evaluation:
     dict per (shininess, technique, encoding); ``convergence``: rounds,
     points and texels per level, the figures that missed the target;
     ``precision_check``: the report's :func:`quantization_check` records.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    shininess : list of float
+        Blinn-Phong exponents evaluated.
+    levels : list of LevelState
+        Per level.
+    floor, results : list of dict
+        As above.
+    timings : dict
+        Seconds per phase.
+    convergence : dict
+        As above.
+    precision_check : list, optional
+        :func:`quantization_check` records.
     """
     surface: Surface
     shininess: list[float]
@@ -426,6 +795,12 @@ class Evaluation:
 
     @property
     def samples(self) -> list[groundtruth.LevelSample]:
+        """The texel sample of every level.
+
+        Returns
+        -------
+        list of LevelSample
+        """
         return [lv.sample for lv in self.levels]
 
 
@@ -439,6 +814,20 @@ def decoded_texels(levels: list[np.ndarray], encoding, samples) -> list[np.ndarr
     The same as ``encode_levels(levels, encoding).decoded`` at those texels: the
     encoding's range is chosen from the whole chain, then only the sampled
     texels are quantized and decoded (much cheaper for big maps).
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, C) float64 mip chain.
+    encoding : Encoding
+        The storage encoding.
+    samples : list of LevelSample
+        One per level.
+
+    Returns
+    -------
+    list of ndarray
+        (T, C) float64 per level.
     """
     scale, offset = encoding.choose_range(levels)
     return [encoding.decode(encoding.quantize(v, scale, offset), scale, offset)
@@ -686,6 +1075,35 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
     Returns an :class:`Evaluation` whose ``results`` hold one dict per
     (shininess, technique, encoding) with the figures, their ci95 and costs;
     ``convergence`` lists the figures that missed the target at the cap.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface, (H, W, 2) texel-space slopes.
+    shininess : list of float
+        Blinn-Phong exponents.
+    options : BakeOptions
+        Edge mode and mip filter.
+    encodings : list of str, optional
+        :data:`leanbake.core.encoding.ENCODINGS` names (default: all).
+    points : int
+        Initial half-vectors per texel.
+    max_texels, footprint_budget : int
+        Initial texel sample (:func:`leanbake.evaluation.groundtruth.initial_texels`).
+    ci_target : float
+        Relative ci95 target, in (0, 1).
+    max_points : int
+        Most half-vectors per texel.
+    max_rounds : int
+        Most refinement rounds.
+    seed : int
+        Random seed.
+    progress : callable, optional
+        Called with progress lines.
+
+    Returns
+    -------
+    Evaluation
     """
     if not (0 < ci_target < 1):
         raise BadInput(f"ci target {ci_target:g}: must be a fraction in (0, 1)")
@@ -747,7 +1165,17 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
 
 
 def chain_factor(samples) -> float:
-    """Texels of the whole chain per base texel (about 4/3)."""
+    """Texels of the whole chain per base texel (about 4/3).
+
+    Parameters
+    ----------
+    samples : list of LevelSample
+        One per level, level 0 first.
+
+    Returns
+    -------
+    float
+    """
     base = samples[0].width * samples[0].height
     return sum(smp.width * smp.height for smp in samples) / base
 
@@ -768,6 +1196,26 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encodin
     half-vector) pairs drawn from level-1 texels of a 256 x 256 crop, once to
     warm up and then ``repeats`` times.  Returns {"median", "q1", "q3",
     "iqr", "repeats"} in ms per 10^6 pixels: this machine, under its load.
+
+    Parameters
+    ----------
+    tech : Technique
+        The technique.
+    ev : Evaluation
+        Its surface is cropped and baked.
+    pixels : int
+        (texel, half-vector) pairs per repeat.
+    encoding : str
+        The storage encoding.
+    repeats : int
+        Timed repeats (>= 1).
+    seed : int
+        Random seed.
+
+    Returns
+    -------
+    dict
+        ``median``, ``q1``, ``q3``, ``iqr`` in ms per 10^6 pixels, and ``repeats``.
     """
     if repeats < 1:
         raise BadInput(f"repeats = {repeats}: must be at least 1")
@@ -818,6 +1266,23 @@ def quantization_check(surface: Surface, options: BakeOptions, encoding: str = "
     ``max_texels`` random texels (``groups`` x 12 half-vectors each, as in
     :func:`evaluate_surface`) and split into the texels the criterion flags
     (s_max < s) and the others.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface.
+    options : BakeOptions
+        Edge mode and mip filter (roughness is never baked).
+    encoding : str
+        The LEAN pair's encoding.
+    tau : float
+        The per-texel criterion's tolerance.
+    groups : int
+        Groups of 12 half-vectors per texel.
+    max_texels : int
+        Most level-0 texels measured.
+    seed : int
+        Random seed.
 
     Returns
     -------
