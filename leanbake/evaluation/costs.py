@@ -130,7 +130,18 @@ _CONTAINER_OF = {"half": {"formats": ("exr",), "exr_type": "half"},
 
 def generated_source(encoding: str) -> str:
     """The fragment shader costed for LEAN in ``encoding``: a 16 x 16 bake's generated GLSL 450
-    include (:func:`leanbake.shaders.generate`) and a ``main`` that calls ``leanbake_ndf``."""
+    include (:func:`leanbake.shaders.generate`) and a ``main`` that calls ``leanbake_ndf``.
+
+    Parameters
+    ----------
+    encoding : str
+        An :data:`leanbake.core.encoding.ENCODINGS` name.
+
+    Returns
+    -------
+    str
+        GLSL 450 source.
+    """
     import numpy as np
     import OpenImageIO as oiio
 
@@ -172,18 +183,47 @@ _FETCH = re.compile(r"^OpImage(Sample\w*|Fetch|Gather|DrefGather)$")
 
 
 def shader_source(technique: str) -> str:
-    """GLSL 450 fragment shader of ``technique`` (``-DUNORM`` selects the unorm16 decode)."""
+    """GLSL 450 fragment shader of ``technique`` (``-DUNORM`` selects the unorm16 decode).
+
+    Parameters
+    ----------
+    technique : str
+        A key of :data:`SOURCES`.
+
+    Returns
+    -------
+    str
+        GLSL 450 source.
+    """
     if technique not in _BODIES:
         raise LeanbakeError(f"no shader for technique {technique!r}")
     return _HEAD + "\nvoid main() {\n    vec3 h = normalize(h_in);\n" + _BODIES[technique] + "\n}\n"
 
 
 def missing_tools() -> list[str]:
+    """The shader tools (:data:`TOOLS`) not found on PATH.
+
+    Returns
+    -------
+    list of str
+        Empty when every tool is installed.
+    """
     return [t for t in TOOLS if shutil.which(t) is None]
 
 
 def count_spirv(disassembly: str) -> dict:
-    """Fetch and ALU counts of the function bodies of a ``spirv-dis`` listing (module doc)."""
+    """Fetch and ALU counts of the function bodies of a ``spirv-dis`` listing (module doc).
+
+    Parameters
+    ----------
+    disassembly : str
+        ``spirv-dis --raw-id`` output.
+
+    Returns
+    -------
+    dict
+        ``fetches`` and ``alu`` instruction counts.
+    """
     fetches = alu = 0
     inside = False
     for line in disassembly.splitlines():
@@ -215,7 +255,20 @@ def _run(cmd: list[str]) -> str:
 
 @functools.lru_cache(maxsize=None)
 def compiled_counts(technique: str, encoding: str) -> dict:
-    """Fetches and ALU instructions of the technique's optimized SPIR-V (module doc)."""
+    """Fetches and ALU instructions of the technique's optimized SPIR-V (module doc).
+
+    Parameters
+    ----------
+    technique : str
+        A technique name.
+    encoding : str
+        An :data:`leanbake.core.encoding.ENCODINGS` name.
+
+    Returns
+    -------
+    dict
+        As :func:`count_spirv`; LeanbakeError when the shader tools are missing.
+    """
     missing = missing_tools()
     if missing:
         raise LeanbakeError(f"shader costs need {', '.join(missing)} (Debian packages glslang-tools, "
@@ -237,6 +290,18 @@ def pixel_costs(technique: str, encoding: str) -> dict:
 
     Returns {"fetches", "bytes", "alu", "shader"}: bytes = fetches x 4 x
     bytes per channel x TRILINEAR_TEXELS.
+
+    Parameters
+    ----------
+    technique : str
+        A technique name.
+    encoding : str
+        An ENCODINGS name.
+
+    Returns
+    -------
+    dict
+        ``fetches``, ``bytes`` (per pixel, trilinear), ``alu`` and ``shader`` (source file).
     """
     import numpy as np
 

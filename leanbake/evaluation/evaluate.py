@@ -1085,7 +1085,7 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
     options : BakeOptions
         Edge mode and mip filter.
     encodings : list of str, optional
-        :data:`leanbake.core.encoding.ENCODINGS` names (default: all).
+        Pixel-format keys (``exr-half`` ...; default :data:`REPORT_FORMATS`).
     points : int
         Initial half-vectors per texel.
     max_texels, footprint_budget : int

@@ -38,7 +38,13 @@ from leanbake.evaluation import evaluate, preview
 
 
 class GpuUnavailable(LeanbakeError):
-    """No OpenGL device could be created (or the gpu extra is not installed)."""
+    """No OpenGL device could be created (or the gpu extra is not installed).
+
+    Parameters
+    ----------
+    message : str
+        One line for stderr.
+    """
 
 
 PANEL_CODES = {"plain": 0, "toksvig": 1, "lean": 2, "truth": 3}
@@ -90,7 +96,13 @@ void main() { gl_Position = vec4(corners[gl_VertexID], 0.0, 1.0); }
 
 
 def context():
-    """A headless OpenGL 3.3 context on EGL, with PyOpenGL bound to it; GpuUnavailable if none."""
+    """A headless OpenGL 3.3 context on EGL, with PyOpenGL bound to it; GpuUnavailable if none.
+
+    Returns
+    -------
+    moderngl.Context
+        A standalone context (the caller releases it).
+    """
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     try:
         import moderngl
@@ -107,7 +119,22 @@ GL_FORMATS = {"<f2": ("GL_RGBA16F", "GL_HALF_FLOAT"), "<f4": ("GL_RGBA32F", "GL_
 
 
 def upload(levels: list[np.ndarray], *, mipmapped: bool = True, nearest: bool = False) -> int:
-    """A GL texture of (h, w, 4) float16/float32 ``levels``, each its own mip level (none generated)."""
+    """A GL texture of (h, w, 4) float16/float32 ``levels``, each its own mip level (none generated).
+
+    Parameters
+    ----------
+    levels : list of ndarray
+        (h, w, 4) float16 or float32 per level, level 0 first.
+    mipmapped : bool
+        Trilinear minification (else bilinear on level 0).
+    nearest : bool
+        Nearest filtering for both minification and magnification.
+
+    Returns
+    -------
+    int
+        The GL texture name (bound, wrap REPEAT).
+    """
     from OpenGL import GL
     ifmt, typ = (getattr(GL, n) for n in GL_FORMATS[levels[0].dtype.str])
     tex = int(GL.glGenTextures(1))
@@ -132,7 +159,22 @@ def _half_chain(levels: list[np.ndarray]):
 
 
 def lean_manifest(name: str, coded: dict, options) -> dict:
-    """The manifest facts :func:`leanbake.shaders.generate` needs, for in-memory half LEAN textures."""
+    """The manifest facts :func:`leanbake.shaders.generate` needs, for in-memory half LEAN textures.
+
+    Parameters
+    ----------
+    name : str
+        The base name.
+    coded : dict
+        ``lean1``/``lean2`` -> EncodedTexture (half) with their scale and offset.
+    options : BakeOptions
+        The conventions recorded.
+
+    Returns
+    -------
+    dict
+        A minimal manifest (``textures`` with channel semantics, scale, offset).
+    """
     textures = [{"role": role, "container": "memory", "encoding": "half",
                  "channels": [{"semantic": sem, "scale": float(coded[role].scale[k]),
                                "offset": float(coded[role].offset[k])}

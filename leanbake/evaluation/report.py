@@ -81,6 +81,30 @@ def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
 
     ``warnings`` in the document: one line per coarse figure that missed
     ``ci_target`` at the caps (the CLI prints them).
+
+    Parameters
+    ----------
+    surfaces : list of Surface
+        What to evaluate.
+    shininess : list of float
+        Blinn-Phong exponents.
+    options : BakeOptions
+        Edge mode and mip filter.
+    points, max_texels, footprint_budget, ci_target, max_points, max_rounds
+        As for :func:`leanbake.evaluation.evaluate.evaluate_surface`.
+    shade_pixels, repeats
+        As ``pixels`` and ``repeats`` of :func:`leanbake.evaluation.evaluate.shading_time`.
+    encodings : list of str, optional
+        Pixel-format keys (default :data:`~leanbake.evaluation.evaluate.REPORT_FORMATS`).
+    costs_needed : bool
+        Fail when the shader-cost tools are missing (else costs are left out).
+    progress : callable, optional
+        Called with progress lines.
+
+    Returns
+    -------
+    dict
+        The report document (``report.json``).
     """
     encodings = encodings or list(REPORT_FORMATS)
     evaluations, shade, pixel = [], {}, {}
@@ -160,7 +184,19 @@ def _f(x, digits=3) -> str:
 
 def pm(value, ci) -> str:
     """``value ± ci``, both rounded to the ci's first significant digit (two when it is a 1):
-    0.62 ± 0.01, 2.07 ± 0.06, 0.946 ± 0.0012."""
+    0.62 ± 0.01, 2.07 ± 0.06, 0.946 ± 0.0012.
+
+    Parameters
+    ----------
+    value : float or None
+        The figure (None prints ``-``).
+    ci : float or None
+        Its ci95 half-width.
+
+    Returns
+    -------
+    str
+    """
     if value is None:
         return "-"
     if ci is None or not math.isfinite(ci):
@@ -181,7 +217,18 @@ def _coarse_or_overall(r: dict, key: str = "lobe"):
 
 
 def markdown(doc: dict) -> str:
-    """The report as Markdown tables: one per surface and shininess."""
+    """The report as Markdown tables: one per surface and shininess.
+
+    Parameters
+    ----------
+    doc : dict
+        A :func:`run` document.
+
+    Returns
+    -------
+    str
+        Markdown text.
+    """
     encs = doc["settings"]["encodings"]
     lines = []
     for srf in doc["surfaces"]:
@@ -261,7 +308,19 @@ CSV_FIELDS = ["surface", "shininess", "technique", "encoding", "level", "lobe_rm
 
 
 def write_csv(doc: dict, path) -> None:
-    """One row per (surface, shininess, technique, encoding, level); level 'overall' and 'coarse' rows too."""
+    """One row per (surface, shininess, technique, encoding, level); level 'overall' and 'coarse' rows too.
+
+    Parameters
+    ----------
+    doc : dict
+        A :func:`run` document.
+    path : str or Path
+        The CSV to write.
+
+    Returns
+    -------
+    None
+    """
     g = lambda v: "" if v is None else f"{v:.6g}"
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
@@ -298,7 +357,20 @@ COST_AXES = [("time", lambda r: r["shade_ms_per_mp"], "reference shader ms / meg
 
 def write_plots(doc: dict, outdir) -> list[str]:
     """error_vs_cost.png (one row per surface and shininess, one column per cost kind) and
-    error_vs_level.png in ``outdir``; returns their paths."""
+    error_vs_level.png in ``outdir``; returns their paths.
+
+    Parameters
+    ----------
+    doc : dict
+        A :func:`run` document.
+    outdir : str or Path
+        An existing directory.
+
+    Returns
+    -------
+    list of str
+        The PNG paths.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -370,7 +442,20 @@ def write_plots(doc: dict, outdir) -> list[str]:
 
 
 def write_outputs(doc: dict, outdir) -> list[str]:
-    """report.json, report.csv, report.md and the two plots in ``outdir``."""
+    """report.json, report.csv, report.md and the two plots in ``outdir``.
+
+    Parameters
+    ----------
+    doc : dict
+        A :func:`run` document.
+    outdir : str or Path
+        Created if missing.
+
+    Returns
+    -------
+    list of str
+        The paths written.
+    """
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     (outdir / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
