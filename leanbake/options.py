@@ -48,6 +48,11 @@ def option(default, help: str, *, choices=None, metavar: str | None = None, flag
     source : bool
         Whether the option belongs to an input file rather than to a target:
         a layer that does not set it gets the default, never a preset's value.
+
+    Returns
+    -------
+    dataclasses.Field
+        With ``help``, ``choices``, ``metavar``, ``flag``, ``layer`` and ``source`` metadata.
     """
     return field(default=default, metadata={"help": help, "choices": choices, "metavar": metavar,
                                             "flag": flag, "layer": layer, "source": source})
@@ -66,6 +71,42 @@ class BakeOptions:
     it differs (None: the same), in which case n.y is flipped on reading.
     ``shaders``: shading languages (:data:`leanbake.shaders.LANGUAGES`) whose
     includes :func:`leanbake.shaders.stage` writes beside the textures.
+
+    Parameters
+    ----------
+    kind : {"auto", "height", "normal"}
+        Input kind.
+    normal_y : {"gl", "dx"}
+        Tangent-space Y of the outputs and of height-map slopes.
+    input_normal_y : {"gl", "dx"} or None
+        Y convention of input normal maps when it differs.
+    height_scale : float
+        Texels per stored height unit (finite).
+    edge : {"wrap", "clamp"}
+        Edge mode for slopes and mips.
+    slope_filter : {"central", "sobel"}
+        Height-map derivative.
+    mip_filter : {"box", "tent"}
+        Non-negative mip filter.
+    bake_roughness : float or None
+        Blinn-Phong exponent S whose 1/S is baked into M.xx and M.yy (> 0).
+    exr_type, dds_format, ktx2_format : str
+        Each container's pixel format (``auto``: chosen by the shininess).
+    formats : tuple of str
+        Containers to write.
+    max_clamped : float
+        Fraction of texels in [0, 1] that may be clamped.
+    exr_compression : str
+        Lossless EXR compression.
+    shaders : tuple of str
+        Shading languages of the includes written (canonical names).
+    engine : str or None
+        The engine the maps are for.
+
+    Raises
+    ------
+    BadInput
+        A value outside its choices or range.
     """
     kind: str = option("auto", "Input kind (auto: 1 channel or grey RGB = height, else normal).",
                        choices=inputs.KINDS, layer=True, source=True)
@@ -124,10 +165,28 @@ class BakeOptions:
             raise BadInput(f"max_clamped = {self.max_clamped}; must be a fraction in [0, 1]")
 
     def replace(self, **changes) -> "BakeOptions":
+        """A copy with ``changes`` applied (checked again).
+
+        Parameters
+        ----------
+        **changes
+            Field name -> new value.
+
+        Returns
+        -------
+        BakeOptions
+        """
         return dataclasses.replace(self, **changes)
 
     def record(self) -> dict:
-        """JSON form, for manifests and build hashes."""
+        """JSON form, for manifests and build hashes.
+
+        Returns
+        -------
+        dict
+            Field name -> value, ``shaders``, ``ktx2_format`` and ``engine`` only
+            when they matter, plus ``nz_min``.
+        """
         d = dataclasses.asdict(self)
         d["formats"] = list(self.formats)
         if self.shaders:  # only when asked for: a bake without shaders keeps its bytes and build key
@@ -143,7 +202,14 @@ class BakeOptions:
         return d
 
     def conventions(self) -> dict:
-        """The manifest's ``conventions`` record: how to read the stored values."""
+        """The manifest's ``conventions`` record: how to read the stored values.
+
+        Returns
+        -------
+        dict
+            Y convention, edge, filters, height scale, slope definition, units
+            (texel-space slopes), mip rounding and the baked roughness 1/S (or None).
+        """
         return {
             "normal_y": self.normal_y,
             "tangent_y": "up (+Y, OpenGL)" if self.normal_y == "gl" else "down (-Y, DirectX)",
@@ -159,20 +225,55 @@ class BakeOptions:
         """container name -> the registry's pixel format, for each container written.
 
         ``wide``: an option set to ``auto`` picks its wide format (float32), else its narrow one.
+
+        Parameters
+        ----------
+        wide : bool
+            Resolve ``auto`` to the wide format.
+
+        Returns
+        -------
+        dict
+            Container -> :class:`leanbake.formats.registry.PixelFormat`, in ``formats`` order.
         """
         return {c: registry.CONTAINERS[c].resolve(getattr(self, registry.CONTAINERS[c].option), wide)
                 for c in self.formats}
 
     def labels(self, wide: bool = False) -> list[str]:
-        """The pixel-format labels (``EXR half``, ``DDS unorm16``) of the containers written."""
+        """The pixel-format labels (``EXR half``, ``DDS unorm16``) of the containers written.
+
+        Parameters
+        ----------
+        wide : bool
+            As for :meth:`pixel_formats`.
+
+        Returns
+        -------
+        list of str
+        """
         return [pf.label for pf in self.pixel_formats(wide).values()]
 
     def has_auto(self) -> bool:
-        """Whether a written container's pixel format is ``auto`` (chosen by the shininess)."""
+        """Whether a written container's pixel format is ``auto`` (chosen by the shininess).
+
+        Returns
+        -------
+        bool
+        """
         return any(getattr(self, registry.CONTAINERS[c].option) == registry.AUTO for c in self.formats)
 
     def resolved(self, wide: bool) -> "BakeOptions":
-        """These options with every ``auto`` made concrete (float32 if ``wide``, else float16)."""
+        """These options with every ``auto`` made concrete (float32 if ``wide``, else float16).
+
+        Parameters
+        ----------
+        wide : bool
+            Resolve to the wide formats.
+
+        Returns
+        -------
+        BakeOptions
+        """
         return self.replace(**{c.option: c.resolve(registry.AUTO, wide).name
                                for c in registry.CONTAINERS.values()
                                if c.auto and getattr(self, c.option) == registry.AUTO})
@@ -188,6 +289,16 @@ DEFAULTS = BakeOptions()
 
 
 def choices_text(name: str) -> str:
-    """The allowed values of an option, for error messages: ``gl or dx``, ``wrap, clamp``."""
+    """The allowed values of an option, for error messages: ``gl or dx``, ``wrap, clamp``.
+
+    Parameters
+    ----------
+    name : str
+        A :class:`BakeOptions` field with choices.
+
+    Returns
+    -------
+    str
+    """
     allowed = OPTION_FIELDS[name].metadata["choices"]
     return " or ".join(allowed) if len(allowed) == 2 else ", ".join(allowed)
