@@ -84,6 +84,11 @@ def require_regular_file(path, what: str = "") -> Path:
     what : str
         What the file is for, for the message (e.g. ``"scene file"``).
 
+    Returns
+    -------
+    Path
+        ``path``.
+
     Raises
     ------
     BadInput
@@ -110,6 +115,18 @@ def open_regular(path, what: str = ""):
     The path is checked with :func:`require_regular_file`, then opened with
     ``O_NONBLOCK`` (so a file swapped for a FIFO in between cannot block) and
     checked again on the open descriptor.  Returns a binary file object.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    what : str
+        What the file is for, for the message.
+
+    Returns
+    -------
+    io.BufferedReader
+        Open for blocking binary reads; the caller closes it.
     """
     path = require_regular_file(path, what)
     try:
@@ -129,6 +146,16 @@ def base_name_problem(name: str) -> str | None:
 
     A base name names files inside the output directory: not empty, not
     ``.``/``..``, no ``/``, ``\\`` or NUL, and not hidden (a leading ``.``).
+
+    Parameters
+    ----------
+    name : str
+        The proposed base name.
+
+    Returns
+    -------
+    str or None
+        The reason, worded to follow the name in a message.
     """
     if not name:
         return "is empty"
@@ -140,7 +167,18 @@ def base_name_problem(name: str) -> str | None:
 
 
 def sha256_file(path) -> str:
-    """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput)."""
+    """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    str
+        64 lowercase hex digits.
+    """
     h = hashlib.sha256()
     with open_regular(path) as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -149,7 +187,18 @@ def sha256_file(path) -> str:
 
 
 def ensure_dir(path) -> Path:
-    """Create ``path`` (and parents) or fail with one clear line."""
+    """Create ``path`` (and parents) or fail with one clear line.
+
+    Parameters
+    ----------
+    path : str or Path
+        The directory.
+
+    Returns
+    -------
+    Path
+        ``path``, existing and writable; OutputError otherwise.
+    """
     path = Path(path)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -169,6 +218,10 @@ def signals_held():
     """Hold SIGINT and SIGTERM back (in the main thread; a no-op elsewhere) until the block ends.
 
     An interrupt that arrives meanwhile takes effect right after the block.
+
+    Yields
+    ------
+    None
     """
     main = threading.current_thread() is threading.main_thread()
     if main:
@@ -186,6 +239,17 @@ def write_probe(path, size: int = 1 << 20) -> str | None:
     For writers that report only that a write failed (OpenImageIO): returns
     the operating system's message, e.g. "No space left on device", or None
     when appending works.
+
+    Parameters
+    ----------
+    path : str or Path
+        An existing file (not followed if a symlink).
+    size : int
+        Bytes to try to append.
+
+    Returns
+    -------
+    str or None
     """
     try:
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
@@ -230,6 +294,15 @@ def stale_temps(outdir) -> list[Path]:
     :func:`is_temp_name`, found without following symlinked directories, so
     every one is inside ``outdir``.  A file a live writer holds (see
     :class:`OutputSet`) is not stale.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+
+    Returns
+    -------
+    list of Path
     """
     found = []
     for root, dirs, files in os.walk(outdir):  # never follows symlinked directories
@@ -248,7 +321,18 @@ def stale_temps(outdir) -> list[Path]:
 
 
 def remove_stale_temps(outdir) -> list[Path]:
-    """Delete :func:`stale_temps` of ``outdir`` (left by killed writers); returns those removed."""
+    """Delete :func:`stale_temps` of ``outdir`` (left by killed writers); returns those removed.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+
+    Returns
+    -------
+    list of Path
+        The files removed; OutputError if one cannot be.
+    """
     removed = []
     for p in stale_temps(outdir):
         try:
@@ -269,6 +353,8 @@ class OutputSet:
     removes every temporary file.  Each staged file is held with a shared
     ``flock`` until it is committed or removed, which marks it as live for
     :func:`stale_temps`.
+
+    Takes no parameters.
     """
 
     def __init__(self) -> None:
@@ -276,6 +362,18 @@ class OutputSet:
         self._holds: list[int] = []
 
     def stage(self, target) -> str:
+        """A new temporary file beside ``target``, renamed onto it by :meth:`commit`.
+
+        Parameters
+        ----------
+        target : str or Path
+            The final path (its directory is created).
+
+        Returns
+        -------
+        str
+            The temporary path (``.NAME.XXXX.tmpSUFFIX``), to write to.
+        """
         target = Path(target)
         ensure_dir(target.parent)
         with signals_held():  # an interrupt cannot fall between creating the file and recording it
@@ -290,11 +388,31 @@ class OutputSet:
         return tmp
 
     def target_of(self, tmp) -> Path | None:
-        """The target a staged temporary path stands for (None: not staged here)."""
+        """The target a staged temporary path stands for (None: not staged here).
+
+        Parameters
+        ----------
+        tmp : str or Path
+            A path :meth:`stage` returned.
+
+        Returns
+        -------
+        Path or None
+        """
         return next((t for p, t in self._staged if p == str(tmp)), None)
 
     def path_of(self, target) -> Path:
-        """Where ``target``'s bytes are now: its staged file, else ``target`` itself."""
+        """Where ``target``'s bytes are now: its staged file, else ``target`` itself.
+
+        Parameters
+        ----------
+        target : str or Path
+            A final path.
+
+        Returns
+        -------
+        Path
+        """
         target = Path(target)
         return next((Path(p) for p, t in self._staged if t == target), target)
 
@@ -304,7 +422,19 @@ class OutputSet:
         self._holds.clear()
 
     def write_text(self, target, text: str) -> None:
-        """Stage ``text`` (UTF-8) as ``target``; a failed write names ``target`` and the cause."""
+        """Stage ``text`` (UTF-8) as ``target``; a failed write names ``target`` and the cause.
+
+        Parameters
+        ----------
+        target : str or Path
+            The final path.
+        text : str
+            Written with LF line ends.
+
+        Returns
+        -------
+        None
+        """
         tmp = self.stage(target)
         try:
             with open(tmp, "w", encoding="utf-8", newline="\n") as f:
@@ -318,6 +448,11 @@ class OutputSet:
         SIGINT and SIGTERM are held back during the renames, so an
         interruption cannot leave a mix of old and new outputs; it takes
         effect right after.
+
+        Returns
+        -------
+        None
+            OutputError if a rename fails.
         """
         with signals_held():
             for tmp, target in self._staged:
@@ -330,7 +465,12 @@ class OutputSet:
             self._release()
 
     def abort(self) -> None:
-        """Remove every staged file (a second interrupt cannot cut this short)."""
+        """Remove every staged file (a second interrupt cannot cut this short).
+
+        Returns
+        -------
+        None
+        """
         with signals_held():
             for tmp, _ in self._staged:
                 try:
@@ -354,6 +494,11 @@ class LockBusy(LeanbakeError):
     """The output directory is locked by another leanbake process (``--no-wait``).
 
     The CLI exits with :attr:`exit_code` 75 (``EX_TEMPFAIL``: try again later).
+
+    Parameters
+    ----------
+    message : str
+        One line for stderr.
     """
 
     exit_code = 75
