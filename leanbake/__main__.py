@@ -17,7 +17,13 @@ def _interrupted_early(signum, frame):
 
 
 def run() -> None:
-    """Entry point: handle interrupts, then run the click command line."""
+    """Entry point: handle interrupts, then run the click command line.
+
+    Returns
+    -------
+    None
+        Exits the process with the command's status.
+    """
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupted_early)
     from leanbake.cli import main

@@ -39,7 +39,15 @@ PSEUDO_ROOTS = ("/proc", "/sys")
 
 
 class PathRefused(BadInput):
-    """A path read from a file breaks the confinement rule; ``reason`` says how."""
+    """A path read from a file breaks the confinement rule; ``reason`` says how.
+
+    Parameters
+    ----------
+    path : str
+        The path as read.
+    reason : str
+        Why it is refused (one phrase).
+    """
 
     def __init__(self, path: str, reason: str):
         super().__init__(f"{path}: path refused: {reason}")
@@ -133,7 +141,17 @@ def _pseudo(real: Path, st: os.stat_result) -> bool:
 
 
 def file_kind(st: os.stat_result) -> str:
-    """A phrase for a file's type: 'a directory', 'a FIFO (named pipe)', 'a symlink', ... ."""
+    """A phrase for a file's type: 'a directory', 'a FIFO (named pipe)', 'a symlink', ... .
+
+    Parameters
+    ----------
+    st : os.stat_result
+        From ``os.lstat`` (symlinks are named) or ``os.stat``.
+
+    Returns
+    -------
+    str
+    """
     if stat.S_ISLNK(st.st_mode):
         return "a symlink"
     return _file_type(st.st_mode) or "a regular file"
@@ -144,6 +162,11 @@ def regular_source(path) -> str | None:
 
     Used for paths that may point anywhere but are only read: a manifest's
     ``source.path`` and a mixture's linked layer manifests.
+
+    Parameters
+    ----------
+    path : str or Path
+        The path (symlinks are followed).
 
     Returns
     -------

@@ -16,6 +16,15 @@ class Progress:
 
     ``total``: the number of items (inputs, assets) when known, shown as
     ``[i/total]``; call :meth:`advance` when one item is done.  Thread-safe.
+
+    Parameters
+    ----------
+    quiet : bool
+        Print nothing (``--quiet``).
+    stream : file, optional
+        Where lines go (default stderr); on a terminal each step overwrites the last.
+    total : int, optional
+        Items in all.
     """
 
     def __init__(self, quiet: bool = False, stream=None, total: int | None = None) -> None:
@@ -32,6 +41,17 @@ class Progress:
         return f"leanbake {time.monotonic() - self.start:6.1f}s {count}"
 
     def step(self, text: str) -> None:
+        """One progress line: elapsed seconds, ``[i/total]`` and ``text``.
+
+        Parameters
+        ----------
+        text : str
+            The step.
+
+        Returns
+        -------
+        None
+        """
         if self.quiet:
             return
         with self._lock:
@@ -43,13 +63,34 @@ class Progress:
             self.stream.flush()
 
     def advance(self, text: str = "") -> None:
+        """Count one item done, then print ``text`` as a step if given.
+
+        Parameters
+        ----------
+        text : str
+            The step, or empty.
+
+        Returns
+        -------
+        None
+        """
         with self._lock:
             self.done += 1
         if text:
             self.step(text)
 
     def message(self, text: str) -> None:
-        """A line that stays (warnings, summaries), even on a terminal."""
+        """A line that stays (warnings, summaries), even on a terminal.
+
+        Parameters
+        ----------
+        text : str
+            The line.
+
+        Returns
+        -------
+        None
+        """
         if self.quiet:
             return
         with self._lock:
@@ -57,6 +98,12 @@ class Progress:
             self.stream.flush()
 
     def finish(self) -> None:
+        """Clear the last step line on a terminal.
+
+        Returns
+        -------
+        None
+        """
         if not self.quiet and self._tty:
             with self._lock:
                 self.stream.write("\r\x1b[K")

@@ -40,7 +40,13 @@ PR_SET_PDEATHSIG = 1
 
 
 class WorkerDied(LeanbakeError):
-    """A worker process ended while it ran a job."""
+    """A worker process ended while it ran a job.
+
+    Parameters
+    ----------
+    message : str
+        One line naming the job.
+    """
 
 
 class _Stopped(BaseException):
@@ -52,7 +58,18 @@ def _on_sigterm(signum, frame):
 
 
 def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
-    """Ask Linux to send ``sig`` to this process when its parent dies; False where unsupported."""
+    """Ask Linux to send ``sig`` to this process when its parent dies; False where unsupported.
+
+    Parameters
+    ----------
+    sig : int
+        The signal number.
+
+    Returns
+    -------
+    bool
+        True when ``prctl(PR_SET_PDEATHSIG)`` succeeded.
+    """
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
         return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
@@ -124,6 +141,11 @@ class WorkerPool:
     Leaving the block normally lets the workers finish and exit; leaving it
     with an exception (a failed job, an interrupt) stops them first (SIGTERM,
     then SIGKILL after :data:`STOP_SECONDS`).
+
+    Parameters
+    ----------
+    size : int
+        Worker processes (spawned on entry).
     """
 
     def __init__(self, size: int) -> None:
@@ -154,6 +176,18 @@ class WorkerPool:
         The first failure is raised: the job's own exception (a
         :class:`~leanbake.errors.LeanbakeError` stays one line), or
         :class:`WorkerDied` naming the job whose worker died.
+
+        Parameters
+        ----------
+        calls : list of (str, callable, tuple)
+            Job id, a picklable function and its arguments.
+        on_start, on_done : callable, optional
+            Called with the job id.
+
+        Returns
+        -------
+        dict
+            Job id -> the function's return value.
         """
         queue = list(calls)
         results: dict = {}
