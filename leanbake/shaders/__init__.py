@@ -73,7 +73,19 @@ def language(name: str) -> str:
 
 
 def parse_languages(text) -> tuple[str, ...]:
-    """Languages from ``"glsl,wgsl"`` or a list, canonical and without repeats."""
+    """Languages from ``"glsl,wgsl"`` or a list, canonical and without repeats.
+
+    Parameters
+    ----------
+    text : str or iterable of str
+        Comma-separated names or a list (aliases allowed, blanks skipped).
+
+    Returns
+    -------
+    tuple of str
+        Canonical names of :data:`LANGUAGES`, first occurrence order; BadInput
+        for an unknown one.
+    """
     items = text.split(",") if isinstance(text, str) else list(text)
     return tuple(dict.fromkeys(language(x) for x in items if str(x).strip()))
 
@@ -394,7 +406,23 @@ def load_with_layers(path) -> tuple[dict, list[dict] | None]:
 
 
 def texture_files(path, doc: dict, container: str, layers: list[dict] | None) -> list[Path]:
-    """The texture files a shader for ``doc`` samples; BadInput naming the first missing one."""
+    """The texture files a shader for ``doc`` samples; BadInput naming the first missing one.
+
+    Parameters
+    ----------
+    path : str or Path
+        The manifest file.
+    doc : dict
+        Its contents.
+    container : str
+        The container whose textures are sampled.
+    layers : list of dict or None
+        A mixture's layer manifests.
+
+    Returns
+    -------
+    list of Path
+    """
     pairs = [(Path(path).parent, doc)]
     if layers:
         pairs += [(Path(path).parent / Path(lk["manifest"]["path"]).parent, ld)
@@ -412,13 +440,41 @@ def texture_files(path, doc: dict, container: str, layers: list[dict] | None) ->
 
 
 def file_names(name: str, lang: str) -> list[str]:
-    """The files a language writes beside the textures: ``NAME.leanbake.EXT``."""
+    """The files a language writes beside the textures: ``NAME.leanbake.EXT``.
+
+    Parameters
+    ----------
+    name : str
+        The output base name.
+    lang : str
+        A shading language (aliases allowed).
+
+    Returns
+    -------
+    list of str
+    """
     return [f"{name}.{SUFFIX}.{ext}" for ext in LANGUAGES[language(lang)][1]]
 
 
 def sources(doc: dict, lang: str, *, container: str | None = None,
             layers: list[dict] | None = None) -> list[tuple[str, str]]:
-    """(file name, text) of every file ``lang`` writes for ``doc`` (Godot: include and material)."""
+    """(file name, text) of every file ``lang`` writes for ``doc`` (Godot: include and material).
+
+    Parameters
+    ----------
+    doc : dict
+        A manifest.
+    lang : str
+        A shading language.
+    container : str, optional
+        The container decoded (see :func:`choose_container`).
+    layers : list of dict, optional
+        A mixture's layer manifests.
+
+    Returns
+    -------
+    list of (str, str)
+    """
     lang = language(lang)
     names = file_names(doc["name"], lang)
     text = generate(doc, lang, container=container, layers=layers)
@@ -429,7 +485,26 @@ def sources(doc: dict, lang: str, *, container: str | None = None,
 
 def records(doc: dict, langs, *, container: str | None = None,
             layers: list[dict] | None = None) -> tuple[list[dict], list[tuple[str, str]]]:
-    """Manifest ``shaders`` records and the (file name, text) pairs to write for ``langs``."""
+    """Manifest ``shaders`` records and the (file name, text) pairs to write for ``langs``.
+
+    Parameters
+    ----------
+    doc : dict
+        A manifest.
+    langs : str or iterable of str
+        Shading languages.
+    container : str, optional
+        The container decoded.
+    layers : list of dict, optional
+        A mixture's layer manifests.
+
+    Returns
+    -------
+    records : list of dict
+        ``lang``, ``path``, ``container``, ``sha256`` per file.
+    files : list of (str, str)
+        File name and text.
+    """
     recs, files = [], []
     container = choose_container(doc, container)
     for lang in parse_languages(langs):
@@ -458,6 +533,10 @@ def stage(out, outdir, doc: dict, langs, *, layers: list[dict] | None = None) ->
         Shading languages; nothing happens for none.
     layers : list of dict, optional
         For a mixture: its layers' manifests.
+
+    Returns
+    -------
+    None
     """
     if not langs:
         return

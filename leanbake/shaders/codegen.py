@@ -103,7 +103,20 @@ def _statements(source: str) -> list[str]:
 
 
 def translate(source: str, family: str) -> str:
-    """The neutral ``source`` in language family ``family`` (glsl, hlsl or wgsl)."""
+    """The neutral ``source`` in language family ``family`` (glsl, hlsl or wgsl).
+
+    Parameters
+    ----------
+    source : str
+        Shader source in the neutral dialect.
+    family : {"glsl", "hlsl", "wgsl"}
+        The target family.
+
+    Returns
+    -------
+    str
+        The translated source, ending in a newline.
+    """
     lines = []
     for line in _statements(source):
         m = _FN.match(line)
@@ -139,7 +152,17 @@ def translate(source: str, family: str) -> str:
 
 
 def literal(x: float) -> str:
-    """A float literal every language parses: shortest round-trip decimal, always with a point."""
+    """A float literal every language parses: shortest round-trip decimal, always with a point.
+
+    Parameters
+    ----------
+    x : float
+        A finite number (ValueError otherwise).
+
+    Returns
+    -------
+    str
+    """
     text = repr(float(x))
     if "inf" in text or "nan" in text:
         raise ValueError(f"not a finite constant: {x}")
