@@ -25,7 +25,21 @@ from leanbake.options import OPTION_FIELDS, BakeOptions
 
 
 def parse_floats(text: str, what: str, example: str = "0.7,0.3") -> list[float]:
-    """Finite numbers separated by commas (empty items ignored), or BadInput naming ``what``."""
+    """Finite numbers separated by commas (empty items ignored), or BadInput naming ``what``.
+
+    Parameters
+    ----------
+    text : str
+        E.g. ``0.7,0.3``.
+    what : str
+        The option, for the message.
+    example : str
+        An example for the message.
+
+    Returns
+    -------
+    list of float
+    """
     try:
         vals = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -36,6 +50,17 @@ def parse_floats(text: str, what: str, example: str = "0.7,0.3") -> list[float]:
 
 
 def emit_json(doc) -> None:
+    """Print ``doc`` on stdout as indented JSON (no NaN or infinity).
+
+    Parameters
+    ----------
+    doc : object
+        A JSON-serialisable value.
+
+    Returns
+    -------
+    None
+    """
     click.echo(json.dumps(doc, indent=2, allow_nan=False))
 
 
@@ -44,7 +69,17 @@ def _on_sigterm(signum, frame):
 
 
 def lock_wait_message(lock) -> None:
-    """Say (even with --quiet, so a wait never looks like a hang) that we wait for another writer."""
+    """Say (even with --quiet, so a wait never looks like a hang) that we wait for another writer.
+
+    Parameters
+    ----------
+    lock : str or Path
+        The lock file held by the other process.
+
+    Returns
+    -------
+    None
+    """
     click.echo(f"leanbake: waiting for another leanbake process writing {Path(lock).parent} "
                f"(it holds {lock}); Ctrl-C to give up", err=True)
 
@@ -56,7 +91,20 @@ no_lock_option = click.option(
 
 
 def command_lock(outdir, no_lock: bool = False):
-    """OUTDIR's lock for one writing command (:func:`leanbake.fileio.output_lock`), or none (``--no-lock``)."""
+    """OUTDIR's lock for one writing command (:func:`leanbake.fileio.output_lock`), or none (``--no-lock``).
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+    no_lock : bool
+        Take no lock.
+
+    Returns
+    -------
+    contextlib.AbstractContextManager
+        Holds the lock while entered.
+    """
     from leanbake import fileio
     return contextlib.nullcontext() if no_lock else fileio.output_lock(outdir, on_wait=lock_wait_message)
 
@@ -82,6 +130,20 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
     also turns an unexpected exception into one line with status ``code``, for
     commands (``check``) whose exit status must keep its documented meaning
     whatever happens.
+
+    Parameters
+    ----------
+    fn : callable, optional
+        The command function (None: used as ``@user_errors(code=...)``).
+    code : int
+        Exit status of a failure.
+    internal : bool
+        Also catch unexpected exceptions.
+
+    Returns
+    -------
+    callable
+        The wrapped command (or a decorator, without ``fn``).
     """
     if fn is None:
         return functools.partial(user_errors, code=code, internal=internal)
@@ -110,6 +172,22 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
 
 
 def fail(message: str, as_json: bool = False, code: int = 1):
+    """Print ``message`` as one stderr line (and a JSON error with ``as_json``), then exit.
+
+    Parameters
+    ----------
+    message : str
+        Whitespace is collapsed to one line.
+    as_json : bool
+        Also print ``{"ok": false, "error": ...}`` on stdout.
+    code : int
+        Exit status.
+
+    Returns
+    -------
+    NoReturn
+        Raises SystemExit.
+    """
     message = " ".join(message.split())  # always one line
     if as_json:
         emit_json({"ok": False, "error": message})
@@ -118,12 +196,35 @@ def fail(message: str, as_json: bool = False, code: int = 1):
 
 
 def usage_fail(message: str):
-    """A usage error as one line (click's own UsageError prints three), exit status 2."""
+    """A usage error as one line (click's own UsageError prints three), exit status 2.
+
+    Parameters
+    ----------
+    message : str
+        The problem.
+
+    Returns
+    -------
+    NoReturn
+        Raises SystemExit(2).
+    """
     fail(message, code=2)
 
 
 def check_name_option(option: str, value: str | None) -> None:
-    """Exit 2 in one line unless an output base-name option is a plain base name."""
+    """Exit 2 in one line unless an output base-name option is a plain base name.
+
+    Parameters
+    ----------
+    option : str
+        The flag, for the message.
+    value : str or None
+        Its value (None: not given, nothing checked).
+
+    Returns
+    -------
+    None
+    """
     if value is None:
         return
     why = fileio.base_name_problem(value)
@@ -139,11 +240,33 @@ json_option = click.option("--json", "as_json", is_flag=True, help="Machine-read
 
 
 def option_flag(name: str) -> str:
-    """The command-line flag of a bake option: ``--height-scale``, ``--format``."""
+    """The command-line flag of a bake option: ``--height-scale``, ``--format``.
+
+    Parameters
+    ----------
+    name : str
+        A :class:`~leanbake.options.BakeOptions` field.
+
+    Returns
+    -------
+    str
+    """
     return OPTION_FIELDS[name].metadata["flag"] or "--" + name.replace("_", "-")
 
 
 def click_type(f):
+    """The click parameter type of a :class:`~leanbake.options.BakeOptions` field.
+
+    Parameters
+    ----------
+    f : dataclasses.Field
+        The field.
+
+    Returns
+    -------
+    click.Choice, type
+        A choice of its values, ``float`` or ``str``.
+    """
     meta = f.metadata
     if meta["choices"] is not None and f.name != "formats":
         return click.Choice(meta["choices"])
@@ -151,7 +274,17 @@ def click_type(f):
 
 
 def option_help(name: str) -> str:
-    """A bake option's help text with its default in brackets."""
+    """A bake option's help text with its default in brackets.
+
+    Parameters
+    ----------
+    name : str
+        A :class:`~leanbake.options.BakeOptions` field.
+
+    Returns
+    -------
+    str
+    """
     f = OPTION_FIELDS[name]
     default = f.default
     shown = (",".join(default) or "none") if isinstance(default, tuple) else ("none" if default is None else f"{default:g}"
@@ -164,6 +297,16 @@ def bake_options(fn):
 
     One flag per :class:`~leanbake.options.BakeOptions` field, with the
     field's help, choices and default; plus ``--preset``.
+
+    Parameters
+    ----------
+    fn : callable
+        The click command function.
+
+    Returns
+    -------
+    callable
+        ``fn`` with the options attached.
     """
     for name, f in reversed(OPTION_FIELDS.items()):
         fn = click.option(option_flag(name), name, type=click_type(f), metavar=f.metadata["metavar"],
@@ -178,6 +321,16 @@ def options_argv(options: BakeOptions) -> list[str]:
     Fields that are None or empty (no input Y convention, no baked roughness,
     no shaders) are the defaults too, and are left out; floats are written
     with ``repr``, which reads back to the same double.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        The options to reproduce.
+
+    Returns
+    -------
+    list of str
+        Flag and value pairs.
     """
     argv = []
     for name in OPTION_FIELDS:
@@ -190,7 +343,19 @@ def options_argv(options: BakeOptions) -> list[str]:
 
 
 def resolve_options(kwargs: dict) -> tuple[BakeOptions, dict]:
-    """Pop the bake options out of a command's kwargs: defaults < preset < flags."""
+    """Pop the bake options out of a command's kwargs: defaults < preset < flags.
+
+    Parameters
+    ----------
+    kwargs : dict
+        The command's keyword arguments; the bake options and ``preset`` are removed.
+
+    Returns
+    -------
+    options : BakeOptions
+    extra : dict
+        The preset's extra keys (``shininess``).
+    """
     preset = kwargs.pop("preset", None)
     given = {}
     for n in OPTION_FIELDS:
