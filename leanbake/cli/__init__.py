@@ -120,7 +120,21 @@ def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, check
 
 
 def summary(outdir, doc: dict) -> dict:
-    """The --json record of one bake."""
+    """The --json record of one bake.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output directory.
+    doc : dict
+        The bake's manifest.
+
+    Returns
+    -------
+    dict
+        ``name``, ``kind``, ``source``, ``manifest``, ``textures``,
+        ``clamped_texels``, ``precision`` (and ``shininess``).
+    """
     return {
         "name": doc["name"], "kind": doc["source"]["kind"],
         "source": doc["source"]["path"],

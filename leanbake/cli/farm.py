@@ -54,7 +54,22 @@ def _layer_argv(job: plan_mod.Job) -> list[str]:
 
 
 def job_argv(job: plan_mod.Job, scene_name: str, outdir: str | None = None) -> list[str]:
-    """The command line of one planned job; ``outdir``: OUTDIR (None: the working directory)."""
+    """The command line of one planned job; ``outdir``: OUTDIR (None: the working directory).
+
+    Parameters
+    ----------
+    job : Job
+        A planned job.
+    scene_name : str
+        For its build record.
+    outdir : str, optional
+        The output directory.
+
+    Returns
+    -------
+    list of str
+        ``leanbake bake|combine|mix ...`` with ``--build-record``, ``--no-lock``, ``--quiet``.
+    """
     target = PurePosixPath(job.name)
     parent = "" if str(target.parent) == "." else str(target.parent)
     dest = ["-o", _out(outdir, parent), "--name", target.name]
@@ -84,6 +99,20 @@ def jobs(p: plan_mod.Plan, outdir: str | None = None, shaders=None) -> list[dict
     paths; outputs are under ``outdir`` (absolute when given).  ``shaders``:
     the shading languages the plan was made with when they replace the
     scene's (``plan --shaders``), passed on to the last job's ``build``.
+
+    Parameters
+    ----------
+    p : Plan
+        The plan.
+    outdir : str, optional
+        The output directory.
+    shaders : list of str, optional
+        Shading languages replacing the scene's.
+
+    Returns
+    -------
+    list of dict
+        One per job, then the final ``build`` index job.
     """
     out, stage = [], {}
     for j in p.jobs:  # plan order lists a mixture after its layers

@@ -24,7 +24,18 @@ LAYER_LETTERS = ("a", "b")
 
 
 def layer_options(fn):
-    """Add ``--NAME-a`` / ``--NAME-b`` for every per-layer override and ``--name-a/-b``."""
+    """Add ``--NAME-a`` / ``--NAME-b`` for every per-layer override and ``--name-a/-b``.
+
+    Parameters
+    ----------
+    fn : callable
+        The click command function.
+
+    Returns
+    -------
+    callable
+        ``fn`` with the options attached.
+    """
     for letter in reversed(LAYER_LETTERS):
         fn = click.option(f"--name-{letter}", f"layer_name_{letter}",
                           help=f"Base name of layer {letter.upper()}'s LEAN pair [its file name].")(fn)
@@ -40,6 +51,21 @@ def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, d
 
     Returns (layers, shared options, preset extras).  Overrides for a third
     or later layer do not exist; they use the shared options.
+
+    Parameters
+    ----------
+    paths : list of str
+        Images or ``.lean.json`` manifests.
+    kwargs : dict
+        The command's keyword arguments; the layer and bake options are removed.
+
+    Returns
+    -------
+    layers : list of Layer
+    options : BakeOptions
+        The shared options.
+    extra : dict
+        The preset's extra keys.
     """
     per_layer = []
     for letter in LAYER_LETTERS:
@@ -58,13 +84,38 @@ def build_layers(paths, kwargs: dict) -> tuple[list[layers_mod.Layer], object, d
 
 
 def check_names(name: str | None, kwargs: dict) -> None:
-    """Exit 2 in one line unless --name and every --name-LETTER is a plain base name."""
+    """Exit 2 in one line unless --name and every --name-LETTER is a plain base name.
+
+    Parameters
+    ----------
+    name : str or None
+        The ``--name`` value.
+    kwargs : dict
+        The command's keyword arguments (read, not changed).
+
+    Returns
+    -------
+    None
+    """
     check_name_option("--name", name)
     for letter in LAYER_LETTERS:
         check_name_option(f"--name-{letter}", kwargs.get(f"layer_name_{letter}"))
 
 
 def parse_weights(text: str, count: int | None = None) -> list[float]:
+    """The ``--weights`` numbers, ``count`` of them when given; BadInput otherwise.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated finite numbers.
+    count : int, optional
+        How many are required.
+
+    Returns
+    -------
+    list of float
+    """
     weights = parse_floats(text, "--weights")
     if count is not None and len(weights) != count:
         raise BadInput(f"--weights {text!r}: {len(weights)} weights for {count} layers")
@@ -72,7 +123,18 @@ def parse_weights(text: str, count: int | None = None) -> list[float]:
 
 
 def format_report(rep: dict) -> str:
-    """The approximation-error table of :func:`leanbake.layers.mixture.approximation_error`."""
+    """The approximation-error table of :func:`leanbake.layers.mixture.approximation_error`.
+
+    Parameters
+    ----------
+    rep : dict
+        Its result.
+
+    Returns
+    -------
+    str
+        Lines of text; sigma_rel and peak_rel in percent.
+    """
     t, u = rep["weights"]
     lines = [f"run-time approximation C ~ Bf Bg^T at weights t={t:g}, u={u:g}, shininess s={rep['shininess']:g}",
              f"metric: {rep['metric']}",

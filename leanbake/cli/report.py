@@ -29,7 +29,26 @@ def _floats(text: str, what: str, count: int) -> list[float]:
 
 
 def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer_weights: str):
-    """Surfaces for the report: one per input, plus one per ``--layer A B`` pair."""
+    """Surfaces for the report: one per input, plus one per ``--layer A B`` pair.
+
+    Parameters
+    ----------
+    inputs : list of str
+        Height or normal maps.
+    options : BakeOptions
+        Decode options.
+    height_scales : str or None
+        Comma-separated height scale per input.
+    layer_pairs : list of (str, str)
+        ``--layer`` pairs (inputs or other files).
+    layer_weights : str
+        ``t,u`` of the layered surfaces.
+
+    Returns
+    -------
+    list of Surface
+        (H, W, 2) texel-space slopes each.
+    """
     from leanbake.evaluation import evaluate
 
     scales = _floats(height_scales, "--height-scales", len(inputs)) if height_scales else None
