@@ -37,7 +37,7 @@ __version__ = "0.1.0"
 
 _API = {
     "BakeOptions": ("leanbake.options", "BakeOptions"),
-    "bake": ("leanbake.core.bake", "bake"),
+    "bake": ("leanbake.core.pipeline", "bake"),
     "Layer": ("leanbake.layers.mixture", "Layer"),
     "mix": ("leanbake.layers.mixture", "mix"),
     "combine": ("leanbake.layers.mixture", "combine"),

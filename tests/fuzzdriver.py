@@ -47,7 +47,7 @@ def targets() -> list[str]:
 def bake_sample(workdir: Path, target: str) -> tuple[Path, Path]:
     """A 32x32 bake holding ``target``; returns (its manifest, the file to mutate)."""
     from conftest import height_png
-    from leanbake.core import bake as bake_mod
+    from leanbake.core import pipeline
     from leanbake.formats import registry
     from leanbake.options import BakeOptions
 
@@ -56,7 +56,7 @@ def bake_sample(workdir: Path, target: str) -> tuple[Path, Path]:
     src = height_png(d / "h.png", np.random.default_rng(5).uniform(0, 1, (32, 32)))
     pf = registry.by_key("exr-half" if target == "manifest" else target)
     options = BakeOptions(formats=(pf.container,), **{registry.CONTAINERS[pf.container].option: pf.name})
-    doc = bake_mod.bake(src, d / "out", options, name="h")
+    doc = pipeline.bake(src, d / "out", options, name="h")
     mpath = d / "out" / "h.lean.json"
     if target == "manifest":
         return mpath, mpath

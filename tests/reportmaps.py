@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake.core import bake as bm
+from leanbake.core import pipeline as bm
 from leanbake.core import maths
 from leanbake.options import BakeOptions
 

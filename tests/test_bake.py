@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import height_png, write_image
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.options import BakeOptions
 from leanref import (IDX, OPTION_SETS, SEMANTICS, decode_manifest, error_vector, level_sizes,
                      min_eigenvalue, ref_levels, ref_moments, ref_slopes, sigma, sigma_error_bound)
@@ -28,7 +28,7 @@ SIZES = [(16, 16), (32, 8), (15, 17), (1, 13), (13, 1), (1, 1)]
 def run_bake(tmp_path, image, name="t", **options):
     """Bake ``image`` with ``options`` into a fresh directory; return the decoded containers."""
     out = tmp_path / f"out_{name}"
-    doc = bake_mod.bake(image, out, BakeOptions(**options), name=name)
+    doc = pipeline.bake(image, out, BakeOptions(**options), name=name)
     return doc, decode_manifest(out / f"{name}.lean.json")
 
 
@@ -226,7 +226,7 @@ def test_identical_runs_are_byte_identical(tmp_path, rng):
     src = height_png(tmp_path / "h.png", random_heights(rng, 33, 20))
     dirs = [tmp_path / "a", tmp_path / "b"]
     for d in dirs + dirs[:1]:
-        bake_mod.bake(src, d, BakeOptions(height_scale=5.0))
+        pipeline.bake(src, d, BakeOptions(height_scale=5.0))
     files = sorted(p.name for p in dirs[0].iterdir())
     assert files == sorted(p.name for p in dirs[1].iterdir())
     assert len(files) == 5

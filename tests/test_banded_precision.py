@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from conftest import write_image
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.core import banded, inputs
-from leanbake.core.bake import BakeOptions
+from leanbake.core.pipeline import BakeOptions
 from leanbake.core.encoding import ENCODINGS, channel_extremes
 from leanbake.errors import BadInput
 from leanref import IDX, decode_manifest, error_vector, ref_levels, ref_moments, ref_slopes
@@ -77,7 +77,7 @@ def reference(img, kind, options):
     """The float64 whole-map pipeline: role -> levels (h, w, 4)."""
     slopes = inputs.source_slopes(img, kind, height_scale=options.height_scale, normal_y=options.normal_y,
                                   edge=options.edge, slope_filter=options.slope_filter)
-    return bake_mod.lean_roles(slopes.b, options)
+    return pipeline.lean_roles(slopes.b, options)
 
 
 def banded_levels(img, kind, options, encoding):
@@ -138,7 +138,7 @@ def test_tilted_normals_need_float64(tmp_path, rng):
     stats, got = banded_levels(img, "normal", options, enc)
     assert stats.dtype == np.float64
     slopes = inputs.source_slopes(img, "normal")
-    ref = bake_mod.lean_roles(slopes.b, options)
+    ref = pipeline.lean_roles(slopes.b, options)
     for role in LAYOUT:
         lo, hi = channel_extremes(ref[role])
         step = banded.quantization_step(enc, enc.range_for(lo, hi)[0], None)
@@ -155,11 +155,11 @@ def test_hostile_bakes_decode_within_max_error(tmp_path, map_name, fmt):
     pixels, scale = MAPS[map_name]
     path = write_image(tmp_path / "h.png", pixels)
     out = tmp_path / "out"
-    bake_mod.bake(path, out, BakeOptions(height_scale=scale, max_clamped=1.0, edge="clamp", **fmt), name="h")
+    pipeline.bake(path, out, BakeOptions(height_scale=scale, max_clamped=1.0, edge="clamp", **fmt), name="h")
     b, _ = np.asarray(ref_slopes(pixels / 65535.0, scale, "clamp")), None
     length = np.hypot(b[..., 0], b[..., 1])
-    over = length > bake_mod.maths.MAX_SLOPE
-    b[over] *= (bake_mod.maths.MAX_SLOPE / length[over])[:, None]
+    over = length > pipeline.maths.MAX_SLOPE
+    b[over] *= (pipeline.maths.MAX_SLOPE / length[over])[:, None]
     expected = ref_levels(ref_moments(b))
     for container, d in decode_manifest(out / "h.lean.json").items():
         bound = error_vector(d["error"]) * (1 + 1e-9) + 1e-12
@@ -173,14 +173,14 @@ def test_refusal_uses_the_banded_memory_model(tmp_path, monkeypatch):
     kept, a few bands) exceeds the memory available, in one line before any pixel is read;
     the in-memory float64 estimate (the tent filter) is far larger."""
     path = write_image(tmp_path / "big.png", np.zeros((64, 32), np.uint16))
-    banded_need = bake_mod.memory_need(BakeOptions())(32, 64, 1, 2)
+    banded_need = pipeline.memory_need(BakeOptions())(32, 64, 1, 2)
     assert banded_need == banded.memory_need(32, 64, 1, 2, exr_itemsize=2)
     monkeypatch.setattr(inputs, "available_memory", lambda: banded_need - 1)
     with pytest.raises(BadInput,
                        match=r"big\.png: a 32x64 bake needs about .* GiB of memory; .* available"):
-        bake_mod.bake(path, tmp_path / "out", BakeOptions())
+        pipeline.bake(path, tmp_path / "out", BakeOptions())
     monkeypatch.setattr(inputs, "available_memory", lambda: banded_need)
-    bake_mod.bake(path, tmp_path / "out", BakeOptions())
+    pipeline.bake(path, tmp_path / "out", BakeOptions())
     assert (tmp_path / "out" / "big.lean.json").is_file()
 
 
@@ -188,6 +188,6 @@ def test_memory_model_of_a_16k_bake_fits_4_gib():
     """The estimate the refusal uses for 16384^2 (16-bit height, EXR half + DDS): under 4 GiB,
     dominated by the map (0.5 GiB) and the EXR levels 1.. kept for two textures (1.33 GiB);
     docs/benchmarks.md gives the measured peak next to it."""
-    need = bake_mod.memory_need(BakeOptions())(16384, 16384, 1, 2)
+    need = pipeline.memory_need(BakeOptions())(16384, 16384, 1, 2)
     assert need < 4 * 2**30
     assert need < 16384 * 16384 * inputs.BAKE_BYTES_PER_TEXEL / 10

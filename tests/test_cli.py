@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from conftest import height_png, normal_png, run_cli, write_image
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.formats import dds
 from leanbake.formats import exr
 from leanbake.options import BakeOptions
@@ -276,7 +276,7 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
     """A writer that dies after some files were staged: the earlier outputs are byte-identical
     and every staged temporary file is gone."""
     out = tmp_path / "out"
-    bake_mod.bake(heights, out, BakeOptions(height_scale=2.0))
+    pipeline.bake(heights, out, BakeOptions(height_scale=2.0))
     before = files_of(out)
     calls = []
     writer = {"exr": exr.ExrStreamWriter, "dds": dds.DdsStreamWriter}[target]
@@ -293,7 +293,7 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
 
     monkeypatch.setattr(writer, "write_rows", dying)
     with pytest.raises(OutputError, match="simulated"):
-        bake_mod.bake(heights, out, BakeOptions(height_scale=5.0))
+        pipeline.bake(heights, out, BakeOptions(height_scale=5.0))
     assert len(calls) == 2
     assert files_of(out) == before
     assert not temp_files(out)

@@ -9,7 +9,7 @@ import OpenEXR
 import pytest
 
 from conftest import height_png
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.formats import dds
 from leanbake.formats import exr
 from leanbake.options import BakeOptions
@@ -21,7 +21,7 @@ def baked(tmp_path, rng, request):
     """Bake a random w x h height map with the requested options; return (outdir, doc)."""
     (w, h), opts = request.param
     src = height_png(tmp_path / "h.png", rng.random((h, w)))
-    doc = bake_mod.bake(src, tmp_path / "out", BakeOptions(height_scale=2.0, **opts))
+    doc = pipeline.bake(src, tmp_path / "out", BakeOptions(height_scale=2.0, **opts))
     return tmp_path / "out", doc
 
 

@@ -26,8 +26,8 @@ import pytest
 import gpu
 import leanref
 from leanbake import shaders
-from leanbake.core import bake as bake_mod
-from leanbake.core.bake import BakeOptions
+from leanbake.core import pipeline
+from leanbake.core.pipeline import BakeOptions
 from leanbake.evaluation import shading
 from leanbake.formats import manifest, registry
 from leanbake.layers import mixture as layers_mod
@@ -63,7 +63,7 @@ def bakes(tmp_path_factory):
     out = {}
     for name, changes in ENCODINGS:
         d = root / name
-        bake_mod.bake(src, d, BakeOptions(height_scale=8.0).replace(**changes), name="waves")
+        pipeline.bake(src, d, BakeOptions(height_scale=8.0).replace(**changes), name="waves")
         out[name] = d / "waves.lean.json"
     return out
 

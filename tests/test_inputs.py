@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import write_image
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.core import inputs
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
@@ -88,8 +88,8 @@ def test_steep_normals_are_clamped_and_counted(tmp_path):
     assert np.hypot(*s.b[0, 1]) == pytest.approx(limit)
     assert s.b[0, 2] == pytest.approx([1, 0])
     with pytest.raises(BadInput, match=r"steep.exr: 2 of 8 texels .* clamped"):
-        bake_mod.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.1))
-    doc = bake_mod.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.25))
+        pipeline.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.1))
+    doc = pipeline.bake(path, tmp_path / "o", BakeOptions(max_clamped=0.25))
     assert (doc["stats"]["clamped_texels"], doc["stats"]["invalid_texels"]) == (2, 1)
 
 

@@ -24,7 +24,7 @@ from conftest import height_png, normal_png, run_cli
 from leanbake.layers import mixture as layers
 from leanbake.formats import manifest
 from leanbake.core import maths
-from leanbake.core.bake import bake, lean_levels
+from leanbake.core.pipeline import bake, lean_levels
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
 from leanref import decode_semantics, sigma as ref_sigma

@@ -16,7 +16,7 @@ import pytest
 
 import leanbake
 from conftest import height_png
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.formats import manifest
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
@@ -34,7 +34,7 @@ def baked(tmp_path, rng):
     """A 15x17 height map baked with default options: (input path, manifest path, heights)."""
     heights = rng.integers(0, 65536, (17, 15)) / 65535
     src = height_png(tmp_path / "rock.png", heights)
-    bake_mod.bake(src, tmp_path / "out", BakeOptions(height_scale=2.5, edge="clamp"))
+    pipeline.bake(src, tmp_path / "out", BakeOptions(height_scale=2.5, edge="clamp"))
     return src, tmp_path / "out" / "rock.lean.json", heights
 
 

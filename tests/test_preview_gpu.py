@@ -18,7 +18,7 @@ import pytest
 import gpu
 from conftest import height_png, run_cli
 from leanbake.core import maths
-from leanbake.core.bake import BakeOptions
+from leanbake.core.pipeline import BakeOptions
 from leanbake.evaluation import evaluate, preview, preview_gpu
 
 pytestmark = pytest.mark.gpu

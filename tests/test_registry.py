@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import height_png
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.formats import info, manifest, registry
 from leanbake.options import BakeOptions
 from leanbake.scene import check
@@ -30,7 +30,7 @@ def test_every_pixel_format_round_trips(tmp_path, key):
     h = rng.random((24, 40))
     src = height_png(tmp_path / "h.png", h)
     opts = BakeOptions(height_scale=2.0, formats=(pf.container,), **{box.option: pf.name})
-    doc = bake_mod.bake(src, tmp_path / "out", opts)
+    doc = pipeline.bake(src, tmp_path / "out", opts)
     mpath = tmp_path / "out" / "h.lean.json"
     assert [t["container"] for t in doc["textures"]] == [pf.container] * 2
     for tex in doc["textures"]:

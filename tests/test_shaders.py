@@ -19,8 +19,8 @@ import pytest
 import gpu
 from conftest import height_png, run_cli
 from leanbake import shaders
-from leanbake.core import bake as bake_mod
-from leanbake.core.bake import BakeOptions
+from leanbake.core import pipeline
+from leanbake.core.pipeline import BakeOptions
 from leanbake.formats import manifest
 from leanbake.layers import mixture as layers_mod
 from leanbake.errors import BadInput
@@ -42,7 +42,7 @@ def kinds(tmp_path_factory):
     root = tmp_path_factory.mktemp("shader_bakes")
     f, g = height_png(root / "f.png", _height(1)), height_png(root / "g.png", _height(2))
     opt = BakeOptions(height_scale=4.0)
-    bake_mod.bake(f, root, opt, name="f")
+    pipeline.bake(f, root, opt, name="f")
     lay = [layers_mod.Layer(str(f), opt, "f"), layers_mod.Layer(str(g), opt, "g")]
     layers_mod.combine(lay, [0.7, 0.3], root, opt, name="fg_combined")
     layers_mod.mix(lay, root, opt, name="fg_mix")

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from conftest import height_png, run_cli, write_image
-from leanbake.core import bake as bake_mod, precision
+from leanbake.core import pipeline, precision
 from leanbake.options import BakeOptions
 from leanref import (OPTION_SETS, decode_manifest, min_eigenvalue, read_dds_raw, read_exr_levels_oiio,
                      ref_levels, ref_moments, ref_slopes, sigma, sigma_error_bound)
@@ -46,7 +46,7 @@ def test_max_safe_shininess_is_olanos_criterion(tmp_path, rng, opts):
     the in-memory table (--shininess) agrees with the written containers."""
     heights = rng.integers(0, 65536, (19, 23)) / 65535
     src = height_png(tmp_path / "h.png", heights)
-    doc = bake_mod.bake(src, tmp_path / "o", BakeOptions(height_scale=6.0, **opts), shininess=1.0)
+    doc = pipeline.bake(src, tmp_path / "o", BakeOptions(height_scale=6.0, **opts), shininess=1.0)
     true = ref_levels(ref_moments(ref_slopes(heights, 6.0)))
     dec = decode_manifest(tmp_path / "o" / "h.lean.json")
     table = doc["shininess"]["max_safe"]
@@ -70,7 +70,7 @@ def test_half_limit_at_unit_slope(tmp_path):
     x = np.arange(64)
     src = write_image(tmp_path / "w.exr", np.tile(np.sin(2 * np.pi * x / 64), (4, 1)).astype(np.float32))
     scale = 1.0 / np.sin(2 * np.pi / 64)  # central difference amplitude 1
-    doc = bake_mod.bake(src, tmp_path / "o", BakeOptions(kind="height", height_scale=scale), shininess=1.0)
+    doc = pipeline.bake(src, tmp_path / "o", BakeOptions(kind="height", height_scale=scale), shininess=1.0)
     table = doc["shininess"]["max_safe"]
     assert 600 < table["EXR half"] < 2600
     assert table["DDS unorm16"] > 10 * table["EXR half"]
@@ -238,7 +238,7 @@ def test_height_maps_stay_finite_and_psd(hmap, opts, edge, slope_filter):
     heights, scale = hmap
     with tempfile.TemporaryDirectory() as tmp:
         src = write_image(Path(tmp) / "h.exr", heights)
-        bake_mod.bake(src, Path(tmp) / "o", BakeOptions(kind="height", height_scale=scale, edge=edge,
+        pipeline.bake(src, Path(tmp) / "o", BakeOptions(kind="height", height_scale=scale, edge=edge,
                                                         slope_filter=slope_filter, max_clamped=1.0, **opts))
         check_outputs(Path(tmp) / "o", "h")
 
@@ -249,6 +249,6 @@ def test_normal_maps_stay_finite_and_psd(nmap, opts, edge, mip_filter):
     v, dtype = nmap
     with tempfile.TemporaryDirectory() as tmp:
         src = write_image(Path(tmp) / "n.tif", encode_image(v, dtype))
-        bake_mod.bake(src, Path(tmp) / "o", BakeOptions(kind="normal", edge=edge, mip_filter=mip_filter,
+        pipeline.bake(src, Path(tmp) / "o", BakeOptions(kind="normal", edge=edge, mip_filter=mip_filter,
                                                         max_clamped=1.0, **opts))
         check_outputs(Path(tmp) / "o", "n")

@@ -265,8 +265,8 @@ class _Steps:
 
 def bench_stages(workdir: Path) -> None:
     """One 4096^2 bake in this process, stage by stage; EXR compression; PNG decode."""
-    from leanbake.core import bake as bake_mod
-    from leanbake.core.bake import BakeOptions
+    from leanbake.core import pipeline
+    from leanbake.core.pipeline import BakeOptions
     from leanbake.formats import exr
 
     src = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
@@ -274,7 +274,7 @@ def bench_stages(workdir: Path) -> None:
     print(f"where the time goes: one {SIZE}x{SIZE} bake (EXR half + DDS unorm16) in this process; {load()}")
     steps = _Steps()
     out = workdir / "stages"
-    bake_mod.bake(src, out, BakeOptions(height_scale=HEIGHT_SCALE, max_clamped=1.0), progress=steps)
+    pipeline.bake(src, out, BakeOptions(height_scale=HEIGHT_SCALE, max_clamped=1.0), progress=steps)
     marks = [(t, text) for t, text in steps.steps if not text.startswith("band ")]
     for (t, text), (t_next, _) in zip(marks, marks[1:] + [(time.perf_counter() - steps.t0, "")]):
         print(f"  {text[:60]:60s} {t_next - t:6.2f} s")
@@ -316,7 +316,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
 
     In-process (numpy); prints each stage's seconds so it is clear where the time goes.
     """
-    from leanbake.core import bake as bake_mod
+    from leanbake.core import pipeline
     from leanbake.evaluation import evaluate
     from leanbake.core import maths
     from leanbake.evaluation import report
@@ -356,7 +356,7 @@ def bench_report(workdir: Path, shininess: float = 1000.0) -> None:
     src_path = make_height_map(workdir / f"bench_height_{SIZE}.png", SIZE)
     options = BakeOptions(height_scale=64.0, max_clamped=1.0)
     t0 = time.perf_counter()
-    src = bake_mod.load_source(src_path, options, workdir)
+    src = pipeline.load_source(src_path, options, workdir)
     load_s = time.perf_counter() - t0
     surface = evaluate.Surface("bench", src.slopes.b)
     t0 = time.perf_counter()

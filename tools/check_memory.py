@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.fileio import sha256_file
 from leanbake.formats import dds, exr, manifest
 from leanbake.options import BakeOptions
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def tiled_output(work: Path, side: int) -> Path:
     src = ROOT / "sample_assets" / "rock_height.png"
     out = work / "out"
-    bake_mod.bake(src, out, BakeOptions(height_scale=8.0), name="rock")
+    pipeline.bake(src, out, BakeOptions(height_scale=8.0), name="rock")
     mpath = out / "rock.lean.json"
     doc = json.loads(mpath.read_text())
     reps = side // 512

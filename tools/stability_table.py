@@ -21,7 +21,7 @@ import numpy as np
 import sys
 
 from leanbake.core import banded, maths
-from leanbake.core.bake import LEAN_LAYOUT, lean_levels, load_source
+from leanbake.core.pipeline import LEAN_LAYOUT, lean_levels, load_source
 from leanbake.core.encoding import ENCODINGS
 from leanbake.core.precision import format_shininess, safe_shininess, shininess_table
 from leanbake.formats.registry import ENCODING_LABELS

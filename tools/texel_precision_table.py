@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from leanbake.core.bake import lean_roles, load_source
+from leanbake.core.pipeline import lean_roles, load_source
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.core.precision import format_shininess, lean_precision, texel_precision
 from leanbake.options import BakeOptions

@@ -17,7 +17,7 @@ from pathlib import Path
 import click
 
 from leanbake import __version__
-from leanbake.core import bake as bake_mod, precision
+from leanbake.core import pipeline, precision
 from leanbake.cli import layers as cli_layers
 from leanbake.cli import report as cli_report
 from leanbake.cli import scene as cli_scene
@@ -83,7 +83,7 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
         if len(inputs) > 1:
             raise click.UsageError("--build-record needs a single input")
         build_record = manifest.parse_build_record(build_record)
-    names = [name or bake_mod.default_name(p) for p in inputs]
+    names = [name or pipeline.default_name(p) for p in inputs]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
@@ -100,10 +100,10 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
 def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks: dict, build_record=None) -> dict:
     """Bake one input of ``leanbake bake``; returns its --json record.
 
-    ``checks``: the precision keywords of :func:`leanbake.core.bake.bake`
+    ``checks``: the precision keywords of :func:`leanbake.core.pipeline.bake`
     (``precision_mode``, ``tau``, ``precision_map``, ``precision_map_levels``).
     """
-    doc = bake_mod.bake(path, outdir, options, name=n, progress=progress, build=build_record,
+    doc = pipeline.bake(path, outdir, options, name=n, progress=progress, build=build_record,
                         shininess=shininess, allow_unsafe=allow_unsafe, **checks)
     progress.advance()
     shading = doc.get("shininess")
@@ -138,7 +138,7 @@ def summary(outdir, doc: dict) -> dict:
     return {
         "name": doc["name"], "kind": doc["source"]["kind"],
         "source": doc["source"]["path"],
-        "manifest": str(bake_mod.manifest_path(outdir, doc["name"])),
+        "manifest": str(pipeline.manifest_path(outdir, doc["name"])),
         "textures": [str(Path(outdir) / t["path"]) for t in doc["textures"]],
         "clamped_texels": doc["stats"]["clamped_texels"],
         "precision": doc["precision"],

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from leanbake.core import bake as bake_mod, precision
+from leanbake.core import pipeline, precision
 from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
                               user_errors)
 from leanbake.errors import BadInput
@@ -55,8 +55,8 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
     surfaces, by_key = [], {}
     for i, path in enumerate(inputs):
         opt = options.replace(height_scale=scales[i]) if scales else options
-        src = bake_mod.load_source(path, opt, ".")
-        name = bake_mod.default_name(path)
+        src = pipeline.load_source(path, opt, ".")
+        name = pipeline.default_name(path)
         surfaces.append(evaluate.Surface(name, src.slopes.b))
         for key in (path, str(Path(path).resolve()), name):
             by_key.setdefault(key, surfaces[-1])
@@ -172,8 +172,8 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
                    else {"shininess": precision.DEFAULT_SHININESS})[0]
     progress = Progress(quiet=quiet)
     progress.step(f"reading {input_path}")
-    src = bake_mod.load_source(input_path, options, ".")
-    surface = evaluate.Surface(bake_mod.default_name(input_path), src.slopes.b)
+    src = pipeline.load_source(input_path, options, ".")
+    surface = evaluate.Surface(pipeline.default_name(input_path), src.slopes.b)
     progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}{' on the GPU' if gpu else ''}")
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
                                  supersample=supersample, gpu=gpu, precision_map=precision_map)

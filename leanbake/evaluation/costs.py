@@ -146,7 +146,7 @@ def generated_source(encoding: str) -> str:
     import OpenImageIO as oiio
 
     from leanbake import shaders
-    from leanbake.core import bake as bake_mod
+    from leanbake.core import pipeline
     from leanbake.options import BakeOptions
 
     with tempfile.TemporaryDirectory(prefix="leanbake-cost-") as tmp:
@@ -158,7 +158,7 @@ def generated_source(encoding: str) -> str:
         out.write_image(h)
         out.close()
         opt = BakeOptions(**_CONTAINER_OF[encoding])
-        doc = bake_mod.bake(src, Path(tmp) / "out", opt, name="cost")
+        doc = pipeline.bake(src, Path(tmp) / "out", opt, name="cost")
         include = shaders.generate(doc, "glsl450", container=opt.formats[0])
     return ("#version 450\n" + include + """
 layout(location = 0) in vec2 uv;

@@ -40,12 +40,12 @@ from typing import Callable
 
 import numpy as np
 
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.evaluation import groundtruth
 from leanbake.layers import mixture as layers
 from leanbake.core import maths, precision
 from leanbake.evaluation import shading
-from leanbake.core.bake import LEAN_LAYOUT
+from leanbake.core.pipeline import LEAN_LAYOUT
 from leanbake.options import BakeOptions
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput
@@ -130,7 +130,7 @@ def _pad4(levels: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def _normal_chain(b, opt):
-    return bake_mod.lean_levels(b, opt, ("N.x", "N.y", "N.z"))
+    return pipeline.lean_levels(b, opt, ("N.x", "N.y", "N.z"))
 
 
 def _unit(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -211,13 +211,13 @@ def bake_clean(surface: Surface, opt: BakeOptions) -> Roles:
     dict
         Role -> float64 mip chain, (h, w, 4) per level.
     """
-    chain = bake_mod.lean_levels(surface.b, opt, ("B.x", "B.y", "M.xx", "M.yy"))
+    chain = pipeline.lean_levels(surface.b, opt, ("B.x", "B.y", "M.xx", "M.yy"))
     return {"clean": _pad4([np.stack([lv[..., 0], lv[..., 1], lv[..., 2] + lv[..., 3]], axis=-1)
                             for lv in chain])}
 
 
 def _lean_roles(b, opt, prefix: str = "") -> Roles:
-    return {prefix + k: v for k, v in bake_mod.lean_roles(b, opt).items()}
+    return {prefix + k: v for k, v in pipeline.lean_roles(b, opt).items()}
 
 
 def bake_lean(surface: Surface, opt: BakeOptions) -> Roles:
@@ -872,7 +872,7 @@ class _Accumulator:
         weights = groundtruth.footprints(w, h, samples, mip_filter=self.opt.mip_filter, edge=self.opt.edge)
         n_old = [lv.sample.texels for lv in self.levels] or [0] * len(samples)
         if any(smp.texels > n for smp, n in zip(samples, n_old)):
-            exact = _at_texels(bake_mod.lean_levels(self.surface.b, self.opt), samples)
+            exact = _at_texels(pipeline.lean_levels(self.surface.b, self.opt), samples)
         else:
             exact = [lv.exact for lv in self.levels]
         if not self.levels:
@@ -1293,7 +1293,7 @@ def quantization_check(surface: Surface, options: BakeOptions, encoding: str = "
         squared error that sits on flagged texels.
     """
     opt = options.replace(bake_roughness=None)
-    roles = bake_mod.lean_roles(surface.b, opt)
+    roles = pipeline.lean_roles(surface.b, opt)
     rec, levels = precision.texel_precision(roles, encoding, tau)
     smax0 = levels[0].ravel()
     coded = {role: encode_levels(chain, ENCODINGS[encoding]) for role, chain in roles.items()}

@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from leanbake import shaders
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import LeanbakeError
 from leanbake.evaluation import evaluate, preview
@@ -178,7 +178,7 @@ def lean_manifest(name: str, coded: dict, options) -> dict:
     textures = [{"role": role, "container": "memory", "encoding": "half",
                  "channels": [{"semantic": sem, "scale": float(coded[role].scale[k]),
                                "offset": float(coded[role].offset[k])}
-                              for k, sem in enumerate(bake_mod.LEAN_LAYOUT[role])]}
+                              for k, sem in enumerate(pipeline.LEAN_LAYOUT[role])]}
                 for role in ("lean1", "lean2")]
     return {"name": name, "kind": "lean", "conventions": options.conventions(), "textures": textures}
 

@@ -19,7 +19,7 @@ measures what that costs.
 Library entry points: :func:`mix` (``NAME.mix.{exr,dds}`` + ``NAME.mix.json``,
 plus the two layer LEAN pairs when given images) and :func:`combine` (one LEAN
 pair of ``sum_i w_i f_i``, kind ``combined``).  A layer is an image path with
-its own :class:`~leanbake.core.bake.BakeOptions` (kind, height scale, Y convention)
+its own :class:`~leanbake.core.pipeline.BakeOptions` (kind, height scale, Y convention)
 or the ``.lean.json`` manifest of an earlier bake.
 """
 
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import paths
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.formats import manifest
 from leanbake.core import maths, precision
 from leanbake import shaders as shaders_mod
@@ -273,14 +273,14 @@ class LoadedLayer:
         The layer as given.
     options : BakeOptions
         The options it was decoded with (a manifest's recorded ones).
-    source : leanbake.core.bake.Source
+    source : leanbake.core.pipeline.Source
         The decoded source (its ``slopes`` are (H, W, 2) texel-space).
     manifest_path : Path, optional
         The layer's LEAN manifest, when it has one.
     """
     layer: Layer
     options: BakeOptions
-    source: bake_mod.Source
+    source: pipeline.Source
     manifest_path: Path | None = None
 
     @property
@@ -327,7 +327,7 @@ def load_layer(layer: Layer, options: BakeOptions, base_dir) -> LoadedLayer:
     """
     if not layer.is_manifest:
         _check_shared(layer.path, layer.options, options)
-        return LoadedLayer(layer, layer.options, bake_mod.load_source(layer.path, layer.options, base_dir))
+        return LoadedLayer(layer, layer.options, pipeline.load_source(layer.path, layer.options, base_dir))
     doc = manifest.load(layer.path)
     if doc["kind"] != "lean" or "source" not in doc:
         raise BadInput(f"{layer.path}: a {doc['kind']} manifest cannot be a layer; give a LEAN bake of one source")
@@ -339,7 +339,7 @@ def load_layer(layer: Layer, options: BakeOptions, base_dir) -> LoadedLayer:
         raise BadInput(f"{layer.path}: its source {src_path} no longer exists")
     if why is not None:
         raise BadInput(f"{layer.path}: its source {src_path} {why}; not read")
-    src = bake_mod.load_source(src_path, opts, base_dir)
+    src = pipeline.load_source(src_path, opts, base_dir)
     if src.record["sha256"] != doc["source"]["sha256"]:
         raise BadInput(f"{layer.path}: stale: source {src_path} changed since this bake; bake it again")
     return LoadedLayer(layer, opts, src, Path(layer.path))
@@ -421,7 +421,7 @@ def layer_levels(loaded: LoadedLayer, options: BakeOptions) -> list[np.ndarray]:
     list of ndarray
         (h, w, 8) float64 per level in :data:`~leanbake.core.maths.CHANNELS` order.
     """
-    return bake_mod.lean_levels(loaded.source.slopes.b, options.replace(bake_roughness=None))
+    return pipeline.lean_levels(loaded.source.slopes.b, options.replace(bake_roughness=None))
 
 
 def layer_output_names(layers: list[Layer]) -> list[str | None]:
@@ -447,7 +447,7 @@ def layer_output_names(layers: list[Layer]) -> list[str | None]:
         if layer.is_manifest:
             out.append(None)
             continue
-        name = layer.name or bake_mod.default_name(layer.path)
+        name = layer.name or pipeline.default_name(layer.path)
         why = base_name_problem(name)
         if why:
             raise BadInput(f"layer name {name!r} {why}")
@@ -496,11 +496,11 @@ def bake_image_layers(out: OutputSet, layers: list[Layer], outdir: Path, progres
             result.append(layer)
             continue
         if name not in done:
-            bake_mod.stage_bake(out, layer.path, outdir, layer.options, name=name, progress=progress,
+            pipeline.stage_bake(out, layer.path, outdir, layer.options, name=name, progress=progress,
                                 build=None if build is None else build[i],
                                 loaded=None if loaded is None else loaded[i].source)
             done.add(name)
-        result.append(Layer(str(bake_mod.manifest_path(outdir, name)), layer.options, name))
+        result.append(Layer(str(pipeline.manifest_path(outdir, name)), layer.options, name))
     return result
 
 
@@ -553,7 +553,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     progress = progress or Progress(quiet=True)
     layer_names = layer_output_names(layers)
     if name is None:
-        name = "_".join(n or bake_mod.default_name(ly.path) for n, ly in zip(layer_names, layers)) + "_mix"
+        name = "_".join(n or pipeline.default_name(ly.path) for n, ly in zip(layer_names, layers)) + "_mix"
     why = base_name_problem(name)
     if why:
         raise BadInput(f"mixture name {name!r} {why}")
@@ -575,7 +575,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             if not layers[i].is_manifest:
                 loaded[i].manifest_path = Path(layer.path)
                 loaded[i].layer = layer
-        written = bake_mod.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, written_options, progress)
+        written = pipeline.write_textures(out, outdir, name, {"mix": levels_c}, MIX_LAYOUT, written_options, progress)
         doc = manifest.header("mixture", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir, out=out) for ll in loaded],
@@ -664,7 +664,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
         raise BadInput(f"weights {weights} must be finite numbers")
     progress = progress or Progress(quiet=True)
     if name is None:
-        name = "_".join(bake_mod.default_name(ly.path) for ly in layers) + "_combined"
+        name = "_".join(pipeline.default_name(ly.path) for ly in layers) + "_combined"
     why = base_name_problem(name)
     if why:
         raise BadInput(f"output name {name!r} {why}")
@@ -675,12 +675,12 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     outdir = ensure_dir(outdir)
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
-    roles = bake_mod.lean_roles(b, options)
+    roles = pipeline.lean_roles(b, options)
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     texel, _ = precision.texel_records(roles, options.pixel_formats())
-    path = bake_mod.manifest_path(outdir, name)
+    path = pipeline.manifest_path(outdir, name)
     with OutputSet() as out:
-        written = bake_mod.write_textures(out, outdir, name, roles, bake_mod.LEAN_LAYOUT, written_options, progress)
+        written = pipeline.write_textures(out, outdir, name, roles, pipeline.LEAN_LAYOUT, written_options, progress)
         doc = manifest.header("combined", name, build)
         doc.update({
             "layers": [_layer_record(ll, outdir, w) for ll, w in zip(loaded, weights)],

@@ -34,7 +34,7 @@ from pathlib import Path, PurePosixPath as PurePath
 import jsonschema
 
 from leanbake import paths
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
 from leanbake.scene import plan as plan_mod
@@ -69,7 +69,7 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     build = {"key": job.key, "scene": scene_name, "material": job.material, "target": job.target}
     quiet = Progress(quiet=True)
     if job.kind == "lean":
-        bake_mod.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
+        pipeline.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
                       progress=quiet, build=build)
     elif job.kind == "combined":
         lay = [layers_mod.Layer(s, o, n) for s, o, n in zip(job.sources, job.layer_options, job.layer_names)]

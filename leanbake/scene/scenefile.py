@@ -34,7 +34,7 @@ from pathlib import Path, PurePosixPath
 
 import OpenImageIO as oiio
 
-from leanbake.core import bake as bake_mod
+from leanbake.core import pipeline
 from leanbake.scene import presets
 from leanbake.core import precision
 from leanbake.formats import registry
@@ -369,7 +369,7 @@ def _layer(ck: _Checker, where: tuple, value, index: int, base_dir: Path) -> Lay
         require_regular_file(src)  # a FIFO or device would block the header read
     except BadInput as e:
         raise ck.error(where + ("source",), f"source {t['source']!r}: {str(e).removeprefix(f'{src}: ')}") from None
-    name = ck.name(where + ("name",), t.get("name", bake_mod.default_name(src)))
+    name = ck.name(where + ("name",), t.get("name", pipeline.default_name(src)))
     if "normal_y" in t:
         if "input_normal_y" in t:
             raise ck.error(where + ("normal_y",), "give input_normal_y only (normal_y is its older name)")
