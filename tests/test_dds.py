@@ -201,7 +201,7 @@ def test_fake_header_is_valid():
 # ---- cross-check with NVIDIA Texture Tools (Debian libnvtt-bin) ----
 
 @pytest.mark.skipif(shutil.which("nvddsinfo") is None,
-                    reason="nvddsinfo not on PATH (apt-get install nvidia-texture-tools)")
+                    reason="nvddsinfo not on PATH (apt-get install libnvtt-bin)")
 @pytest.mark.parametrize("fmt,w,h,n", [(10, 15, 17, None), (37, 64, 2, None), (2, 8, 4, 1)])
 def test_nvddsinfo_agrees(tmp_path, fmt, w, h, n):
     path = tmp_path / "x.dds"
