@@ -49,7 +49,7 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
     list of Surface
         (H, W, 2) texel-space slopes each.
     """
-    from leanbake.evaluation import evaluate
+    from leanbake.evaluation import techniques
 
     scales = _floats(height_scales, "--height-scales", len(inputs)) if height_scales else None
     surfaces, by_key = [], {}
@@ -57,7 +57,7 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
         opt = options.replace(height_scale=scales[i]) if scales else options
         src = pipeline.load_source(path, opt, ".")
         name = pipeline.default_name(path)
-        surfaces.append(evaluate.Surface(name, src.slopes.b))
+        surfaces.append(techniques.Surface(name, src.slopes.b))
         for key in (path, str(Path(path).resolve()), name):
             by_key.setdefault(key, surfaces[-1])
     t, u = _floats(layer_weights, "--layer-weights", 2)
@@ -68,7 +68,7 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
             if s is None:
                 raise BadInput(f"--layer {a} {b}: {p} is not one of the INPUTs")
             found.append(s)
-        surfaces.append(evaluate.layered(f"{found[0].name}+{found[1].name}", found[0].b, found[1].b, t, u))
+        surfaces.append(techniques.layered(f"{found[0].name}+{found[1].name}", found[0].b, found[1].b, t, u))
     return surfaces
 
 
@@ -164,7 +164,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
 def preview(input_path, shininess, output, width, height, supersample, gpu, precision_map, quiet,
             as_json, **kwargs):
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
-    from leanbake.evaluation import evaluate
+    from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
 
     options, extra = resolve_options(kwargs)
@@ -173,7 +173,7 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     progress = Progress(quiet=quiet)
     progress.step(f"reading {input_path}")
     src = pipeline.load_source(input_path, options, ".")
-    surface = evaluate.Surface(pipeline.default_name(input_path), src.slopes.b)
+    surface = techniques.Surface(pipeline.default_name(input_path), src.slopes.b)
     progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}{' on the GPU' if gpu else ''}")
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
                                  supersample=supersample, gpu=gpu, precision_map=precision_map)

@@ -1,6 +1,6 @@
 """Deterministic per-pixel shading costs: texture fetches, bytes fetched, ALU instructions.
 
-Each technique of :mod:`leanbake.evaluation.evaluate` has a GLSL fragment
+Each technique of :mod:`leanbake.evaluation.techniques` has a GLSL fragment
 shader here that does what its numpy reference does per pixel: sample its
 textures once each (trilinear), decode them (``stored * scale + offset`` for
 the unorm16 encoding, nothing for half and float), build the slope-space lobe

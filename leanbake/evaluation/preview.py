@@ -14,7 +14,7 @@ column = +x, texture "up" (decreasing row, the gl convention) = +y):
 Each pixel's level of detail is ``log2`` of the longer screen-space
 derivative of the texel coordinates (as a GPU computes it), and the textures
 are sampled trilinearly (bilinear in the two nearest levels, then a lerp),
-with wrap.  Techniques (from :mod:`leanbake.evaluation.evaluate`, textures quantized as
+with wrap.  Techniques (from :mod:`leanbake.evaluation.techniques`, textures quantized as
 EXR half): plain normal map, Toksvig and LEAN, each shaded with
 :func:`leanbake.evaluation.shading.specular` times ``l.z``.  The ground truth
 supersamples each pixel on an n x n grid: at each sub-sample the base-level
@@ -32,7 +32,7 @@ import math
 import numpy as np
 import OpenImageIO as oiio
 
-from leanbake.evaluation import evaluate
+from leanbake.evaluation import techniques
 from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
@@ -211,7 +211,7 @@ def radiance(l, v, center, sigma, s) -> np.ndarray:
     return shading.specular(l, v, center, sigma, s) * np.maximum(l[..., 2], 0.0)
 
 
-def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
+def render(surface: techniques.Surface, s: float, options, width: int = 320, height: int = 200,
            supersample: int = 8) -> dict[str, np.ndarray]:
     """Linear radiance images (height, width) per panel key of :data:`PANELS`.
 
@@ -243,12 +243,12 @@ def render(surface: evaluate.Surface, s: float, options, width: int = 320, heigh
     out = {}
     opt = options.replace(bake_roughness=None)
     for key, _ in PANELS[:3]:
-        tech = evaluate.BY_NAME[key]
+        tech = techniques.BY_NAME[key]
         texels = {}
         for role, levels in tech.bake(surface, opt).items():
             decoded = encode_levels(levels, ENCODINGS["half"]).decoded
             texels[role] = trilinear(decoded, col[ground], row[ground], lod[ground])
-        center, sigma = evaluate.technique_lobe(tech, texels, s, surface)
+        center, sigma = techniques.technique_lobe(tech, texels, s, surface)
         img = np.zeros((height, width))
         img[ground] = radiance(l, v, center, sigma, s)
         out[key] = img
@@ -405,7 +405,7 @@ def write_png(path, rgb: np.ndarray) -> None:
     out.close()
 
 
-def preview(surface: evaluate.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
+def preview(surface: techniques.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
             supersample: int = 8, gpu: bool = False, precision_map=None) -> dict:
     """Render, compose and write the preview; returns a summary with panel errors.
 

@@ -34,7 +34,7 @@ from leanbake import shaders
 from leanbake.core import pipeline
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import LeanbakeError
-from leanbake.evaluation import evaluate, preview
+from leanbake.evaluation import preview, techniques
 
 
 class GpuUnavailable(LeanbakeError):
@@ -183,13 +183,13 @@ def lean_manifest(name: str, coded: dict, options) -> dict:
     return {"name": name, "kind": "lean", "conventions": options.conventions(), "textures": textures}
 
 
-def render(surface: evaluate.Surface, s: float, options, width: int = 320, height: int = 200,
+def render(surface: techniques.Surface, s: float, options, width: int = 320, height: int = 200,
            supersample: int = 8) -> dict[str, np.ndarray]:
     """The preview's panels, shaded on the GPU.
 
     Parameters
     ----------
-    surface : leanbake.evaluation.evaluate.Surface
+    surface : leanbake.evaluation.techniques.Surface
         What is shaded (level-0 slopes).
     s : float
         Blinn-Phong exponent.
@@ -212,11 +212,11 @@ def render(surface: evaluate.Surface, s: float, options, width: int = 320, heigh
     ctx = context()
     opt = options.replace(bake_roughness=None)
     textures = {}
-    coded = {role: _half_chain(levels) for role, levels in evaluate.BY_NAME["lean"].bake(surface, opt).items()}
+    coded = {role: _half_chain(levels) for role, levels in techniques.BY_NAME["lean"].bake(surface, opt).items()}
     for role, c in coded.items():
         textures[role] = upload(c.stored)
     for key in ("plain", "toksvig"):
-        (chain,) = evaluate.BY_NAME[key].bake(surface, opt).values()
+        (chain,) = techniques.BY_NAME[key].bake(surface, opt).values()
         textures[f"normals_{key}"] = upload(_half_chain(chain).stored)
     b = surface.b.astype(np.float32)
     textures["slopes0"] = upload([np.concatenate([b, np.zeros_like(b)], axis=-1)], mipmapped=False)

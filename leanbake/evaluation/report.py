@@ -2,7 +2,8 @@
 
 :func:`run` evaluates surfaces (see :mod:`leanbake.evaluation.evaluate`) and returns a
 JSON-ready document; :func:`markdown`, :func:`write_csv` and
-:func:`write_plots` render it.  Metric definitions: :mod:`leanbake.evaluation.evaluate`.
+:func:`write_plots` render it.  Metric definitions: :mod:`leanbake.evaluation.metrics`
+and :mod:`leanbake.evaluation.confidence`.
 Every error figure ``X`` comes with ``X_ci95``, the half-width of its 95%
 confidence interval from the random sampling of texels and half-vectors.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import __version__
-from leanbake.evaluation import costs, evaluate
+from leanbake.evaluation import confidence, costs, evaluate, precision_check, sampling, techniques, timing
 from leanbake.evaluation.evaluate import REPORT_FORMATS
 from leanbake.formats import registry
 
@@ -33,7 +34,7 @@ METRICS = {
     "cov": "second-moment error: ||S' - S||_F / ||S||_F, technique's shading covariance S' vs the "
            "exact S = Sigma + I/s; RMS per level",
     "overall": "mean over mip levels 1..last of the per-level value",
-    "coarse": f"mean over levels whose texels cover >= {evaluate.COARSE_FOOTPRINT} base texels (16x16)",
+    "coarse": f"mean over levels whose texels cover >= {confidence.COARSE_FOOTPRINT} base texels (16x16)",
     "floor": "lobe error of the exactly moment-matched single Gaussian (float64 LEAN): the error every "
              "single-lobe method shares against the multi-lobe ground truth",
     "ci95": "half-width of the 95% confidence interval of a figure, from the sampling of texels (finite "
@@ -71,11 +72,11 @@ def gpu_timing_status() -> dict:
     return {"available": False, "reason": f"GPU {renderer} present; GL timer queries not implemented yet"}
 
 
-def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
-        points: int = evaluate.DEFAULT_POINTS, max_texels: int = 256,
+def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
+        points: int = sampling.DEFAULT_POINTS, max_texels: int = 256,
         footprint_budget: int = 1 << 18, shade_pixels: int = 1 << 18,
-        repeats: int = evaluate.SHADE_REPEATS, ci_target: float = evaluate.CI_TARGET,
-        max_points: int = evaluate.DEFAULT_MAX_POINTS, max_rounds: int = evaluate.DEFAULT_MAX_ROUNDS,
+        repeats: int = timing.SHADE_REPEATS, ci_target: float = sampling.CI_TARGET,
+        max_points: int = sampling.DEFAULT_MAX_POINTS, max_rounds: int = sampling.DEFAULT_MAX_ROUNDS,
         encodings: list[str] | None = None, costs_needed: bool = True, progress=None) -> dict:
     """Evaluate every surface at every shininess; returns the report document.
 
@@ -93,7 +94,7 @@ def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
     points, max_texels, footprint_budget, ci_target, max_points, max_rounds
         As for :func:`leanbake.evaluation.evaluate.evaluate_surface`.
     shade_pixels, repeats
-        As ``pixels`` and ``repeats`` of :func:`leanbake.evaluation.evaluate.shading_time`.
+        As ``pixels`` and ``repeats`` of :func:`leanbake.evaluation.timing.shading_time`.
     encodings : list of str, optional
         Pixel-format keys (default :data:`~leanbake.evaluation.evaluate.REPORT_FORMATS`).
     costs_needed : bool
@@ -114,19 +115,19 @@ def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
                                        max_texels=max_texels, footprint_budget=footprint_budget,
                                        ci_target=ci_target, max_points=max_points, max_rounds=max_rounds,
                                        progress=progress)
-        for tech in evaluate.techniques_for(surface):
+        for tech in techniques.techniques_for(surface):
             for enc_key in encodings:
                 enc = registry.by_key(enc_key).encoding
                 if (tech.name, enc) not in shade:
                     if progress:
                         progress.step(f"shading time: {tech.name}, {enc}")
-                    shade[(tech.name, enc)] = evaluate.shading_time(tech, ev, shade_pixels, enc, repeats)
+                    shade[(tech.name, enc)] = timing.shading_time(tech, ev, shade_pixels, enc, repeats)
                     pixel[(tech.name, enc)] = (costs.pixel_costs(tech.name, enc)
                                                if costs_needed and not missing else None)
         if surface.layers is None:
             if progress:
                 progress.step(f"{surface.name}: level-0 check of the per-texel precision criterion")
-            ev.precision_check = [evaluate.quantization_check(surface, options, enc) for enc in PRECISION_CHECK]
+            ev.precision_check = [precision_check.quantization_check(surface, options, enc) for enc in PRECISION_CHECK]
         evaluations.append(ev)
         if progress:
             progress.advance()
@@ -145,7 +146,7 @@ def run(surfaces: list[evaluate.Surface], shininess: list[float], options, *,
         for u in conv["unconverged"]:
             warnings.append(f"{u['figure']} = {u['value']:.3g} ± {u['ci95']:.2g}: ci95 above "
                             f"{100 * conv['ci_target']:g}% at the cap (--max-points {max_points}, "
-                            f"--max-rounds {max_rounds}, {evaluate.TEXEL_GROWTH}x the initial texels)")
+                            f"--max-rounds {max_rounds}, {sampling.TEXEL_GROWTH}x the initial texels)")
         out_surfaces.append({
             "name": ev.surface.name, "width": w, "height": h, "layered": ev.surface.layers is not None,
             "weights": list(ev.surface.layers[2:]) if ev.surface.layers else None,
@@ -276,7 +277,7 @@ def markdown(doc: dict) -> str:
                     pm(v, c) for v, c in zip(r0["lobe_levels"], r0["lobe_levels_ci95"])))
             lines.append("")
     lines.append("Columns: lobe = relative L2 error of the lobe vs the supersampled truth (coarse levels: "
-                 f"footprint >= {evaluate.COARSE_FOOTPRINT} base texels), ± the 95% confidence half-width; "
+                 f"footprint >= {confidence.COARSE_FOOTPRINT} base texels), ± the 95% confidence half-width; "
                  "mean/cov = first/second-moment errors; shade = reference numpy shader on this machine "
                  f"(median of {doc['settings']['shade_repeats']} runs, IQR); fetches, bytes/pixel and ALU "
                  "= per-pixel costs of the compiled SPIR-V shader; per-encoding columns in the order of "

@@ -1,0 +1,109 @@
+"""Run time of the reference (numpy) shaders: medians and interquartile ranges after a warm-up.
+
+:func:`shading_time` times each technique's numpy reference shader on this
+machine; :func:`median_iqr` is the summary every timing of the report uses
+(also the GL timer queries of :mod:`leanbake.evaluation.gputime`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from leanbake.core import precision
+from leanbake.core.encoding import ENCODINGS, encode_levels
+from leanbake.errors import BadInput
+from leanbake.evaluation import shading
+from leanbake.evaluation.techniques import Surface, Technique, technique_lobe
+from leanbake.options import BakeOptions
+
+if TYPE_CHECKING:
+    from leanbake.evaluation.evaluate import Evaluation
+
+SHADE_REPEATS = 7
+
+
+def median_iqr(times, repeats: int) -> dict:
+    """Median, quartiles and interquartile range of timed repeats (warm-up already dropped).
+
+    Parameters
+    ----------
+    times : sequence of float
+        One time per timed repeat, in any unit.
+    repeats : int
+        How many repeats were timed (recorded).
+
+    Returns
+    -------
+    dict
+        ``median``, ``q1``, ``q3``, ``iqr`` (the unit of ``times``) and ``repeats``.
+    """
+    q1, med, q3 = np.percentile(times, [25, 50, 75])
+    return {"median": float(med), "q1": float(q1), "q3": float(q3), "iqr": float(q3 - q1),
+            "repeats": repeats}
+
+
+SHADE_REPEATS = 7
+
+
+def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encoding: str = "half",
+                 repeats: int = SHADE_REPEATS, seed: int = 5) -> dict:
+    """Milliseconds per megapixel of the reference shader for ``tech``: median and IQR.
+
+    Times decode (stored texels -> values), decode-to-lobe and
+    :func:`leanbake.evaluation.shading.log_ndf` at ``pixels`` (texel,
+    half-vector) pairs drawn from level-1 texels of a 256 x 256 crop, once to
+    warm up and then ``repeats`` times.  Returns {"median", "q1", "q3",
+    "iqr", "repeats"} in ms per 10^6 pixels: this machine, under its load.
+
+    Parameters
+    ----------
+    tech : Technique
+        The technique.
+    ev : Evaluation
+        Its surface is cropped and baked.
+    pixels : int
+        (texel, half-vector) pairs per repeat.
+    encoding : str
+        The storage encoding.
+    repeats : int
+        Timed repeats (>= 1).
+    seed : int
+        Random seed.
+
+    Returns
+    -------
+    dict
+        ``median``, ``q1``, ``q3``, ``iqr`` in ms per 10^6 pixels, and ``repeats``.
+    """
+    if repeats < 1:
+        raise BadInput(f"repeats = {repeats}: must be at least 1")
+    opt = BakeOptions()
+    # the cost does not depend on the texture size: bake a crop of at most 256 x 256
+    crop = lambda a: a[:256, :256]
+    full = ev.surface
+    surface = Surface(full.name, crop(full.b),
+                      None if full.layers is None else (crop(full.layers[0]), crop(full.layers[1]),
+                                                        *full.layers[2:]))
+    roles = tech.bake(surface, opt)
+    rng = np.random.default_rng(seed)
+    enc = ENCODINGS[encoding]
+    stored, ranges = {}, {}
+    for role, levels in roles.items():
+        coded = encode_levels(levels, enc, keep_decoded=False)
+        lv = coded.stored[1]
+        flat = lv.reshape(-1, lv.shape[-1])
+        stored[role] = flat[rng.integers(0, len(flat), pixels)]
+        ranges[role] = (coded.scale, coded.offset)
+    hv = shading.normalize(np.concatenate([rng.normal(0, 0.2, (pixels, 2)), np.ones((pixels, 1))], axis=1))
+    s = precision.DEFAULT_SHININESS
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        texels = {role: enc.decode(v, *ranges[role]) for role, v in stored.items()}
+        center, sigma = technique_lobe(tech, texels, s, surface)
+        shading.log_ndf(hv, center, sigma, s)
+        times.append((time.perf_counter() - t0) * 1e9 / pixels)
+    return median_iqr(times[1:], repeats)
