@@ -8,7 +8,7 @@ import click
 
 from leanbake.core import pipeline, precision
 from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
-                              user_errors)
+                              usage_fail, user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -26,6 +26,13 @@ def _floats(text: str, what: str, count: int) -> list[float]:
     if len(vals) != count:
         raise BadInput(f"{what} {text!r}: expected {count} values, got {len(vals)}")
     return vals
+
+
+def _size(text: str, what: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.strip().isdigit() or not h.strip().isdigit():
+        raise BadInput(f"{what} {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 1024x1024")
+    return int(w), int(h)
 
 
 def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer_weights: str):
@@ -100,12 +107,21 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
               help="(texel, half-vector) pairs timed for the shading cost.")
 @click.option("--repeats", type=int, default=7, show_default=True,
               help="Timed runs of each reference shader after a warm-up (median and IQR reported).")
+@click.option("--gpu-timing", default="auto", show_default=True, metavar="[auto|on|off]",
+              help="Time each technique's real shader with GL timer queries: auto = only on an EGL device "
+                   "that is not a CPU rasterizer (llvmpipe...), else the report says why not; on = on any "
+                   "EGL device (fails without one or without timer queries); off.")
+@click.option("--gpu-size", default="1024x1024", show_default=True, metavar="WxH",
+              help="Pixels shaded per timed GPU draw.")
+@click.option("--gpu-repeats", type=int, default=7, show_default=True,
+              help="Timed GPU draws per technique and encoding after a warm-up (at least 7).")
 @bake_options
 @quiet_option
 @json_option
 @user_errors
 def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights, points, max_points, ci_target,
-           max_rounds, max_texels, footprint_budget, shade_pixels, repeats, quiet, as_json, **kwargs):
+           max_rounds, max_texels, footprint_budget, shade_pixels, repeats, gpu_timing, gpu_size, gpu_repeats,
+           quiet, as_json, **kwargs):
     """Error of every technique and encoding against a supersampled ground truth.
 
     Techniques: plain normal map, Toksvig, vMF roughness, CLEAN, LEAN (and for
@@ -116,8 +132,12 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
     options of `bake` are ignored: every encoding is evaluated.  Figures that
     miss --ci-target at the caps are named in warnings on stderr (also with --quiet).
     """
+    from leanbake.evaluation import gputime
     from leanbake.evaluation import report as report_mod
 
+    if gpu_timing not in gputime.MODES:
+        usage_fail(f"--gpu-timing {gpu_timing!r}: expected one of {', '.join(gputime.MODES)}")
+    viewport = _size(gpu_size, "--gpu-size")
     for value, name in ((points, "--points"), (max_points, "--max-points"), (max_texels, "--max-texels"),
                         (footprint_budget, "--footprint-budget"), (repeats, "--repeats")):
         if value <= 0:
@@ -132,7 +152,8 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
     progress = Progress(quiet=quiet, total=len(surfaces))
     doc = report_mod.run(surfaces, svals, options, points=points, max_points=max_points, ci_target=ci_target,
                          max_rounds=max_rounds, max_texels=max_texels, footprint_budget=footprint_budget,
-                         shade_pixels=shade_pixels, repeats=repeats, progress=progress)
+                         shade_pixels=shade_pixels, repeats=repeats, gpu_timing=gpu_timing,
+                         gpu_viewport=viewport, gpu_repeats=gpu_repeats, progress=progress)
     progress.finish()
     for line in doc["warnings"]:  # shown even with --quiet
         click.echo(f"leanbake: warning: {line}", err=True)

@@ -160,6 +160,26 @@ def generated_source(encoding: str) -> str:
         opt = BakeOptions(**_CONTAINER_OF[encoding])
         doc = pipeline.bake(src, Path(tmp) / "out", opt, name="cost")
         include = shaders.generate(doc, "glsl450", container=opt.formats[0])
+    return lean_fragment(include)
+
+
+def lean_fragment(include: str) -> str:
+    """The LEAN fragment shader around a generated GLSL 450 include: ``main`` calls ``leanbake_ndf``.
+
+    The interface is the one of :func:`shader_source`: ``uv`` (location 0),
+    ``h_in`` (location 1), ``frag`` out, ``lean1``/``lean2`` at bindings 0 and 1
+    and the ``Params`` block (``s``) at binding 5.
+
+    Parameters
+    ----------
+    include : str
+        :func:`leanbake.shaders.generate` output for ``glsl450``.
+
+    Returns
+    -------
+    str
+        GLSL 450 source.
+    """
     return ("#version 450\n" + include + """
 layout(location = 0) in vec2 uv;
 layout(location = 1) in vec3 h_in;

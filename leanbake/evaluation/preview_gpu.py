@@ -95,8 +95,15 @@ void main() { gl_Position = vec4(corners[gl_VertexID], 0.0, 1.0); }
 """
 
 
-def context():
-    """A headless OpenGL 3.3 context on EGL, with PyOpenGL bound to it; GpuUnavailable if none.
+def context(option: str = "--gpu", require: int = 330):
+    """A headless OpenGL context on EGL, with PyOpenGL bound to it; GpuUnavailable if none.
+
+    Parameters
+    ----------
+    option : str
+        The command-line option named in the one-line message.
+    require : int
+        The OpenGL version needed (330: 3.3 core; 450: 4.5, for GLSL 450).
 
     Returns
     -------
@@ -108,23 +115,26 @@ def context():
         import moderngl
         from OpenGL import GL  # noqa: F401
     except ImportError as e:
-        raise GpuUnavailable(f"--gpu needs the gpu extra (pip install 'leanbake[gpu]'): {e}") from None
+        raise GpuUnavailable(f"{option} needs the gpu extra (pip install 'leanbake[gpu]'): {e}") from None
     try:
-        return moderngl.create_standalone_context(backend="egl", require=330)
+        return moderngl.create_standalone_context(backend="egl", require=require)
     except Exception as e:
-        raise GpuUnavailable(f"--gpu: no EGL OpenGL device: {' '.join(str(e).split())}") from None
+        raise GpuUnavailable(f"{option}: no EGL OpenGL device: {' '.join(str(e).split())}") from None
 
 
-GL_FORMATS = {"<f2": ("GL_RGBA16F", "GL_HALF_FLOAT"), "<f4": ("GL_RGBA32F", "GL_FLOAT")}
+#: Storage dtype -> (GL internal format, pixel type): the stored values as they are (16-bit
+#: integers as normalized formats, sampled as stored / 65535 or / 32767).
+GL_FORMATS = {"<f2": ("GL_RGBA16F", "GL_HALF_FLOAT"), "<f4": ("GL_RGBA32F", "GL_FLOAT"),
+              "<u2": ("GL_RGBA16", "GL_UNSIGNED_SHORT"), "<i2": ("GL_RGBA16_SNORM", "GL_SHORT")}
 
 
 def upload(levels: list[np.ndarray], *, mipmapped: bool = True, nearest: bool = False) -> int:
-    """A GL texture of (h, w, 4) float16/float32 ``levels``, each its own mip level (none generated).
+    """A GL texture of (h, w, 4) ``levels``, each its own mip level (none generated).
 
     Parameters
     ----------
     levels : list of ndarray
-        (h, w, 4) float16 or float32 per level, level 0 first.
+        (h, w, 4) float16, float32, uint16 or int16 per level (:data:`GL_FORMATS`), level 0 first.
     mipmapped : bool
         Trilinear minification (else bilinear on level 0).
     nearest : bool
@@ -158,24 +168,26 @@ def _half_chain(levels: list[np.ndarray]):
     return encode_levels(levels, ENCODINGS["half"], keep_decoded=False)
 
 
-def lean_manifest(name: str, coded: dict, options) -> dict:
-    """The manifest facts :func:`leanbake.shaders.generate` needs, for in-memory half LEAN textures.
+def lean_manifest(name: str, coded: dict, options, encoding: str = "half") -> dict:
+    """The manifest facts :func:`leanbake.shaders.generate` needs, for in-memory LEAN textures.
 
     Parameters
     ----------
     name : str
         The base name.
     coded : dict
-        ``lean1``/``lean2`` -> EncodedTexture (half) with their scale and offset.
+        ``lean1``/``lean2`` -> EncodedTexture with their scale and offset.
     options : BakeOptions
         The conventions recorded.
+    encoding : str
+        The textures' :data:`leanbake.core.encoding.ENCODINGS` name.
 
     Returns
     -------
     dict
         A minimal manifest (``textures`` with channel semantics, scale, offset).
     """
-    textures = [{"role": role, "container": "memory", "encoding": "half",
+    textures = [{"role": role, "container": "memory", "encoding": encoding,
                  "channels": [{"semantic": sem, "scale": float(coded[role].scale[k]),
                                "offset": float(coded[role].offset[k])}
                               for k, sem in enumerate(pipeline.LEAN_LAYOUT[role])]}

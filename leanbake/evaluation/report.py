@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import __version__
-from leanbake.evaluation import confidence, costs, evaluate, precision_check, sampling, techniques, timing
+from leanbake.errors import BadInput
+from leanbake.evaluation import (confidence, costs, evaluate, gputime, precision_check, sampling, techniques,
+                                 timing)
 from leanbake.evaluation.evaluate import REPORT_FORMATS
 from leanbake.formats import registry
 
@@ -41,6 +43,10 @@ METRICS = {
             "population) and of half-vectors (between-group jackknife), delta method through the RMS",
     "shade_ms_per_mp": "reference numpy shader: stored texels -> decode -> lobe -> log D, ms per 10^6 "
                        "(texel, h) pairs: median of `repeats` runs after a warm-up, with q1, q3 and IQR",
+    "gpu_ms_per_mp": "the technique's real fragment shader (the costed GLSL 450; LEAN: the generated one) "
+                     "drawn over a viewport on the EGL device, timed with GL timer queries: ms per 10^6 "
+                     "shaded pixels, median of the timed draws after a warm-up, with q1, q3 and IQR "
+                     "(gpu_timing says on which renderer, how, or why not)",
     "fetches": "texture samples per pixel in the technique's compiled shader (SPIR-V)",
     "bytes_fetched": "bytes read per pixel: fetches x 4 channels x bytes per channel x 8 (trilinear), uncached",
     "alu": "ALU instructions per pixel of the technique's optimized SPIR-V (glslangValidator, spirv-opt -O, "
@@ -54,30 +60,14 @@ METRICS = {
 PRECISION_CHECK = ("half", "unorm16")
 
 
-def gpu_timing_status() -> dict:
-    """Whether real-GPU timing (GL timer queries) applies here: only on an EGL device that
-    is not llvmpipe.  Returns {"available": bool, "reason": str}."""
-    try:
-        import moderngl  # noqa: F401 - optional
-    except ImportError:
-        return {"available": False, "reason": "moderngl not installed: no GL timer queries"}
-    try:
-        ctx = moderngl.create_standalone_context(backend="egl")
-        renderer = ctx.info.get("GL_RENDERER", "")
-        ctx.release()
-    except Exception as e:  # no EGL device at all
-        return {"available": False, "reason": f"no EGL device ({type(e).__name__})"}
-    if "llvmpipe" in renderer.lower():
-        return {"available": False, "reason": f"EGL renderer is {renderer} (software): not timed"}
-    return {"available": False, "reason": f"GPU {renderer} present; GL timer queries not implemented yet"}
-
-
 def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
         points: int = sampling.DEFAULT_POINTS, max_texels: int = 256,
         footprint_budget: int = 1 << 18, shade_pixels: int = 1 << 18,
         repeats: int = timing.SHADE_REPEATS, ci_target: float = sampling.CI_TARGET,
         max_points: int = sampling.DEFAULT_MAX_POINTS, max_rounds: int = sampling.DEFAULT_MAX_ROUNDS,
-        encodings: list[str] | None = None, costs_needed: bool = True, progress=None) -> dict:
+        encodings: list[str] | None = None, costs_needed: bool = True, gpu_timing: str = "auto",
+        gpu_viewport: tuple[int, int] = gputime.VIEWPORT, gpu_repeats: int = gputime.MIN_REPEATS,
+        progress=None) -> dict:
     """Evaluate every surface at every shininess; returns the report document.
 
     ``warnings`` in the document: one line per coarse figure that missed
@@ -99,6 +89,13 @@ def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
         Pixel-format keys (default :data:`~leanbake.evaluation.evaluate.REPORT_FORMATS`).
     costs_needed : bool
         Fail when the shader-cost tools are missing (else costs are left out).
+    gpu_timing : str
+        ``auto``, ``on`` or ``off`` (:func:`leanbake.evaluation.gputime.open_device`).
+    gpu_viewport : tuple of int
+        (width, height) pixels of each timed GPU draw.
+    gpu_repeats : int
+        Timed GPU draws per technique and encoding (at least
+        :data:`~leanbake.evaluation.gputime.MIN_REPEATS`).
     progress : callable, optional
         Called with progress lines.
 
@@ -108,29 +105,47 @@ def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
         The report document (``report.json``).
     """
     encodings = encodings or list(REPORT_FORMATS)
-    evaluations, shade, pixel = [], {}, {}
+    if gpu_repeats < gputime.MIN_REPEATS:
+        raise BadInput(f"--gpu-repeats {gpu_repeats}: at least {gputime.MIN_REPEATS} (median and IQR)")
+    if min(gpu_viewport) < 1 or max(gpu_viewport) > 16384:
+        raise BadInput(f"--gpu-size {gpu_viewport[0]}x{gpu_viewport[1]}: each side must be 1..16384 pixels")
+    evaluations, shade, pixel, gpu = [], {}, {}, {}
     missing = costs.missing_tools() if costs_needed else []
-    for surface in surfaces:
-        ev = evaluate.evaluate_surface(surface, shininess, options, encodings=encodings, points=points,
-                                       max_texels=max_texels, footprint_budget=footprint_budget,
-                                       ci_target=ci_target, max_points=max_points, max_rounds=max_rounds,
-                                       progress=progress)
-        for tech in techniques.techniques_for(surface):
-            for enc_key in encodings:
-                enc = registry.by_key(enc_key).encoding
-                if (tech.name, enc) not in shade:
-                    if progress:
-                        progress.step(f"shading time: {tech.name}, {enc}")
-                    shade[(tech.name, enc)] = timing.shading_time(tech, ev, shade_pixels, enc, repeats)
-                    pixel[(tech.name, enc)] = (costs.pixel_costs(tech.name, enc)
-                                               if costs_needed and not missing else None)
-        if surface.layers is None:
+    gpu_record, ctx = gputime.open_device(gpu_timing)
+    if gpu_record["timed"]:
+        gpu_record.update(viewport=list(gpu_viewport), repeats=gpu_repeats, warmup=gputime.WARMUP)
+    try:
+        for surface in surfaces:
+            ev = evaluate.evaluate_surface(surface, shininess, options, encodings=encodings, points=points,
+                                           max_texels=max_texels, footprint_budget=footprint_budget,
+                                           ci_target=ci_target, max_points=max_points, max_rounds=max_rounds,
+                                           progress=progress)
+            for tech in techniques.techniques_for(surface):
+                for enc_key in encodings:
+                    enc = registry.by_key(enc_key).encoding
+                    if (tech.name, enc) not in shade:
+                        if progress:
+                            progress.step(f"shading time: {tech.name}, {enc}")
+                        shade[(tech.name, enc)] = timing.shading_time(tech, ev, shade_pixels, enc, repeats)
+                        pixel[(tech.name, enc)] = (costs.pixel_costs(tech.name, enc)
+                                                   if costs_needed and not missing else None)
+                        if ctx is not None:
+                            if progress:
+                                progress.step(f"GPU time: {tech.name}, {enc}")
+                            gpu[(tech.name, enc)] = gputime.gpu_time(
+                                ctx, gpu_record["method"], tech, surface, enc, viewport=gpu_viewport,
+                                repeats=gpu_repeats)
+            if surface.layers is None:
+                if progress:
+                    progress.step(f"{surface.name}: level-0 check of the per-texel precision criterion")
+                ev.precision_check = [precision_check.quantization_check(surface, options, enc)
+                                      for enc in PRECISION_CHECK]
+            evaluations.append(ev)
             if progress:
-                progress.step(f"{surface.name}: level-0 check of the per-texel precision criterion")
-            ev.precision_check = [precision_check.quantization_check(surface, options, enc) for enc in PRECISION_CHECK]
-        evaluations.append(ev)
-        if progress:
-            progress.advance()
+                progress.advance()
+    finally:
+        if ctx is not None:
+            ctx.release()
     out_surfaces = []
     warnings = [f"no shader costs: {', '.join(missing)} not found (Debian packages glslang-tools, "
                 "spirv-tools)"] if missing else []
@@ -142,6 +157,9 @@ def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
             r["shade_ms_per_mp"] = t["median"]
             r["shade_time"] = t
             r["pixel_costs"] = pixel[(r["technique"], enc)]
+            g = gpu.get((r["technique"], enc))
+            r["gpu_ms_per_mp"] = None if g is None else g["median"]
+            r["gpu_time"] = g
         conv = ev.convergence
         for u in conv["unconverged"]:
             warnings.append(f"{u['figure']} = {u['value']:.3g} ± {u['ci95']:.2g}: ci95 above "
@@ -166,7 +184,7 @@ def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
                          "max_texels_per_level": max_texels, "footprint_budget": footprint_budget,
                          "shade_pixels": shade_pixels, "shade_repeats": repeats, "encodings": encodings,
                          "mip_filter": options.mip_filter, "edge": options.edge},
-            "gpu_timing": gpu_timing_status(),
+            "gpu_timing": gpu_record,
             "warnings": warnings,
             "surfaces": out_surfaces}
 
@@ -217,6 +235,37 @@ def _coarse_or_overall(r: dict, key: str = "lobe"):
     return (v, r[f"{key}_coarse_ci95"]) if v is not None else (r[f"{key}_overall"], r[f"{key}_overall_ci95"])
 
 
+def _gpu_cell(r: dict) -> str:
+    g = r.get("gpu_time")
+    return "-" if g is None else f"{_f(g['median'], 2)} ({_f(g['iqr'], 2)})"
+
+
+def gpu_sentence(rec: dict) -> str:
+    """One sentence on the GPU timing of a report: where and how it was timed, or why not.
+
+    Parameters
+    ----------
+    rec : dict
+        The document's ``gpu_timing`` (:func:`leanbake.evaluation.gputime.open_device`).
+
+    Returns
+    -------
+    str
+    """
+    if not rec:
+        return "GPU time: not measured."
+    if not rec.get("timed"):
+        return f"GPU time: not measured (--gpu-timing {rec.get('mode')}): {rec.get('reason')}."
+    w, h = rec["viewport"]
+    how = "GL_TIME_ELAPSED queries" if rec["method"] == "time_elapsed" else "GL_TIMESTAMP query pairs"
+    out = (f"GPU time: the real shaders on {rec['renderer']} ({rec['version']}), GL timer queries "
+           f"({how}), {w}x{h} pixels per draw, median of {rec['repeats']} draws after {rec['warmup']} "
+           "warm-up draws, ms per megapixel (IQR); per-encoding values in the order of the lobe columns.")
+    if rec.get("note"):
+        out += f" Note: {rec['note']}."
+    return out
+
+
 def markdown(doc: dict) -> str:
     """The report as Markdown tables: one per surface and shininess.
 
@@ -231,6 +280,8 @@ def markdown(doc: dict) -> str:
         Markdown text.
     """
     encs = doc["settings"]["encodings"]
+    gpu_rec = doc.get("gpu_timing") or {}
+    timed = bool(gpu_rec.get("timed"))
     lines = []
     for srf in doc["surfaces"]:
         for fl in srf["floor"]:
@@ -240,8 +291,10 @@ def markdown(doc: dict) -> str:
             lines += [title, "",
                       "| technique | " + " | ".join(f"lobe coarse {registry.by_key(e).label}" for e in encs)
                       + " | lobe overall | worst texel (level: x,y) | mean err | cov err "
-                      "| shade ms/MP (median, IQR) | fetches | bytes/pixel | ALU | bytes/texel |",
-                      "|---|" + "---:|" * len(encs) + "---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+                      "| shade ms/MP (median, IQR) | " + ("GPU ms/MP (median, IQR) | " if timed else "")
+                      + "fetches | bytes/pixel | ALU | bytes/texel |",
+                      "|---|" + "---:|" * len(encs) + "---:|---|---:|---:|---:|" + ("---:|" if timed else "")
+                      + "---:|---:|---:|---:|"]
             first = encs[0]
             for tech in dict.fromkeys(r["technique"] for r in rows):
                 by_enc = {r["encoding"]: r for r in rows if r["technique"] == tech}
@@ -257,7 +310,8 @@ def markdown(doc: dict) -> str:
                     f" | {pm(r0['mean_overall'], r0['mean_overall_ci95'])}"
                     f" | {pm(r0['cov_overall'], r0['cov_overall_ci95'])}"
                     f" | {_f(st['median'], 2)} ({_f(st['iqr'], 2)})"
-                    f" | {pc(r0, 'fetches')} | {per_enc(lambda r: pc(r, 'bytes'))}"
+                    + (f" | {per_enc(_gpu_cell)}" if timed else "")
+                    + f" | {pc(r0, 'fetches')} | {per_enc(lambda r: pc(r, 'bytes'))}"
                     f" | {per_enc(lambda r: pc(r, 'alu'))}"
                     f" | {per_enc(lambda r: _f(r['bytes_per_texel'], 2))} |")
             conv = srf["convergence"]
@@ -282,6 +336,8 @@ def markdown(doc: dict) -> str:
                  f"(median of {doc['settings']['shade_repeats']} runs, IQR); fetches, bytes/pixel and ALU "
                  "= per-pixel costs of the compiled SPIR-V shader; per-encoding columns in the order of "
                  "the lobe columns. Definitions: `leanbake report --json` → metrics.")
+    lines.append("")
+    lines.append(gpu_sentence(gpu_rec))
     for srf in doc["surfaces"]:
         if not srf.get("precision_check"):
             continue
@@ -305,7 +361,8 @@ def markdown(doc: dict) -> str:
 CSV_FIELDS = ["surface", "shininess", "technique", "encoding", "level", "lobe_rmse", "lobe_rmse_ci95",
               "lobe_worst", "lobe_worst_ci95", "worst_x", "worst_y", "mean_rms", "mean_rms_ci95", "cov_rms",
               "cov_rms_ci95", "texels_sampled", "half_vectors_per_texel", "shade_ms_per_mp",
-              "shade_iqr", "fetches", "bytes_fetched", "alu", "bytes_per_texel"]
+              "shade_iqr", "fetches", "bytes_fetched", "alu", "bytes_per_texel", "gpu_ms_per_mp", "gpu_iqr",
+              "gpu_renderer"]
 
 
 def write_csv(doc: dict, path) -> None:
@@ -323,6 +380,8 @@ def write_csv(doc: dict, path) -> None:
     None
     """
     g = lambda v: "" if v is None else f"{v:.6g}"
+    gpu_rec = doc.get("gpu_timing") or {}
+    renderer = gpu_rec.get("renderer") if gpu_rec.get("timed") else ""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(CSV_FIELDS)
@@ -333,6 +392,9 @@ def write_csv(doc: dict, path) -> None:
                 pc = r["pixel_costs"] or {}
                 costs_ = [f"{r['shade_ms_per_mp']:.4g}", f"{r['shade_time']['iqr']:.4g}", pc.get("fetches", ""),
                           pc.get("bytes", ""), pc.get("alu", ""), f"{r['bytes_per_texel']:.4g}"]
+                gt = r.get("gpu_time")
+                costs_ += (["", "", ""] if gt is None else
+                           [f"{gt['median']:.4g}", f"{gt['iqr']:.4g}", renderer])
                 for L, wst in enumerate(r["lobe_worst_levels"]):
                     w.writerow(common + [L] + [g(r[k][L]) for k in ("lobe_levels", "lobe_levels_ci95")]
                                + [g(wst["error"]), g(wst["ci95"]), wst["x"], wst["y"]]
@@ -354,11 +416,34 @@ def _panels(doc):
 COST_AXES = [("time", lambda r: r["shade_ms_per_mp"], "reference shader ms / megapixel (median)"),
              ("bytes", lambda r: (r["pixel_costs"] or {}).get("bytes"), "bytes fetched / pixel"),
              ("alu", lambda r: (r["pixel_costs"] or {}).get("alu"), "ALU instructions / pixel (SPIR-V)")]
+#: Cost kinds whose markers separate the encodings (labelled per encoding in the plot).
+PER_ENCODING_COSTS = ("bytes", "GPU time")
+
+
+def cost_axes(doc: dict) -> list[tuple]:
+    """The plot's cost kinds: :data:`COST_AXES`, plus GPU time when the report has GPU timings.
+
+    Parameters
+    ----------
+    doc : dict
+        A :func:`run` document.
+
+    Returns
+    -------
+    list of tuple
+        (kind, cost of a result or None, axis label).
+    """
+    rec = doc.get("gpu_timing") or {}
+    if not rec.get("timed"):
+        return list(COST_AXES)
+    device = rec["renderer"].split(" (")[0]
+    return list(COST_AXES) + [("GPU time", lambda r: r.get("gpu_ms_per_mp"),
+                               f"GPU ms / megapixel on {device} (median, GL timer queries)")]
 
 
 def write_plots(doc: dict, outdir) -> list[str]:
-    """error_vs_cost.png (one row per surface and shininess, one column per cost kind) and
-    error_vs_level.png in ``outdir``; returns their paths.
+    """error_vs_cost.png (one row per surface and shininess, one column per cost kind of
+    :func:`cost_axes`: GPU time too when timed) and error_vs_level.png in ``outdir``.
 
     Parameters
     ----------
@@ -382,10 +467,11 @@ def write_plots(doc: dict, outdir) -> list[str]:
     markers = dict(zip(REPORT_FORMATS, "osD^"))
     paths = []
 
-    fig, axes = plt.subplots(len(panels), len(COST_AXES), figsize=(5.0 * len(COST_AXES), 3.8 * len(panels)),
+    axes_kinds = cost_axes(doc)
+    fig, axes = plt.subplots(len(panels), len(axes_kinds), figsize=(5.0 * len(axes_kinds), 3.8 * len(panels)),
                              squeeze=False)
     for row, (srf, s) in zip(axes, panels):
-        for ax, (kind, cost, label) in zip(row, COST_AXES):
+        for ax, (kind, cost, label) in zip(row, axes_kinds):
             for r in srf["results"]:
                 x = cost(r) if r["shininess"] == s else None
                 if x is None:
@@ -393,8 +479,9 @@ def write_plots(doc: dict, outdir) -> list[str]:
                 y, ci = _coarse_or_overall(r)
                 ax.errorbar(x, max(y, 1e-6), yerr=ci, color=colors[r["technique"]],
                             marker=markers[r["encoding"]], ms=6, alpha=0.8, ls="", capsize=2)
-                if r["encoding"] == doc["settings"]["encodings"][0] or kind == "bytes":
-                    ax.annotate(f"{r['technique']} {registry.by_key(r['encoding']).label}" if kind == "bytes"
+                if r["encoding"] == doc["settings"]["encodings"][0] or kind in PER_ENCODING_COSTS:
+                    ax.annotate(f"{r['technique']} {registry.by_key(r['encoding']).label}"
+                                if kind in PER_ENCODING_COSTS
                                 else r["technique"], (x, max(y, 1e-6)), fontsize=6,
                                 xytext=(3, 3), textcoords="offset points")
             ax.set_xscale("log")
@@ -406,8 +493,10 @@ def write_plots(doc: dict, outdir) -> list[str]:
     handles = [plt.Line2D([], [], color=colors[t], marker="o", ls="", label=t) for t in techs]
     handles += [plt.Line2D([], [], color="k", marker=m, ls="", label=registry.by_key(e).label)
                 for e, m in markers.items() if e in doc["settings"]["encodings"]]
-    fig.legend(handles=handles, loc="lower center", ncol=min(7, len(handles)), fontsize=8)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.legend(handles=handles, loc="lower center", ncol=min(7, len(handles)), fontsize=8,
+               title="marker colour = technique, marker shape = encoding; error bars = ci95 of the error",
+               title_fontsize=8)
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
     p = Path(outdir) / "error_vs_cost.png"
     fig.savefig(p, dpi=100)
     plt.close(fig)

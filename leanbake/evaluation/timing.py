@@ -48,6 +48,34 @@ def median_iqr(times, repeats: int) -> dict:
 SHADE_REPEATS = 7
 
 
+#: Timed shaders sample textures baked from a crop of at most this many texels square.
+CROP = 256
+
+
+def crop_surface(surface: Surface, size: int = CROP) -> Surface:
+    """The top-left ``size`` x ``size`` crop of ``surface`` (and of its layers).
+
+    A shader's cost does not depend on the texture size, so timed shaders
+    sample textures baked from a crop.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface, (H, W, 2) slopes.
+    size : int
+        Largest crop side, texels.
+
+    Returns
+    -------
+    Surface
+        Same name and layer weights, (min(H, size), min(W, size), 2) slopes.
+    """
+    crop = lambda a: a[:size, :size]
+    return Surface(surface.name, crop(surface.b),
+                   None if surface.layers is None else (crop(surface.layers[0]), crop(surface.layers[1]),
+                                                        *surface.layers[2:]))
+
+
 def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encoding: str = "half",
                  repeats: int = SHADE_REPEATS, seed: int = 5) -> dict:
     """Milliseconds per megapixel of the reference shader for ``tech``: median and IQR.
@@ -81,12 +109,7 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encodin
     if repeats < 1:
         raise BadInput(f"repeats = {repeats}: must be at least 1")
     opt = BakeOptions()
-    # the cost does not depend on the texture size: bake a crop of at most 256 x 256
-    crop = lambda a: a[:256, :256]
-    full = ev.surface
-    surface = Surface(full.name, crop(full.b),
-                      None if full.layers is None else (crop(full.layers[0]), crop(full.layers[1]),
-                                                        *full.layers[2:]))
+    surface = crop_surface(ev.surface)
     roles = tech.bake(surface, opt)
     rng = np.random.default_rng(seed)
     enc = ENCODINGS[encoding]
