@@ -37,20 +37,33 @@ from dataclasses import dataclass, field
 from leanbake.core import precision
 from leanbake.errors import BadInput
 from leanbake.evaluation import groundtruth, records, sampling
-from leanbake.evaluation.confidence import (COARSE_FOOTPRINT, Z95, ci95, coarse_levels, combine,  # noqa: F401
+from leanbake.evaluation.confidence import (COARSE_FOOTPRINT, Z95, ci95, coarse_levels, combine,
                                             level_figure, summarize_figures, t95)
-from leanbake.evaluation.metrics import group_sums, lobe_texel_estimates, moment_errors  # noqa: F401
-from leanbake.evaluation.precision_check import quantization_check  # noqa: F401
-from leanbake.evaluation.records import BYTES, chain_factor  # noqa: F401
-from leanbake.evaluation.sampling import (CI_FLOOR, CI_TARGET, DEFAULT_MAX_POINTS, DEFAULT_MAX_ROUNDS,  # noqa: F401
+from leanbake.evaluation.metrics import group_sums, lobe_texel_estimates, moment_errors
+from leanbake.evaluation.precision_check import quantization_check
+from leanbake.evaluation.records import BYTES, chain_factor
+from leanbake.evaluation.sampling import (CI_FLOOR, CI_TARGET, DEFAULT_MAX_POINTS, DEFAULT_MAX_ROUNDS,
                                           DEFAULT_POINTS, MIN_DOF, TEXEL_GROWTH, TRUTH_TERMS, LevelState,
                                           decoded_texels)
-from leanbake.evaluation.techniques import (BY_NAME, TECHNIQUES, Roles, Surface, Technique, Texels,  # noqa: F401
+from leanbake.evaluation.techniques import (BY_NAME, TECHNIQUES, Roles, Surface, Technique, Texels,
                                             bake_clean, bake_lean, bake_mixture, bake_plain, bake_toksvig,
                                             bake_vmf, layered, lobe_clean, lobe_lean, lobe_plain, lobe_toksvig,
                                             lobe_vmf, technique_lobe, techniques_for)
-from leanbake.evaluation.timing import SHADE_REPEATS, median_iqr, shading_time  # noqa: F401
+from leanbake.evaluation.timing import SHADE_REPEATS, median_iqr, shading_time
 from leanbake.options import BakeOptions
+
+__all__ = [
+    # this module
+    "REPORT_FORMATS", "Evaluation", "evaluate_surface",
+    # re-exported from the modules of the split (their homes are named in the module doc)
+    "COARSE_FOOTPRINT", "Z95", "ci95", "coarse_levels", "combine", "level_figure", "summarize_figures", "t95",
+    "group_sums", "lobe_texel_estimates", "moment_errors", "quantization_check", "BYTES", "chain_factor",
+    "CI_FLOOR", "CI_TARGET", "DEFAULT_MAX_POINTS", "DEFAULT_MAX_ROUNDS", "DEFAULT_POINTS", "MIN_DOF",
+    "TEXEL_GROWTH", "TRUTH_TERMS", "LevelState", "decoded_texels", "BY_NAME", "TECHNIQUES", "Roles", "Surface",
+    "Technique", "Texels", "bake_clean", "bake_lean", "bake_mixture", "bake_plain", "bake_toksvig", "bake_vmf",
+    "layered", "lobe_clean", "lobe_lean", "lobe_plain", "lobe_toksvig", "lobe_vmf", "technique_lobe",
+    "techniques_for", "SHADE_REPEATS", "median_iqr", "shading_time", "BakeOptions",
+]
 
 #: The pixel formats a report evaluates unless told otherwise (registry keys).
 REPORT_FORMATS = ("exr-half", "exr-float", "dds-unorm16", "dds-float16")
