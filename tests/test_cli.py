@@ -334,3 +334,21 @@ def test_sigterm_during_bake_keeps_earlier_outputs(tmp_path, rng):
     assert "interrupted" in err and "Traceback" not in err
     assert files_of(out) == before
     assert not temp_files(out)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["report", "--mip-filter", "bogus", "x.png"], ["--mip-filter", "bogus", "leanbake report --help"]),
+    (["bake", "--no-such-flag", "x.png"], ["--no-such-flag"]),
+    (["bake"], ["INPUTS"]),
+    (["nosuch"], ["nosuch"]),
+    (["bake", "x.png", "-o", "out", "--edge", "sideways"], ["--edge", "sideways"]),
+])
+def test_usage_errors_are_one_line_with_exit_2(tmp_path, args, words):
+    """click's three-line usage errors (Usage / Try / Error) come out as one line, exit 2."""
+    p = subprocess.run([sys.executable, "-m", "leanbake", *args], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("leanbake: error: "), p.stderr
+    assert all(w in lines[0] for w in words), lines[0]
+    assert p.stdout == "" and not list(tmp_path.iterdir())

@@ -1,7 +1,7 @@
 """The ``leanbake`` command line: a thin click layer over the library.
 
 Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
-traceback); 2 usage error (click's own, or one line for a bad ``--name``);
+traceback); 2 usage error (one line: click's errors are reformatted by :class:`OneLineErrors`);
 75 the output directory is locked and the command must not wait (build
 ``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
 
@@ -12,6 +12,7 @@ and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import click
@@ -25,12 +26,39 @@ from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod, manifest
 from leanbake.cli.util import (bake_options, build_record_option, check_name_option, command_lock, emit_json, fail,
                                json_option, no_lock_option, quiet_option, resolve_options,
-                               user_errors)
+                               usage_fail, user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class OneLineErrors(click.Group):
+    """The command group, printing click's usage errors as one line (exit 2) instead of three."""
+
+    def main(self, *args, **kwargs):
+        """Run the command line; a :class:`click.UsageError` becomes ``leanbake: error: ...``.
+
+        Returns
+        -------
+        NoReturn
+            Exits with the command's status (2 for a usage error).
+        """
+        try:
+            kwargs.pop("standalone_mode", None)
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click.exceptions.NoArgsIsHelpError as e:  # bare ``leanbake``: the help, as click shows it
+            e.show()
+            sys.exit(e.exit_code)
+        except click.UsageError as e:
+            where = e.ctx.command_path if e.ctx is not None else "leanbake"
+            usage_fail(f"{e.format_message()} (see {where} --help)")
+        except click.ClickException as e:
+            fail(e.format_message(), code=e.exit_code)
+        except click.exceptions.Abort:
+            fail("aborted", code=130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+@click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="leanbake")
 def main():
     """Bake mipmapped 16-bit LEAN-mapping textures from height and normal maps."""
