@@ -98,11 +98,15 @@ def sawtooth(n=128):
     return b
 
 
-def exact_sawtooth_error(name, nr=160, nt=320):
-    patch = np.array([[B1, 0.0], [B2, 0.0]])
-    w = np.array([RUN / 16, 1 - RUN / 16])
+def exact_error(name, slopes, nr=160, nt=320):
+    """The exact lobe error of technique ``name`` at a texel whose footprint is all of ``slopes``
+    (..., 2), box-filtered: polar Gauss-Legendre over the ellipse disc, the footprint's distinct
+    slopes as point masses with their weights."""
+    flat = slopes.reshape(-1, 2)
+    patch, inverse = np.unique(flat, axis=0, return_inverse=True)
+    w = np.bincount(inverse.ravel(), minlength=len(patch)) / len(flat)
     B, A, _ = ellipse_frame(patch, w)
-    c, cov = technique_lobe(name, sawtooth(16).reshape(-1, 2))
+    c, cov = technique_lobe(name, flat)
     cov = cov + np.eye(2) / S
     # ellipse part: uniform over the disc |z| <= 3, polar Gauss-Legendre in r, uniform in angle
     g, gw = np.polynomial.legendre.leggauss(nr)
@@ -116,12 +120,15 @@ def exact_sawtooth_error(name, nr=160, nt=320):
     G = np.exp(log_truth(x, patch, w) - math.log(S))
     D = np.exp(log_gauss(x, c, cov) - math.log(S))
     num_e, den_e = np.sum(wgt * (D - G) ** 2), np.sum(wgt * G * G)
-    # mode part: point masses at the two slopes with their weights
+    # mode part: point masses at the footprint's slopes with their weights
     G2 = np.exp(log_truth(patch, patch, w) - math.log(S))
     D2 = np.exp(log_gauss(patch, c, cov) - math.log(S))
     num_m, den_m = np.sum(w * (D2 - G2) ** 2), np.sum(w * G2 * G2)
     return math.sqrt((2 / 3 * num_e + 1 / 3 * num_m) / (2 / 3 * den_e + 1 / 3 * den_m))
 
+
+def exact_sawtooth_error(name, nr=160, nt=320):
+    return exact_error(name, sawtooth(16), nr, nt)
 
 def test_sawtooth_quadrature_is_converged():
     for name in ("plain", "lean"):
@@ -209,3 +216,39 @@ def test_wave_field_figures_lie_within_their_ci95_of_a_10x_denser_reference():
     # the ordering the deterministic pattern got wrong: plain is far worse than Toksvig
     plain, toksvig, lean = (np.mean(ref[n]) for n in names)
     assert plain > 1.8 * toksvig and lean < 0.72 * toksvig
+
+
+# --------------------------------------------------------------------------
+# A single spike: the whole-map level, exactly
+# --------------------------------------------------------------------------
+
+def spike_slopes(n=256, scale=100.0):
+    """A flat n x n map with one texel ``scale`` texels tall: its four neighbours get slope
+    scale / 2, every other texel slope 0."""
+    h = np.zeros((n, n))
+    h[n // 2, n // 2] = 1.0
+    return leanref.ref_slopes(h, scale)
+
+
+def test_single_spike_collapses_the_whole_map_lobe():
+    b = spike_slopes()
+    flat = b.reshape(-1, 2)
+    assert np.count_nonzero(np.any(flat != 0, -1)) == 4 and np.abs(flat).max() == 50.0
+    lean, plain = exact_error("lean", b), exact_error("plain", b)
+    assert lean == pytest.approx(exact_error("lean", b, 320, 640), rel=1e-6)
+    # M.xx = M.yy = 2 * 50^2 / 256^2 = 0.076: LEAN's lobe is 77x wider than the flat texels' 1/s
+    assert lean > 0.99
+    # plain misses the four steep texels' grazing lobes, which 1/h.z^4 makes ~95x the flat peak
+    assert 0.5 < plain < 0.7
+
+
+@pytest.mark.xfail(strict=True, reason="base slopes are drawn by filter weight only: the whole-map "
+                   "texel's four steep texels (weight 6.1e-5 each) are almost never drawn, so the "
+                   "estimate and its ci95 see the flat texels only (plain 6e-5 against an exact 0.60)")
+def test_single_spike_whole_map_estimate_lies_within_its_ci95_of_the_exact_error():
+    b = spike_slopes()
+    ev = evaluate.evaluate_surface(evaluate.Surface("spike", b), [S], BakeOptions(), encodings=["exr-float"])
+    for name in ("plain", "lean"):
+        r = next(r for r in ev.results if r["technique"] == name)
+        exact = exact_error(name, b)
+        assert abs(r["lobe_levels"][-1] - exact) <= r["lobe_levels_ci95"][-1], (name, r["lobe_levels"][-1], exact)

@@ -11,7 +11,8 @@ Deterministic (fixed seeds of ``numpy.random.default_rng``); every map tiles.
   moment M: the map on which LEAN falls behind the isotropic methods.
 * ``gravel_caps.png`` (512 x 512): the same stones with a paraboloid profile
   h = top (1 - r^2/R^2), whose flanks are gentle; use height scale 4.
-* ``spike.png`` (256 x 256): flat, one texel at 1; use height scale 100.
+* ``spike.png`` (256 x 256) and ``spike128.png`` (128 x 128): flat, one texel at 1; use
+  height scale 100.
 
 Then, e.g. ``leanbake report OUTDIR/wave.png --height-scale 4 -s 1000``.
 """
@@ -71,7 +72,8 @@ def spike(n: int = 256) -> np.ndarray:
     return h
 
 
-MAPS = {"wave": wave, "gravel": gravel, "gravel_caps": lambda: gravel(profile="caps"), "spike": spike}
+MAPS = {"wave": wave, "gravel": gravel, "gravel_caps": lambda: gravel(profile="caps"), "spike": spike,
+        "spike128": lambda: spike(128)}
 
 
 def main(outdir: str) -> None:
