@@ -94,7 +94,7 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
 @click.option("--max-points", type=int, default=1536, show_default=True,
               help="Cap on half-vectors per texel while converging.")
 @click.option("--ci-target", type=float, default=0.03, show_default=True,
-              help="Grow the sample until every coarse figure's 95%% confidence half-width is at most "
+              help="Grow the sample until every coarse figure's 95% confidence half-width is at most "
                    "this fraction of its value (or a cap is hit: a warning names the figure).")
 @click.option("--max-rounds", type=int, default=6, show_default=True,
               help="Cap on growth rounds (each doubles texels or half-vectors of the levels behind "
