@@ -174,3 +174,29 @@ def test_preview_overlays_the_map(baked, tmp_path):
     assert json.loads(p.stdout)["flagged_pixels"] > 0
     bad = run_cli("preview", baked["src"], "-o", tmp_path / "q.png", "--precision-map", baked["src"], "-q")
     assert bad.returncode == 1 and bad.stderr.count("\n") == 1
+
+
+def test_level0_check_puts_the_lobe_error_on_flagged_texels_with_honest_ci95():
+    """The report's level-0 check: texels the criterion flags carry the larger lobe error, beyond
+    both ci95; and the ci95 is honest: over 8 independent runs, the spread of each figure agrees
+    with its reported ci95 / 1.96 (sd ratio inside the chi-square(7) 99.8% range, 0.42 .. 1.86)."""
+    from leanbake.evaluation import evaluate
+    from leanbake.options import BakeOptions
+    b = leanref.ref_slopes(np.random.default_rng(3).random((64, 64)), 4.0)
+    surface = evaluate.Surface("noise", b)
+    runs = [evaluate.quantization_check(surface, BakeOptions(), "half", groups=4, seed=k) for k in range(8)]
+    checked = 0
+    for i, c in enumerate(runs[0]["checks"]):
+        for key in ("lobe_rms_flagged", "lobe_rms_unflagged"):
+            if c[key] is None:
+                continue
+            values = np.array([r["checks"][i][key] for r in runs])
+            sigma = np.mean([r["checks"][i][key + "_ci95"] for r in runs]) / 1.96
+            assert 0 < sigma < 0.02 * c[key]
+            assert 0.42 < values.std(ddof=1) / sigma < 1.86, (c["what"], key, values.std(ddof=1), sigma)
+            checked += 1
+        if c["what"] != "texel min":   # nothing is flagged at the minimum, by construction
+            assert c["flagged_fraction"] > 0
+            assert (c["lobe_rms_flagged"] - c["lobe_rms_flagged_ci95"]
+                    > 2 * (c["lobe_rms_unflagged"] + c["lobe_rms_unflagged_ci95"]))
+    assert checked == 5

@@ -8,7 +8,7 @@ import numpy as np
 
 from leanbake.core import pipeline, precision
 from leanbake.core.encoding import ENCODINGS, encode_levels
-from leanbake.evaluation import groundtruth, shading
+from leanbake.evaluation import confidence, groundtruth, shading
 from leanbake.evaluation.metrics import group_sums, lobe_texel_estimates
 from leanbake.evaluation.techniques import Surface, lobe_lean
 from leanbake.options import BakeOptions
@@ -48,9 +48,12 @@ def quantization_check(surface: Surface, options: BakeOptions, encoding: str = "
     -------
     dict
         ``texel_safe_shininess`` and ``global`` figures, and per s: the
-        fraction of texels flagged, the RMS and largest lobe error of the
-        flagged and of the unflagged texels, and the fraction of the total
-        squared error that sits on flagged texels.
+        fraction of texels flagged, the RMS lobe error of the flagged and of
+        the unflagged texels with its 95% confidence half-width (``*_ci95``:
+        the sampling of texels and of half-vectors, as in
+        :func:`leanbake.evaluation.confidence.level_figure`), their largest
+        lobe error, and the fraction of the total squared error that sits on
+        flagged texels.
     """
     opt = options.replace(bake_roughness=None)
     roles = pipeline.lean_roles(surface.b, opt)
@@ -81,13 +84,22 @@ def quantization_check(surface: Surface, options: BakeOptions, encoding: str = "
         log_g = shading.log_ndf(h, b[:, None, None], np.zeros(3), s)
         log_d = shading.log_ndf(h, center[:, None, None], sigma[:, None, None], s)
         num, den = group_sums(log_d, log_g, s)
-        est, _ = lobe_texel_estimates(num, den)
+        est, var = lobe_texel_estimates(num, den)
         e = np.sqrt(np.maximum(est, 0.0))
         flagged = smax0[pick] < s
-        rms = lambda v: float(np.sqrt(np.mean(v ** 2))) if v.size else None
+        everywhere = smax0 < s
+        rms = {}
+        for key, sel, population in (("flagged", flagged, int(everywhere.sum())),
+                                     ("unflagged", ~flagged, int((~everywhere).sum()))):
+            if sel.any():
+                fig = confidence.level_figure(est[sel], var[sel], population, groups)
+                rms[key] = (fig["value"], confidence.ci95(fig))
+            else:
+                rms[key] = (None, None)
         out["checks"].append({
-            "what": what, "shininess": float(s), "flagged_fraction": float(np.mean(smax0 < s)),
-            "lobe_rms_flagged": rms(e[flagged]), "lobe_rms_unflagged": rms(e[~flagged]),
+            "what": what, "shininess": float(s), "flagged_fraction": float(np.mean(everywhere)),
+            "lobe_rms_flagged": rms["flagged"][0], "lobe_rms_flagged_ci95": rms["flagged"][1],
+            "lobe_rms_unflagged": rms["unflagged"][0], "lobe_rms_unflagged_ci95": rms["unflagged"][1],
             "lobe_max_flagged": float(e[flagged].max()) if flagged.any() else None,
             "lobe_max_unflagged": float(e[~flagged].max()) if (~flagged).any() else None,
             "error_share_flagged": float(np.sum(e[flagged] ** 2) / max(np.sum(e ** 2), 1e-300)),

@@ -201,6 +201,11 @@ def _f(x, digits=3) -> str:
     return f"{x:.{digits}f}"
 
 
+def _pm_or_dash(value, ci) -> str:
+    """:func:`pm`, or ``-`` where there is no value (no texel in the group)."""
+    return "-" if value is None else pm(value, ci)
+
+
 def pm(value, ci) -> str:
     """``value ± ci``, both rounded to the ci's first significant digit (two when it is a 1):
     0.62 ± 0.01, 2.07 ± 0.06, 0.946 ± 0.0012.
@@ -350,7 +355,8 @@ def markdown(doc: dict) -> str:
             for c in pc["checks"]:
                 lines.append(f"| {pc['encoding']} | {_f(pc['global'])} | {_f(t['min'])} | {_f(t['p001'])} "
                              f"| {c['what']} | {_f(c['shininess'])} | {100 * c['flagged_fraction']:.3g}% "
-                             f"| {_f(c['lobe_rms_flagged'])} | {_f(c['lobe_rms_unflagged'])} "
+                             f"| {_pm_or_dash(c['lobe_rms_flagged'], c['lobe_rms_flagged_ci95'])} "
+                             f"| {_pm_or_dash(c['lobe_rms_unflagged'], c['lobe_rms_unflagged_ci95'])} "
                              f"| {_f(c['lobe_max_flagged'])} | {_f(c['lobe_max_unflagged'])} "
                              f"| {100 * c['error_share_flagged']:.3g}% |")
     for w in doc.get("warnings", []):
