@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import OpenImageIO as oiio
@@ -61,3 +62,29 @@ def test_preview_rejects_non_png(tmp_path):
     src = _waves(tmp_path / "w.png")
     p = run_cli("preview", src, "-o", tmp_path / "x.jpg", "-q")
     assert p.returncode == 1 and p.stderr.count("\n") == 1 and "PNG" in p.stderr
+
+
+def test_panel_errors_remove_the_truths_own_noise_and_cover_the_exact_error():
+    """A synthetic truth T (known) estimated from noisy sub-samples: the naive relative RMS error
+    of a panel X is inflated by the noise; panel_errors' corrected figure lies within its ci95 of
+    the exact sqrt(mean((X - T)^2) / mean(T^2)), and its ci95 shrinks with more sub-samples."""
+    from leanbake.evaluation import preview as pv
+    rng = np.random.default_rng(11)
+    H, W = 60, 80
+    T = 1.0 + np.sin(np.linspace(0, 6, W))[None, :] * np.ones((H, 1))
+    X = T + 0.3 * np.cos(np.linspace(0, 9, H))[:, None]
+    exact = math.sqrt(np.mean((X - T) ** 2) / np.mean(T ** 2))
+    cis = []
+    for count in (16, 256):
+        samples = T + rng.normal(0.0, 3.0, (count, H, W))      # sub-sample noise sd 3 >> the signal
+        sums = np.zeros((pv.TRUTH_SUBSETS, H, W))
+        for k in range(count):
+            sums[k % pv.TRUTH_SUBSETS] += samples[k]
+        truth, var = pv.truth_from_subsets(sums, count)
+        np.testing.assert_allclose(np.mean(var), 9.0 / count, rtol=0.05)
+        naive = math.sqrt(np.mean((X - truth) ** 2) / np.mean(truth ** 2))
+        fig = pv.panel_errors({"x": X, "truth": truth, "truth_var": var}, ["x"])["x"]
+        assert abs(fig["value"] - exact) <= fig["ci95"], (count, fig, exact)
+        assert naive - exact > 3 * fig["ci95"] or count == 256
+        cis.append(fig["ci95"])
+    assert cis[1] < 0.5 * cis[0]

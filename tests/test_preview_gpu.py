@@ -39,7 +39,7 @@ def _render_gpu(*args):
 
 def test_gpu_panels_match_the_numpy_preview():
     surface = evaluate.Surface("waves", maths.slopes_from_height(_waves() * 6 - 3))
-    args = (surface, 1000.0, BakeOptions(), 96, 64, 3)
+    args = (surface, 1000.0, BakeOptions(), 96, 64, 4)
     cpu, gpu_images = preview.render(*args), _render_gpu(*args)
     np.testing.assert_array_equal(cpu["ground"], gpu_images["ground"])
     for key, _ in preview.PANELS:

@@ -199,7 +199,10 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
                                  supersample=supersample, gpu=gpu, precision_map=precision_map)
     progress.finish()
-    errs = ", ".join(f"{k} {v:.3f}" for k, v in result["rmse_vs_truth"].items())
+    for line in result["warnings"]:  # shown even with --quiet
+        click.echo(f"leanbake: warning: {line}", err=True)
+    ci = result["rmse_vs_truth_ci95"]
+    errs = ", ".join(f"{k} {v:.3g} ± {ci[k]:.2g}" for k, v in result["rmse_vs_truth"].items())
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")
     if as_json:
         emit_json({"ok": True, **result})

@@ -17,7 +17,7 @@ are sampled trilinearly (bilinear in the two nearest levels, then a lerp),
 with wrap.  Techniques (from :mod:`leanbake.evaluation.techniques`, textures quantized as
 EXR half): plain normal map, Toksvig and LEAN, each shaded with
 :func:`leanbake.evaluation.shading.specular` times ``l.z``.  The ground truth
-supersamples each pixel on an n x n grid: at each sub-sample the base-level
+supersamples each pixel on a jittered n x n grid (:func:`subsample_offsets`): at each sub-sample the base-level
 slope (bilinear in level 0) with its own Beckmann lobe of variance 1/s.
 
 The plane itself is drawn in a faint grey (display value :data:`GROUND_GREY`)
@@ -211,6 +211,105 @@ def radiance(l, v, center, sigma, s) -> np.ndarray:
     return shading.specular(l, v, center, sigma, s) * np.maximum(l[..., 2], 0.0)
 
 
+CI_TARGET = 0.1  # preview figures whose ci95 exceeds this fraction of their value are warned about
+TRUTH_SUBSETS = 4  # the truth's sub-samples are dealt round-robin into this many subsets
+
+
+def truth_from_subsets(sums: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ground truth and the variance of its estimate, per pixel, from subset sums.
+
+    Parameters
+    ----------
+    sums : ndarray
+        (K, H, W) sums of the sub-samples' radiance dealt round-robin into K subsets.
+    count : int
+        Sub-samples in all (the subsets hold ``count // K`` or one more each).
+
+    Returns
+    -------
+    truth, variance : ndarray
+        (H, W) each: the mean over every sub-sample, and the variance of that mean estimated
+        from the spread of the subset means (zero when there are fewer than two subsets).
+    """
+    K = sums.shape[0]
+    sizes = np.array([len(range(k, count, K)) for k in range(K)], float)
+    truth = sums.sum(0) / count
+    used = sizes > 0
+    if used.sum() < 2:
+        return truth, np.zeros_like(truth)
+    means = sums[used] / sizes[used][:, None, None]
+    # weighted spread of the subset means; the mean of count samples has variance sigma^2 / count
+    w = sizes[used][:, None, None]
+    sigma2 = np.sum(w * (means - truth) ** 2, 0) / (used.sum() - 1)
+    return truth, sigma2 / count
+
+
+def panel_errors(images: dict, keys) -> dict[str, dict]:
+    """Each panel's relative RMS error against the truth, corrected for the truth's own noise, with ci95.
+
+    The truth is a Monte Carlo estimate T' = T + e with E[e] = 0 and per-pixel variance v
+    (``truth_var``), so mean((X - T')^2) over-states mean((X - T)^2) by mean(v), and mean(T'^2)
+    over-states mean(T^2) by the same.  Both are subtracted.  The ci95 is the delta method on
+    the ratio, with Var(mean((X - T')^2)) ~ 4 mean((X - T)^2 v) / P^2 over P pixels (the
+    truth's noise is independent from pixel to pixel).
+
+    Parameters
+    ----------
+    images : dict
+        :func:`render`'s panels, with ``truth`` and ``truth_var``.
+    keys : iterable of str
+        The panels to compare.
+
+    Returns
+    -------
+    dict
+        key -> ``{"value", "ci95"}``, dimensionless.
+    """
+    truth, var = images["truth"], images["truth_var"]
+    P = truth.size
+    norm2 = max(float(np.mean(truth ** 2) - np.mean(var)), 1e-300)
+    out = {}
+    for k in keys:
+        d2 = (images[k] - truth) ** 2
+        e2 = max(float(np.mean(d2 - var)), 0.0)
+        v_e2 = 4.0 * float(np.sum(np.maximum(d2 - var, 0.0) * var)) / P ** 2 + 2.0 * float(np.sum(var ** 2)) / P ** 2
+        v_n2 = 4.0 * float(np.sum(truth ** 2 * var)) / P ** 2
+        rel2 = e2 / norm2
+        # delta method for sqrt(e2 / n2)
+        value = math.sqrt(rel2)
+        if value > 0:
+            sd = 0.5 / value * math.sqrt(v_e2 / norm2 ** 2 + rel2 ** 2 * v_n2 / norm2 ** 2)
+        else:
+            sd = math.sqrt(math.sqrt(v_e2) / norm2)
+        out[k] = {"value": value, "ci95": 1.96 * sd}
+    return out
+
+
+def subsample_offsets(n: int, seed: int = 0) -> list[tuple[float, float]]:
+    """The ground truth's n x n sub-pixel offsets: one seeded random point in each cell of an n x n grid.
+
+    A jittered (stratified) pattern rather than the cell centres: a regular lattice of samples
+    resonates with periodic maps in minified pixels (where a pixel covers many texels), and its
+    error then moves up and down with n instead of converging.  The same offsets serve every pixel
+    and both renderers (numpy and GPU).
+
+    Parameters
+    ----------
+    n : int
+        Sub-samples per pixel along each axis (values below 1 count as 1).
+    seed : int
+        Random seed.
+
+    Returns
+    -------
+    list of (float, float)
+        n^2 offsets (x, y) in [0, 1), in pixels.
+    """
+    n = max(1, int(n))
+    u = np.random.default_rng([seed, n]).random((n, n, 2))
+    return [((a + u[a, b, 0]) / n, (b + u[a, b, 1]) / n) for a in range(n) for b in range(n)]
+
+
 def render(surface: techniques.Surface, s: float, options, width: int = 320, height: int = 200,
            supersample: int = 8) -> dict[str, np.ndarray]:
     """Linear radiance images (height, width) per panel key of :data:`PANELS`.
@@ -252,16 +351,15 @@ def render(surface: techniques.Surface, s: float, options, width: int = 320, hei
         img = np.zeros((height, width))
         img[ground] = radiance(l, v, center, sigma, s)
         out[key] = img
-    acc = np.zeros((height, width))
-    n = max(1, supersample)
-    for a in range(n):
-        for b in range(n):
-            r = camera_rays(width, height, ((a + 0.5) / n, (b + 0.5) / n))
-            c2, r2 = plane_hit(r)
-            g = np.isfinite(c2)
-            slope = bilinear(surface.b, c2[g], r2[g], surface.size)
-            acc[g] += radiance(l, -r[g], slope, np.zeros(3), s)
-    out["truth"] = acc / (n * n)
+    offsets = subsample_offsets(supersample)
+    sums = np.zeros((TRUTH_SUBSETS, height, width))
+    for k, jitter in enumerate(offsets):
+        r = camera_rays(width, height, jitter)
+        c2, r2 = plane_hit(r)
+        g = np.isfinite(c2)
+        slope = bilinear(surface.b, c2[g], r2[g], surface.size)
+        sums[k % TRUTH_SUBSETS][g] += radiance(l, -r[g], slope, np.zeros(3), s)
+    out["truth"], out["truth_var"] = truth_from_subsets(sums, len(offsets))
     out["ground"] = ground
     return out
 
@@ -454,9 +552,13 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
     if smax is not None:
         images["flagged"] = flagged_pixels(smax, s, width, height)
     write_png(path, compose(images))
-    truth = images["truth"]
-    norm = float(np.sqrt(np.mean(truth ** 2))) or 1.0
-    errs = {k: float(np.sqrt(np.mean((images[k] - truth) ** 2)) / norm) for k, _ in PANELS[:3]}
+    figures = panel_errors(images, [k for k, _ in PANELS[:3]])
+    errs = {k: f["value"] for k, f in figures.items()}
+    loose = [k for k, f in figures.items() if not f["ci95"] <= CI_TARGET * max(f["value"], 1e-12)]
+    warnings = [f"the ground truth is not converged at --supersample {supersample}: "
+                + ", ".join(f"{k} {figures[k]['value']:.3g} ± {figures[k]['ci95']:.2g}" for k in loose)
+                + f" (ci95 above {CI_TARGET:.0%}); raise --supersample"] if loose else []
     return {"path": str(path), "shininess": s, "panel_width": width, "panel_height": height,
             "renderer": "gpu" if gpu else "numpy", "rmse_vs_truth": errs,
+            "rmse_vs_truth_ci95": {k: f["ci95"] for k, f in figures.items()}, "warnings": warnings,
             **({"flagged_pixels": int(images["flagged"].sum())} if "flagged" in images else {})}

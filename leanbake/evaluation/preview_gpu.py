@@ -272,12 +272,11 @@ def render(surface: techniques.Surface, s: float, options, width: int = 320, hei
     images = {}
     for key in ("plain", "toksvig", "lean"):
         images[key], images["ground"] = draw(key)
-    n = max(1, supersample)
-    acc = np.zeros((height, width))
-    for a in range(n):
-        for c in range(n):
-            acc += draw("truth", ((a + 0.5) / n, (c + 0.5) / n))[0]
-    images["truth"] = acc / (n * n)
+    offsets = preview.subsample_offsets(supersample)
+    sums = np.zeros((preview.TRUTH_SUBSETS, height, width))
+    for k, jitter in enumerate(offsets):
+        sums[k % preview.TRUTH_SUBSETS] += draw("truth", jitter)[0]
+    images["truth"], images["truth_var"] = preview.truth_from_subsets(sums, len(offsets))
     GL.glDeleteTextures(len(textures), list(textures.values()))
     for r in (vao, fbo, target, prog):
         r.release()
