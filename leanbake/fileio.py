@@ -212,25 +212,74 @@ def ensure_dir(path) -> Path:
 #: Signals held back while files are created and recorded, or renamed into place.
 HELD_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
 
+#: Nesting depth of :func:`signals_held` in the main thread (only the outermost block acts).
+_held_depth = 0
+
+
+def _deliver(signum: int) -> None:
+    """Send ``signum`` to this process again, now that its handler is back (after a held block)."""
+    signal.raise_signal(signum)
+
 
 @contextlib.contextmanager
 def signals_held():
     """Hold SIGINT and SIGTERM back (in the main thread; a no-op elsewhere) until the block ends.
 
     An interrupt that arrives meanwhile takes effect right after the block.
+    Two things hold it back, because blocking alone is not enough:
+
+    * the signals are blocked in the main thread (``pthread_sigmask``), and
+    * their Python handlers are replaced, for the block, by one that only
+      records the signal.  Python runs handlers in the main thread whichever
+      thread the kernel delivered the signal to, so a SIGTERM sent to the
+      process while the main thread blocks it is still *handled* there, at
+      the next bytecode, when another thread (an OpenImageIO or OpenEXR
+      worker, a thread pool) took the delivery.  Without the swap that
+      handler could raise between ``mkstemp`` creating a file and the file
+      being recorded for cleanup.
+
+    When the outermost block ends the handlers are restored, the signals
+    unblocked, and every recorded signal is raised again, once.
 
     Yields
     ------
     None
     """
+    global _held_depth
     main = threading.current_thread() is threading.main_thread()
-    if main:
-        signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    if not main or _held_depth:  # another thread (Python never runs handlers there), or nested
+        if main:
+            _held_depth += 1
+        try:
+            yield
+        finally:
+            if main:
+                _held_depth -= 1
+        return
+    caught: list[int] = []
+
+    def record(signum, frame):
+        caught.append(signum)
+
+    previous = {}
+    blocked = False
+    _held_depth = 1
     try:
+        for sig in sorted(HELD_SIGNALS):  # a handler that runs from here on only records
+            handler = signal.getsignal(sig)
+            if handler is not None:  # None: installed outside Python; leave it alone
+                previous[sig] = signal.signal(sig, record)
+        signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+        blocked = True
         yield
     finally:
-        if main:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if blocked:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # pending ones reach the real handlers
+        _held_depth = 0
+        for sig in dict.fromkeys(caught):
+            _deliver(sig)
 
 
 def write_probe(path, size: int = 1 << 20) -> str | None:

@@ -352,3 +352,51 @@ def test_usage_errors_are_one_line_with_exit_2(tmp_path, args, words):
     assert len(lines) == 1 and lines[0].startswith("leanbake: error: "), p.stderr
     assert all(w in lines[0] for w in words), lines[0]
     assert p.stdout == "" and not list(tmp_path.iterdir())
+
+
+#: Runs the real CLI, and sends SIGTERM into the window between ``mkstemp`` creating the third
+#: staged file and the file being recorded for cleanup.  The signal goes (``pthread_kill``) to a
+#: helper thread that does not block it, as the kernel may pick an OpenImageIO worker thread for a
+#: process-directed SIGTERM; the script waits (wakeup fd) until the C handler has run, then calls
+#: a Python function, where Python runs the command's handler in the main thread.
+SIGTERM_IN_STAGE = """
+import os, select, signal, sys, tempfile, threading
+helper_ready, stop = threading.Event(), threading.Event()
+helper = threading.Thread(target=lambda: (helper_ready.set(), stop.wait()), daemon=True)
+helper.start()
+helper_ready.wait()
+r, w = os.pipe()
+os.set_blocking(w, False)
+signal.set_wakeup_fd(w)
+real_mkstemp, calls = tempfile.mkstemp, []
+def mkstemp(*args, **kwargs):
+    made = real_mkstemp(*args, **kwargs)
+    calls.append(made[1])
+    if len(calls) == 3:
+        signal.pthread_kill(helper.ident, signal.SIGTERM)
+        if not select.select([r], [], [], 30)[0]:
+            sys.exit("the SIGTERM never reached its handler")
+        (lambda: None)()  # a Python call: where a pending handler runs
+        print("SIGNAL-HANDLED-IN-WINDOW", file=sys.stderr, flush=True)
+    return made
+tempfile.mkstemp = mkstemp
+from leanbake.cli import main
+main(sys.argv[1:], prog_name="leanbake")
+"""
+
+
+def test_sigterm_between_creating_and_recording_a_temp_file(tmp_path, rng):
+    """SIGTERM handled in the main thread right after mkstemp created a staged file, before
+    the file is recorded for cleanup: exit 130, earlier outputs unchanged, no temporary file."""
+    out = tmp_path / "out"
+    small = height_png(tmp_path / "small.png", rng.random((16, 16)))
+    run_cli("bake", small, "-o", out, "--name", "tex", "-q", check=True)
+    before = files_of(out)
+    other = height_png(tmp_path / "other.png", rng.random((64, 48)))
+    p = subprocess.run([sys.executable, "-c", SIGTERM_IN_STAGE, "bake", str(other), "-o", str(out),
+                        "--name", "tex", "-q"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert not temp_files(out)
+    assert files_of(out) == before
+    assert "interrupted" in p.stderr and "Traceback" not in p.stderr
+    assert "SIGNAL-HANDLED-IN-WINDOW" in p.stderr  # held back until the file was recorded
