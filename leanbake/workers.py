@@ -18,6 +18,16 @@ call per worker at a time, and knows which call each worker runs.  So:
   dies (``prctl(PR_SET_PDEATHSIG)``) and checks the parent is still the one
   that started it, so a SIGKILLed build never leaves workers holding its
   output pipes open.
+
+**Thread budget.**  One bake uses threads of its own (the banded pipeline's
+sink threads, OpenImageIO's and OpenEXR's pools).  N parallel jobs on C cores
+must not each behave as if they had the machine, so every process has a
+thread budget (:func:`thread_budget`): ``LEANBAKE_THREADS`` when set, else
+the cores this process may run on.  A :class:`WorkerPool` of ``size`` workers
+gives each ``max(1, cores // size)`` (:func:`share_of_cores`), set in the
+worker before its first job by :func:`set_thread_budget`, which also sets
+OpenImageIO's ``threads`` and ``exr_threads`` attributes.  With a budget of 1,
+:func:`thread_pool` runs its calls inline: the job is one thread.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ import ctypes.util
 import os
 import signal
 import sys
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.connection import wait as wait_ready
 
@@ -37,6 +48,97 @@ from leanbake.fileio import HELD_SIGNALS, signals_held
 #: Seconds stopped workers get to remove their temporary files before they are killed.
 STOP_SECONDS = 10.0
 PR_SET_PDEATHSIG = 1
+#: Environment variable holding a process's thread budget (inherited by the processes it starts).
+THREADS_ENV = "LEANBAKE_THREADS"
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1.
+
+    Returns
+    -------
+    int
+        Cores.
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_budget() -> int:
+    """Threads one job of this process may keep busy: ``LEANBAKE_THREADS``, else :func:`usable_cores`.
+
+    Returns
+    -------
+    int
+        At least 1 (an unreadable or non-positive ``LEANBAKE_THREADS`` counts as unset).
+    """
+    try:
+        n = int(os.environ.get(THREADS_ENV, ""))
+    except ValueError:
+        n = 0
+    return n if n >= 1 else usable_cores()
+
+
+def share_of_cores(jobs: int) -> int:
+    """The thread budget of each of ``jobs`` processes sharing this process's budget.
+
+    Parameters
+    ----------
+    jobs : int
+        Parallel jobs (>= 1).
+
+    Returns
+    -------
+    int
+        ``max(1, thread_budget() // jobs)``.
+    """
+    return max(1, thread_budget() // max(1, jobs))
+
+
+def set_thread_budget(threads: int) -> None:
+    """Make ``threads`` this process's budget: ``LEANBAKE_THREADS`` and OpenImageIO's thread pools.
+
+    Parameters
+    ----------
+    threads : int
+        Threads (>= 1).
+
+    Returns
+    -------
+    None
+    """
+    threads = max(1, int(threads))
+    os.environ[THREADS_ENV] = str(threads)
+    import OpenImageIO as oiio  # here, so that importing this module stays cheap
+    oiio.attribute("threads", threads)
+    oiio.attribute("exr_threads", threads)
+
+
+class _Inline(Executor):
+    """An executor that runs each call at once, in the caller's thread (a budget of one thread)."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except Exception as e:  # noqa: BLE001 - delivered by result(), as a thread pool would
+            fut.set_exception(e)
+        return fut
+
+
+def thread_pool() -> Executor:
+    """An executor for a job's parallel parts, sized by :func:`thread_budget`.
+
+    Returns
+    -------
+    concurrent.futures.Executor
+        A ThreadPoolExecutor of ``thread_budget()`` threads, or one that runs
+        every call inline when the budget is 1.  Use as a context manager.
+    """
+    n = thread_budget()
+    return ThreadPoolExecutor(max_workers=n) if n > 1 else _Inline()
 
 
 class WorkerDied(LeanbakeError):
@@ -77,8 +179,9 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
         return False
 
 
-def _worker_main(conn, parent_pid: int) -> None:
+def _worker_main(conn, parent_pid: int, threads: int) -> None:
     """A worker's loop: receive (fn, args), send ("ok", result) or ("error", exception)."""
+    set_thread_budget(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
     set_parent_death_signal(signal.SIGTERM)
@@ -127,9 +230,9 @@ def _death(exitcode: int | None) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, parent_pid: int) -> None:
+    def __init__(self, ctx, parent_pid: int, threads: int) -> None:
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, parent_pid), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, parent_pid, threads), daemon=True)
         self.proc.start()
         child.close()
         self.job: str | None = None
@@ -146,10 +249,13 @@ class WorkerPool:
     ----------
     size : int
         Worker processes (spawned on entry).
+    threads : int, optional
+        Each worker's thread budget (default: :func:`share_of_cores` of ``size``).
     """
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, threads: int | None = None) -> None:
         self.size = size
+        self.threads = threads or share_of_cores(size)
         self.workers: list[_Worker] = []
 
     def __enter__(self) -> "WorkerPool":
@@ -157,7 +263,7 @@ class WorkerPool:
         with signals_held():  # workers start with them blocked, until their handlers are in place
             try:
                 for _ in range(self.size):
-                    self.workers.append(_Worker(ctx, os.getpid()))
+                    self.workers.append(_Worker(ctx, os.getpid(), self.threads))
             except BaseException:
                 self._stop()
                 raise

@@ -205,15 +205,15 @@ def test_workers_without_memory_resource_are_refused(tmp_path):
         "with: dask worker ADDRESS --resources MEMORY=BYTES"]
 
 
-@pytest.mark.parametrize("spec, message", [
-    ("local:0", "expected local:N with N >= 1"),
-    ("udp://x", "expected tcp://HOST:PORT"),
-    ("tcp://127.0.0.1:9", "cannot reach the Dask scheduler"),
+@pytest.mark.parametrize("spec, message, code", [
+    ("local:0", "expected local:N with N >= 1", 1),
+    ("udp://x", "expected tcp://HOST:PORT", 1),
+    ("tcp://127.0.0.1:9", "cannot reach the Dask scheduler", 69),
 ])
-def test_bad_or_unreachable_scheduler_is_one_line(tmp_path, spec, message):
+def test_bad_or_unreachable_scheduler_is_one_line(tmp_path, spec, message, code):
     s = mixed_scene(tmp_path, 16)
     p = leanbake("build", s, "-o", tmp_path / "out", "--scheduler", spec)
-    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert p.returncode == code and "Traceback" not in p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0]
 
@@ -260,22 +260,112 @@ def test_jobs_and_scheduler_exclude_each_other(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+DASK_CLI = os.path.join(os.path.dirname(sys.executable), "dask")
+
+
+def start_scheduler(tmp_path, procs: list) -> tuple[str, "os.PathLike"]:
+    """A `dask scheduler` process on loopback (appended to ``procs``); its address and scheduler file."""
+    info = tmp_path / "scheduler.json"
+    procs.append(subprocess.Popen([DASK_CLI, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                   "--scheduler-file", info], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    deadline = time.monotonic() + TIMEOUT
+    while not info.exists() and time.monotonic() < deadline:
+        assert procs[-1].poll() is None, "the dask scheduler did not start"
+        time.sleep(0.05)
+    while True:  # the file may be seen before it is complete
+        try:
+            return json.loads(info.read_text())["address"], info
+        except (ValueError, KeyError):
+            assert time.monotonic() < deadline, "the dask scheduler wrote no address"
+            time.sleep(0.05)
+
+
+def start_worker(info, procs: list, nanny: bool = True) -> subprocess.Popen:
+    """A `dask worker` process of one thread offering MEMORY=2e9 (appended to ``procs``)."""
+    procs.append(subprocess.Popen([DASK_CLI, "worker", "--scheduler-file", info, "--nthreads", "1",
+                                   "--resources", "MEMORY=2e9", "--no-dashboard",
+                                   *([] if nanny else ["--no-nanny"])],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    return procs[-1]
+
+
+def stop_all(procs: list) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=TIMEOUT)
+
+
+def test_all_workers_killed_mid_build_ends_in_one_line(tmp_path):
+    """Every worker SIGKILLed while a job writes: the build ends after --worker-timeout, one line,
+    exit 69 (cluster unavailable), no staged file left; a later build completes the outputs."""
+    s = many_maps_scene(tmp_path, 6, 256)
+    local, out = tmp_path / "local", tmp_path / "out"
+    procs: list = []
+    try:
+        address, info = start_scheduler(tmp_path, procs)
+        workers = [start_worker(info, procs, nanny=False) for _ in range(2)]
+        build = subprocess.Popen([sys.executable, "-m", "leanbake", "build", s, "-o", out, "--scheduler", address,
+                                  "--worker-timeout", "3"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST)
+        procs.append(build)
+        deadline = time.monotonic() + TIMEOUT
+        while not open_staged({w.pid for w in workers}, out) and build.poll() is None:
+            assert time.monotonic() < deadline, "no job was caught mid-write"
+            time.sleep(0.002)
+        for w in workers:
+            w.kill()
+        started = time.monotonic()
+        _stdout, stderr = build.communicate(timeout=TIMEOUT)
+        waited = time.monotonic() - started
+        # the same scheduler, a new worker: the build resumes where the dead ones stopped
+        start_worker(info, procs)
+        again = leanbake("build", s, "-o", out, "--scheduler", address, "--json")
+    finally:
+        stop_all(procs)
+    assert build.returncode == 69, stderr
+    lines = [line for line in stderr.splitlines() if not line.startswith("leanbake ")]  # progress lines
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    assert re.fullmatch(r"leanbake: error: tcp://127\.0\.0\.1:\d+: no worker for 3s \(all gone\) with "
+                        r"\d+ of 12 jobs left; nothing partial was kept \(--worker-timeout\)", lines[0]), lines[0]
+    assert waited >= 3  # it did wait for a worker to come back (the bound is the hard timeout above)
+    assert staged_files(out) == []
+    assert again.returncode == 0, again.stderr
+    run_cli("build", s, "-o", local, "-j", 1, "-q", check=True)
+    assert outputs(out) == outputs(local)
+
+
+def test_scheduler_without_workers_ends_in_one_line(tmp_path):
+    """A scheduler no worker ever joins: exit 69 after --worker-timeout, one line, nothing written."""
+    s = many_maps_scene(tmp_path, 2, 64)
+    out = tmp_path / "out"
+    procs: list = []
+    try:
+        address, _info = start_scheduler(tmp_path, procs)
+        p = leanbake("build", s, "-o", out, "--scheduler", address, "--worker-timeout", "2")
+    finally:
+        stop_all(procs)
+    assert p.returncode == 69, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        f"leanbake: error: {address}: no worker joined within 2s (--worker-timeout)"]
+    assert not out.exists()  # the build created OUTDIR and removed it again: nothing was written
+
+
+def test_worker_timeout_needs_a_scheduler(tmp_path):
+    s = mixed_scene(tmp_path, 16)
+    p = leanbake("build", s, "-o", tmp_path / "out", "--worker-timeout", "5")
+    assert p.returncode == 2 and "--worker-timeout needs --scheduler" in p.stderr
+
+
 def test_scheduler_killed_mid_build_is_one_line(tmp_path):
     """A `dask scheduler` and `dask worker` started here; SIGKILL the scheduler while a job runs."""
-    dask_cli = os.path.join(os.path.dirname(sys.executable), "dask")
-    info = tmp_path / "scheduler.json"
     s = many_maps_scene(tmp_path, 4, 256)
     out = tmp_path / "out"
-    procs = [subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", info], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs: list = []
     try:
         deadline = time.monotonic() + TIMEOUT
-        while not info.exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        address = json.loads(info.read_text())["address"]
-        procs.append(subprocess.Popen([dask_cli, "worker", "--scheduler-file", info, "--nthreads", "1",
-                                       "--resources", "MEMORY=2e9", "--no-dashboard"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        address, info = start_scheduler(tmp_path, procs)
+        start_worker(info, procs)
         build = subprocess.Popen([sys.executable, "-m", "leanbake", "build", s, "-o", out, "--scheduler", address],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=FAST)
         procs.append(build)
@@ -284,11 +374,8 @@ def test_scheduler_killed_mid_build_is_one_line(tmp_path):
         procs[0].kill()
         _stdout, stderr = build.communicate(timeout=TIMEOUT)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait(timeout=TIMEOUT)
-    assert build.returncode == 1
+        stop_all(procs)
+    assert build.returncode == 69, stderr
     lines = [line for line in stderr.splitlines() if not line.startswith("leanbake ")]  # progress lines
     assert len(lines) == 1 and "Traceback" not in stderr, stderr
     assert lines[0].startswith("leanbake: error: ") and "Dask scheduler" in lines[0]

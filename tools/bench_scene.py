@@ -37,6 +37,10 @@ from bench import make_height_map, maketx_path  # noqa: E402  (the single-map be
 
 SIZE = 1024
 HEIGHT_SCALE = 4
+#: leanbake's thread-budget variable (see leanbake.workers), and the cores the runs may use.
+THREADS_ENV = "LEANBAKE_THREADS"
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+J1, J1_ONE, J2 = "leanbake build -j 1", "leanbake build -j 1 (1 thread)", "leanbake build -j 2"
 
 
 def make_scene(workdir: Path, maps: int, size: int = SIZE) -> tuple[Path, list[Path]]:
@@ -67,13 +71,14 @@ def load() -> str:
     return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-def timed(cmd: list[str], cwd: Path, fresh: Path) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of it and its children) of ``cmd`` run in ``cwd``, after removing
-    ``fresh`` (its outputs)."""
+def timed(cmd: list[str], cwd: Path, fresh: Path, env: dict | None = None) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of it and its children) of ``cmd`` run in ``cwd`` with extra
+    environment ``env``, after removing ``fresh`` (its outputs)."""
     shutil.rmtree(fresh, ignore_errors=True)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    p = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                       env={**os.environ, **(env or {})})
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
@@ -93,43 +98,58 @@ def main(argv: list[str] | None = None) -> None:
     scene, sources = make_scene(workdir, args.maps, args.size)
     makefile = make_makefile(workdir, sources)
     leanbake = [sys.executable, "-m", "leanbake", "build", str(scene), "--quiet"]
+    full = {THREADS_ENV: str(CORES)}  # the whole machine for one job, whatever the caller's environment
     runs = {
-        "leanbake build -j 1": (leanbake + ["-o", "out_j1", "-j", "1"], workdir / "out_j1"),
-        "leanbake build -j 2": (leanbake + ["-o", "out_j2", "-j", "2"], workdir / "out_j2"),
-        "make -j1 maketx": (["make", "-s", "-j1", "-f", makefile.name], workdir / "maketx"),
-        "make -j2 maketx": (["make", "-s", "-j2", "-f", makefile.name], workdir / "maketx"),
+        J1: (leanbake + ["-o", "out_j1", "-j", "1"], workdir / "out_j1", full),
+        J1_ONE: (leanbake + ["-o", "out_j1t1", "-j", "1"], workdir / "out_j1t1", {THREADS_ENV: "1"}),
+        J2: (leanbake + ["-o", "out_j2", "-j", "2"], workdir / "out_j2", full),
+        "make -j1 maketx": (["make", "-s", "-j1", "-f", makefile.name], workdir / "maketx", None),
+        "make -j2 maketx": (["make", "-s", "-j2", "-f", makefile.name], workdir / "maketx", None),
     }
     before = load()
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: dict[str, list[float]] = {k: [] for k in runs}
+    pairs: dict[str, list[float]] = {J1: [], J1_ONE: []}  # per round: -j 2 throughput / -j 1's
     for r in range(rounds):
-        for name, (cmd, fresh) in runs.items():
-            wall, used = timed(cmd, workdir, fresh)
+        for name, (cmd, fresh, env) in runs.items():
+            wall, used = timed(cmd, workdir, fresh, env)
             times[name].append(wall)
             cpu[name].append(used)
-            print(f"  round {r + 1}/{rounds}  {name:20s} {wall:8.2f} s wall {used:8.2f} s CPU   load {load()}",
-                  flush=True)
+            print(f"  round {r + 1}/{rounds}  {name:26s} {wall:8.2f} s wall {used:8.2f} s CPU "
+                  f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}", flush=True)
+        for k in pairs:
+            pairs[k].append(times[k][-1] / times[J2][-1])
     after = load()
     med = {k: statistics.median(v) for k, v in times.items()}
     rate = {k: args.maps / m for k, m in med.items()}
     print()
     print(f"scene build of {args.maps} maps of {args.size}x{args.size} 16-bit heights, target default "
           f"(EXR half + DDS unorm16 pairs + manifests), median of {rounds} alternating runs, "
-          f"{os.cpu_count()} cores")
-    print(f"load average (1, 5, 15 min) before: {before}; after: {after}")
-    print(f"  {'run':22s} {'median s':>9s} {'min-max s':>17s} {'maps/s':>8s} {'CPU s/map':>10s}")
+          f"{CORES} usable cores")
+    print(f"load average (1, 5, 15 min) before: {before}; after: {after} "
+          "(above ~0.2 the machine was shared; ratios of alternating runs are the figure to trust)")
+    print(f"  {'run':28s} {'median s':>9s} {'min-max s':>15s} {'maps/s':>8s} {'CPU s/map':>10s} {'CPU use':>8s}")
     for k in runs:
         spread = f"{min(times[k]):.2f}-{max(times[k]):.2f}"
-        print(f"  {k:22s} {med[k]:9.2f} {spread:>17s} {rate[k]:8.3f} {statistics.median(cpu[k]) / args.maps:10.3f}")
-    speedup = rate["leanbake build -j 2"] / rate["leanbake build -j 1"]
-    print(f"  build -j 2 throughput: {speedup:.2f}x build -j 1 = {100 * speedup / 2:.0f}% of ideal "
-          f"(2x a single job; target >= 85%)")
-    used = statistics.median(cpu["leanbake build -j 1"]) / med["leanbake build -j 1"]
-    print(f"  build -j 1 keeps {used:.2f} cores busy (CPU s / wall s): on {os.cpu_count()} free cores "
-          f"-j 2 could gain at most {os.cpu_count() / used:.2f}x over it")
-    mk = rate["make -j2 maketx"] / rate["make -j1 maketx"]
+        use = statistics.median(c / t for c, t in zip(cpu[k], times[k])) / CORES
+        print(f"  {k:28s} {med[k]:9.2f} {spread:>15s} {rate[k]:8.3f} "
+              f"{statistics.median(cpu[k]) / args.maps:10.3f} {100 * use:7.0f}%")
+    print("  (CPU use: CPU seconds of the run and its children / (wall seconds x cores))")
+    for k, what in ((J1, f"a single job with the whole thread budget ({CORES} threads)"),
+                    (J1_ONE, "a single job of one thread (LEANBAKE_THREADS=1)")):
+        ratio = statistics.median(pairs[k])
+        print(f"  -j 2 throughput vs {what}: {ratio:.2f}x (rounds {min(pairs[k]):.2f}-{max(pairs[k]):.2f}) "
+              f"= {100 * ratio / 2:.0f}% of ideal (ideal: 2x that single job; target >= 85%)")
+    used = statistics.median(c / t for c, t in zip(cpu[J1], times[J1]))
+    print(f"  -j 1 with {CORES} threads keeps {used:.2f} cores busy: so 2x it needs {2 * used:.2f} cores "
+          f"of the {CORES}; on this machine -j 2 can gain at most {min(2.0, CORES / used):.2f}x over it")
+    cpu_j1 = statistics.median(cpu[J1_ONE]) / args.maps
+    cpu_j2 = statistics.median(cpu[J2]) / args.maps
+    print(f"  CPU per map: -j 2 {cpu_j2:.3f} s vs one-thread -j 1 {cpu_j1:.3f} s "
+          f"({100 * (cpu_j2 / cpu_j1 - 1):+.0f}%: the per-job cost -j 2 adds, load-independent)")
+    mk = statistics.median(a / b for a, b in zip(times["make -j1 maketx"], times["make -j2 maketx"]))
     print(f"  make -j2 maketx throughput: {mk:.2f}x make -j1 = {100 * mk / 2:.0f}% of ideal")
-    print(f"  build -j 2 / make -j2 maketx wall time: {med['leanbake build -j 2'] / med['make -j2 maketx']:.2f}")
+    print(f"  build -j 2 / make -j2 maketx wall time: {med[J2] / med['make -j2 maketx']:.2f}")
     print("  (leanbake: two EXRs, two DDS files and a manifest per map; maketx: one 6-channel half EXR)")
 
 

@@ -1,8 +1,10 @@
 """`leanbake plan`, `build` and `check`: scenes and asset checks.
 
 Exit codes of plan and build: 0 success; 1 bad input or failed build; 2 usage
-error; 75 (build --no-wait) another process holds the output directory's lock;
-130 interrupted.  Of check: 0 no problems; 1 problems found; 2 usage error;
+error; 69 (build --scheduler) the Dask cluster is unavailable: its scheduler
+cannot be reached or was lost, or no worker was connected for
+--worker-timeout seconds; 75 (build --no-wait) another process holds the
+output directory's lock; 130 interrupted.  Of check: 0 no problems; 1 problems found; 2 usage error;
 3 unreadable input or a failed run; 130 interrupted.
 """
 
@@ -18,6 +20,7 @@ from leanbake.scene import check as check_mod
 from leanbake.scene import plan as plan_mod
 from leanbake.cli.util import emit_json, json_option, lock_wait_message, quiet_option, user_errors
 from leanbake.progress import Progress
+from leanbake.scene.distributed import WORKER_TIMEOUT  # that module imports Dask only when used
 
 
 def _langs(text: str | None):
@@ -72,17 +75,22 @@ def plan(scene, outdir, shaders, as_jobs, as_json):
 @click.option("--scheduler", metavar="tcp://HOST:PORT|local:N",
               help="Run the jobs on a Dask cluster: a running scheduler, or a LocalCluster of N processes "
                    "(needs leanbake[dask]).")
+@click.option("--worker-timeout", type=click.FloatRange(min=0, min_open=True), metavar="SECONDS",
+              help="With --scheduler: fail (exit 69) when no Dask worker has been connected for SECONDS, "
+                   f"whether none joined or all died [{WORKER_TIMEOUT:g}].")
 @quiet_option
 @json_option
 @user_errors
-def build(scene, outdir, jobs, prune, no_wait, shaders, scheduler, quiet, as_json):
+def build(scene, outdir, jobs, prune, no_wait, shaders, scheduler, worker_timeout, quiet, as_json):
     """Build SCENE into OUTDIR incrementally: only outputs whose sources, options or tool changed."""
     if jobs is not None and scheduler is not None:
         raise click.UsageError("-j and --scheduler exclude each other (the cluster's workers set the parallelism)")
+    if worker_timeout is not None and scheduler is None:
+        raise click.UsageError("--worker-timeout needs --scheduler")
     progress = Progress(quiet=quiet)
     res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress,
                           wait=not no_wait, on_wait=lock_wait_message, shaders=_langs(shaders),
-                          scheduler=scheduler)
+                          scheduler=scheduler, worker_timeout=worker_timeout)
     if not res["built"]:
         progress.message(f"leanbake: nothing to do: all {len(res['up_to_date'])} outputs of scene "
                          f"{res['scene']} in {outdir} are up to date ({res['seconds']:.2f}s)")

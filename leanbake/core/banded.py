@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from leanbake import workers
 from leanbake.core import inputs, maths
 from leanbake.core.encoding import HALF_MAX, Encoding, EncodedTexture
 from leanbake.errors import BadInput
@@ -815,7 +816,7 @@ def run(bands, options, stats: Stats, targets: list[Target],
                 t.writer.write_rows(level, r0, stored)
 
     band_list = _bands(h, w)
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
         pending = []
         for i, (r0, r1) in enumerate(band_list):
             b, clamped, invalid = bands(r0, r1)

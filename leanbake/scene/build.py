@@ -45,7 +45,7 @@ from leanbake import fileio
 from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet, ensure_dir
 from leanbake.progress import Progress
-from leanbake.workers import WorkerPool
+from leanbake.workers import WorkerPool, share_of_cores
 
 def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     """Bake one planned job (in a worker process); returns its id.
@@ -161,7 +161,7 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str
 
 def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
           progress: Progress | None = None, wait: bool = True, on_wait=None, shaders=None,
-          scheduler: str | None = None) -> dict:
+          scheduler: str | None = None, worker_timeout: float | None = None) -> dict:
     """Build a scene into ``outdir``; returns a summary (built, up_to_date, prunable, pruned, seconds).
 
     Every build, whatever runs its jobs, goes through here: the scene is
@@ -194,6 +194,10 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         ``tcp://HOST:PORT`` of a running Dask scheduler, or ``local:N`` for a
         LocalCluster of N processes (see :mod:`leanbake.scene.distributed`);
         None (the default) runs the jobs in local worker processes.
+    worker_timeout : float, optional
+        With ``scheduler``: seconds to wait while no Dask worker is connected
+        before failing with :class:`leanbake.scene.distributed.ClusterUnavailable`
+        (default :data:`leanbake.scene.distributed.WORKER_TIMEOUT`).
 
     Returns
     -------
@@ -208,7 +212,8 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
     with fileio.output_lock(outdir, wait=wait, on_wait=on_wait):
         removed = fileio.remove_stale_temps(outdir)
         try:
-            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress, scheduler=scheduler)
+            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress, scheduler=scheduler,
+                                worker_timeout=worker_timeout)
         finally:
             fileio.remove_stale_temps(outdir)  # those of workers killed by this run
     res["stale_temps_removed"] = [Path(p).relative_to(outdir).as_posix() for p in removed]
@@ -216,7 +221,8 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
 
 
 def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, prune: bool = False,
-                  progress: Progress | None = None, scheduler: str | None = None) -> dict:
+                  progress: Progress | None = None, scheduler: str | None = None,
+                  worker_timeout: float | None = None) -> dict:
     """:func:`build`'s work, while holding the output lock."""
     start = time.monotonic()
     progress = progress or Progress(quiet=True)
@@ -238,8 +244,11 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
     if todo and scheduler is not None:
         from leanbake.scene import distributed
         progress.total = len(todo)
+        kind, n = distributed.parse_scheduler(scheduler)
         with distributed.connect(scheduler) as client:
-            distributed.run_jobs(client, todo, outdir, p.scene.name, progress, where=scheduler)
+            distributed.run_jobs(client, todo, outdir, p.scene.name, progress, where=scheduler,
+                                 worker_timeout=worker_timeout or distributed.WORKER_TIMEOUT,
+                                 threads=share_of_cores(n) if kind == "local" else None)
     elif todo:
         progress.total = len(todo)
         waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]

@@ -23,15 +23,31 @@ output lock throughout, removes the dead worker's staged files when it ends
 (:func:`leanbake.fileio.remove_stale_temps`: no live writer holds them).  A job
 whose workers die ``distributed.scheduler.allowed-failures`` + 1 times (Dask's
 default: 4) fails the build with one line.
+
+**No build waits forever on a cluster.**  Dask itself would keep tasks
+waiting for a worker indefinitely, so the build watches the cluster
+(:data:`POLL_SECONDS`): when no worker offering ``MEMORY`` has been connected
+for ``worker_timeout`` seconds (:data:`WORKER_TIMEOUT` by default; ``build
+--worker-timeout``), whether none ever joined or every one died, or the
+scheduler stops answering, the build ends with :class:`ClusterUnavailable`:
+one line, exit status 69 (``EX_UNAVAILABLE``), and no temporary files.
+
+**Thread budget.**  Each task first sets its worker process's thread budget
+(:func:`leanbake.workers.set_thread_budget`): for ``local:N`` the cores shared
+by the N processes; on a remote worker ``LEANBAKE_THREADS`` when the worker
+was started with it, else the host's cores shared by the worker's threads.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import time
 import uuid
+from concurrent.futures import CancelledError
 from pathlib import Path
 
+from leanbake import workers as workers_mod
 from leanbake.core import inputs
 from leanbake.scene import build as build_mod, plan as plan_mod
 from leanbake.errors import BadInput, LeanbakeError
@@ -43,6 +59,26 @@ MEMORY = "MEMORY"
 #: for the scheduler to answer and for a first worker to join.
 TIMEOUT_KEY = "distributed.comm.timeouts.connect"
 INSTALL_HINT = "pip install 'leanbake[dask]'"
+#: Default seconds a build waits while no worker offering MEMORY is connected (``--worker-timeout``).
+WORKER_TIMEOUT = 60.0
+#: Seconds between two looks at the cluster while jobs run.
+POLL_SECONDS = 1.0
+#: Exit status of :class:`ClusterUnavailable` (``EX_UNAVAILABLE`` of sysexits.h).
+EXIT_UNAVAILABLE = 69
+
+
+class ClusterUnavailable(LeanbakeError):
+    """The Dask cluster cannot run the build: no scheduler answers, or no worker for too long.
+
+    The CLI exits with :attr:`exit_code` 69 (``EX_UNAVAILABLE``).
+
+    Parameters
+    ----------
+    message : str
+        One line for stderr.
+    """
+
+    exit_code = EXIT_UNAVAILABLE
 
 
 def parse_scheduler(spec: str) -> tuple[str, str | int]:
@@ -161,7 +197,7 @@ def connect(spec: str):
         if cluster is not None:
             cluster.close()
         _restore_levels(levels)
-        raise LeanbakeError(f"--scheduler {spec}: cannot reach the Dask scheduler: {e}") from None
+        raise ClusterUnavailable(f"--scheduler {spec}: cannot reach the Dask scheduler: {e}") from None
     try:
         yield client
     finally:
@@ -194,18 +230,50 @@ def worker_memory(client) -> dict[str, float]:
             if MEMORY in res}
 
 
-def _run(job: plan_mod.Job, outdir: str, scene_name: str, *_layers_done: str) -> str:
-    """The task of one job; ``_layers_done`` are its layer jobs' results, so Dask runs it after them."""
+def _run(job: plan_mod.Job, outdir: str, scene_name: str, threads: int | None, *_layers_done: str) -> str:
+    """The task of one job; ``_layers_done`` are its layer jobs' results, so Dask runs it after them.
+    ``threads``: the worker process's thread budget (None: see the module docstring)."""
+    if threads is None:
+        import os
+        if workers_mod.THREADS_ENV in os.environ:
+            threads = workers_mod.thread_budget()
+        else:
+            from distributed import get_worker
+            threads = max(1, workers_mod.usable_cores() // max(1, get_worker().state.nthreads))
+    workers_mod.set_thread_budget(threads)
     return build_mod.run_job(job, outdir, scene_name)
 
 
+def memory_workers(client) -> int:
+    """How many workers offering ``MEMORY`` the scheduler knows now (asks it afresh).
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected (synchronous) client.
+
+    Returns
+    -------
+    int
+        Workers; ClusterUnavailable when the scheduler does not answer.
+    """
+    try:
+        info = client.scheduler_info(n_workers=-1)
+    except Exception as e:  # noqa: BLE001 - a lost scheduler raises comm errors of several kinds
+        raise ClusterUnavailable(f"the Dask scheduler stopped answering: {type(e).__name__}: {e}") from None
+    return sum(1 for w in info.get("workers", {}).values() if MEMORY in (w.get("resources") or {}))
+
+
 def run_jobs(client, jobs: list[plan_mod.Job], outdir: Path, scene_name: str,
-             progress: Progress | None = None, where: str = "") -> None:
+             progress: Progress | None = None, where: str = "", *,
+             worker_timeout: float = WORKER_TIMEOUT, threads: int | None = None) -> None:
     """Run ``jobs`` (in plan order: layers before their mixtures) on ``client``'s cluster.
 
     Raises LeanbakeError with one line when no worker offers ``MEMORY``, when
     a job needs more than any worker offers, or when a job fails (its own
-    error) or keeps killing its workers.  Returns when every job is done.
+    error) or keeps killing its workers; :class:`ClusterUnavailable` when no
+    worker joins, or every worker is gone, for ``worker_timeout`` seconds, or
+    the scheduler is lost.  Returns when every job is done.
 
     Parameters
     ----------
@@ -221,6 +289,10 @@ def run_jobs(client, jobs: list[plan_mod.Job], outdir: Path, scene_name: str,
         Progress lines.
     where : str
         A prefix for messages.
+    worker_timeout : float
+        Seconds to wait while no worker offering ``MEMORY`` is connected (> 0).
+    threads : int, optional
+        Each worker process's thread budget (None: decided on the worker).
 
     Returns
     -------
@@ -228,14 +300,15 @@ def run_jobs(client, jobs: list[plan_mod.Job], outdir: Path, scene_name: str,
     """
     distributed = _distributed()
     progress = progress or Progress(quiet=True)
-    timeout = connect_timeout()
+    where = where or "the Dask scheduler"
     try:
-        client.wait_for_workers(1, timeout=timeout)
+        client.wait_for_workers(1, timeout=worker_timeout)
     except (TimeoutError, OSError):
-        raise LeanbakeError(f"{where or 'the Dask scheduler'}: no worker joined within {timeout:g}s") from None
+        raise ClusterUnavailable(f"{where}: no worker joined within {worker_timeout:g}s "
+                                 "(--worker-timeout)") from None
     offered = worker_memory(client)
     if not offered:
-        raise LeanbakeError(f"{where or 'the Dask scheduler'}: no worker offers a {MEMORY} resource; start "
+        raise LeanbakeError(f"{where}: no worker offers a {MEMORY} resource; start "
                             f"workers with: dask worker ADDRESS --resources {MEMORY}=BYTES")
     largest = max(offered.values())
     for job in jobs:
@@ -246,24 +319,51 @@ def run_jobs(client, jobs: list[plan_mod.Job], outdir: Path, scene_name: str,
     futures: dict[str, object] = {}
     for job in jobs:
         deps = [futures[d] for d in job.depends if d in futures]
-        futures[job.id] = client.submit(_run, job, str(Path(outdir).resolve()), scene_name, *deps,
+        futures[job.id] = client.submit(_run, job, str(Path(outdir).resolve()), scene_name, threads, *deps,
                                         key=f"leanbake-{job.id}-{token}", pure=False,
                                         resources={MEMORY: job.memory}, retries=0)
-    progress.step(f"{len(jobs)} jobs sent to {where or 'the Dask scheduler'}")
+    progress.step(f"{len(jobs)} jobs sent to {where}")
+    order = {f.key: i for i, f in enumerate(futures.values())}
     by_key = {f.key: job_id for job_id, f in futures.items()}
+    pending = list(futures.values())
+    alone_since = None  # when the cluster was last seen without a worker
     try:
-        for fut in distributed.as_completed(list(futures.values())):
-            job_id = by_key[fut.key]
-            if fut.status == "error":
-                exc = fut.exception()
-                if isinstance(exc, LeanbakeError):
-                    raise exc
-                if type(exc).__name__ == "KilledWorker":
-                    raise LeanbakeError(f"{job_id}: its worker died every time it ran it (out of memory or "
-                                        "killed); see the Dask worker logs") from None
-                raise LeanbakeError(f"{job_id}: failed on a Dask worker: {type(exc).__name__}: {exc}") from None
-            if fut.status == "cancelled":
-                raise LeanbakeError(f"{job_id}: cancelled by the Dask scheduler (lost or restarted)")
-            progress.advance(f"built {job_id}")
+        while pending:
+            try:
+                done, left = distributed.wait(pending, timeout=POLL_SECONDS, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                done, left = set(), pending
+            except CancelledError:  # Dask's FuturesCancelledError: the scheduler was lost
+                raise ClusterUnavailable(f"{where}: the Dask scheduler was lost (its tasks were cancelled) "
+                                         f"with {len(pending)} of {len(jobs)} jobs left") from None
+            for fut in sorted(done, key=lambda f: order[f.key]):
+                _finished(fut, by_key[fut.key], progress)
+            pending = sorted(left, key=lambda f: order[f.key])
+            if not pending:
+                break
+            if memory_workers(client):
+                alone_since = None
+                continue
+            alone_since = alone_since or time.monotonic()
+            if time.monotonic() - alone_since >= worker_timeout:
+                raise ClusterUnavailable(
+                    f"{where}: no worker for {worker_timeout:g}s (all gone) with {len(pending)} of "
+                    f"{len(jobs)} jobs left; nothing partial was kept (--worker-timeout)")
     finally:
-        client.cancel([f for f in futures.values() if not f.done()])
+        with contextlib.suppress(Exception):  # a lost scheduler cannot cancel; the build still ends
+            client.cancel([f for f in futures.values() if not f.done()])
+
+
+def _finished(fut, job_id: str, progress: Progress) -> None:
+    """Report one finished task; raise its failure in one line."""
+    if fut.status == "error":
+        exc = fut.exception()
+        if isinstance(exc, LeanbakeError):
+            raise exc
+        if type(exc).__name__ == "KilledWorker":
+            raise LeanbakeError(f"{job_id}: its worker died every time it ran it (out of memory or "
+                                "killed); see the Dask worker logs") from None
+        raise LeanbakeError(f"{job_id}: failed on a Dask worker: {type(exc).__name__}: {exc}") from None
+    if fut.status == "cancelled":
+        raise ClusterUnavailable(f"{job_id}: cancelled by the Dask scheduler (lost or restarted)")
+    progress.advance(f"built {job_id}")
