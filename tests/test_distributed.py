@@ -188,7 +188,8 @@ def test_memory_resource_bounds_tasks_per_worker(tmp_path, jobs_that_fit, most):
         if most > 1:
             return
         # a mixture needs two bakes' memory: more than this worker offers, refused in one line
-        mixed = mixed_scene(tmp_path, 64)
+        # (godot's bakes run in memory, as these; see test_job_memory_comes_from_the_pipeline_a_bake_takes)
+        mixed = mixed_scene(tmp_path, 64, '["godot"]')
         p = leanbake("build", mixed, "-o", tmp_path / "mixed", "--scheduler", c.scheduler_address)
         assert p.returncode == 1 and "Traceback" not in p.stderr
         assert len(p.stderr.strip().splitlines()) == 1
@@ -379,3 +380,38 @@ def test_scheduler_killed_mid_build_is_one_line(tmp_path):
     lines = [line for line in stderr.splitlines() if not line.startswith("leanbake ")]  # progress lines
     assert len(lines) == 1 and "Traceback" not in stderr, stderr
     assert lines[0].startswith("leanbake: error: ") and "Dask scheduler" in lines[0]
+
+
+class _Banded(Exception):
+    """Raised by a stand-in for the banded pipeline: the bake took that path."""
+
+
+def test_job_memory_comes_from_the_pipeline_a_bake_takes(tmp_path, monkeypatch):
+    """Each lean job declares the memory model of the pipeline its bake really runs: the banded
+    one (far below the in-memory bound) for box-filter bakes, the in-memory one otherwise."""
+    from leanbake.core import banded, inputs, pipeline
+    s = mixed_scene(tmp_path, 64, '["default", "godot", "unity", "unreal"]')
+    jobs = [j for j in plan_mod.make_plan(s).jobs if j.kind == "lean"]
+
+    def took_banded(*args, **kwargs):
+        raise _Banded
+
+    monkeypatch.setattr(pipeline, "_banded_textures", took_banded)
+    seen = set()
+    for j in jobs:
+        opts = j.layer_options[0]
+        try:
+            pipeline.bake(j.sources[0], tmp_path / "probe", opts, name="probe")
+            banded_path = False
+        except _Banded:
+            banded_path = True
+        assert plan_mod.takes_banded_path(opts) == banded_path, j.id
+        seen.add(banded_path)
+        # 64 x 64 one-channel 16-bit PNGs (see make_sources)
+        expect = (banded.memory_need(64, 64, 1, 2, exr_itemsize=2 if "exr" in opts.formats else 0)
+                  if banded_path else inputs.in_memory_need(64, 64, 1, 2))
+        assert j.memory == expect, j.id
+    assert seen == {True, False}  # both paths are among the targets
+    big = plan_mod.job_memory("lean", (16384, 16384), options=jobs[0].layer_options[0].replace(engine=None,
+                              formats=("exr", "dds"), exr_type="half", dds_format="unorm16"))
+    assert big < 4 * 2**30 < inputs.bake_memory(16384, 16384)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
 from leanbake import __version__
-from leanbake.core import inputs
+from leanbake.core import inputs, pipeline
 from leanbake.layers import mixture as layers_mod
 from leanbake.formats import manifest
 from leanbake.options import BakeOptions
@@ -207,12 +207,38 @@ class Plan:
 LAYER_BYTES_PER_TEXEL = 64
 
 
-def job_memory(kind: str, size: tuple[int, int], layers: int = 1) -> int:
+def takes_banded_path(options: BakeOptions) -> bool:
+    """Whether a scene job's bake with ``options`` runs the banded pipeline.
+
+    The rule of :func:`leanbake.core.pipeline.stage_bake` for a bake at the
+    global precision criterion (scene jobs never ask for a per-texel one): the
+    box filter, no engine import, no ``auto`` formats.  Tests pin this to the
+    pipeline's own choice.
+
+    Parameters
+    ----------
+    options : BakeOptions
+        A layer's bake options.
+
+    Returns
+    -------
+    bool
+    """
+    return options.mip_filter == "box" and options.engine is None and not options.has_auto()
+
+
+def job_memory(kind: str, size: tuple[int, int], layers: int = 1, *, options: BakeOptions | None = None,
+               channels: int = 1, itemsize: int = 2) -> int:
     """Peak bytes of memory a job needs, from leanbake's own estimate of a bake.
 
-    ``kind``: lean | combined | mixture; ``size``: (width, height) of its
-    sources in texels; ``layers``: how many sources a combined bake reads.
-    A mixture holds both layers' LEAN chains: two bakes' worth.
+    A single bake (``lean``) that takes the banded pipeline
+    (:func:`takes_banded_path`) needs what that pipeline's memory model says
+    (:func:`leanbake.core.pipeline.memory_need`, i.e. :func:`leanbake.core.banded.memory_need`:
+    the decoded map, the EXR levels kept until level 0 is written, a few
+    bands), the same figure the bake checks before it reads pixels.  Other
+    bakes hold whole float64 chains (:func:`leanbake.core.inputs.bake_memory`);
+    a combined bake holds every layer's slopes besides; a mixture holds both
+    layers' LEAN chains: two bakes' worth.
 
     Parameters
     ----------
@@ -222,6 +248,10 @@ def job_memory(kind: str, size: tuple[int, int], layers: int = 1) -> int:
         (width, height) in texels.
     layers : int
         Sources a combined bake reads.
+    options : BakeOptions, optional
+        A ``lean`` job's bake options (None: the in-memory estimate).
+    channels, itemsize : int
+        The source's channels and bytes per channel, as decoded.
 
     Returns
     -------
@@ -231,7 +261,33 @@ def job_memory(kind: str, size: tuple[int, int], layers: int = 1) -> int:
     w, h = size
     if kind == "mixture":
         return 2 * inputs.bake_memory(w, h)
+    if kind == "lean" and options is not None and takes_banded_path(options):
+        return pipeline.memory_need(options)(w, h, channels, itemsize)
     return inputs.bake_memory(w, h) + max(0, layers - 1) * w * h * LAYER_BYTES_PER_TEXEL
+
+
+def source_layout(path) -> tuple[int, int]:
+    """(channels, bytes per channel) of an image file as decoded, from its header; (1, 2) if unreadable.
+
+    Parameters
+    ----------
+    path : str or Path
+        A source the scene file names (already checked to be a readable regular file).
+
+    Returns
+    -------
+    tuple of int
+    """
+    import OpenImageIO as oiio
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        oiio.geterror()
+        return 1, 2
+    try:
+        spec = inp.spec()
+        return spec.nchannels, spec.format.size()
+    finally:
+        inp.close()
 
 
 def _digest(obj) -> str:
@@ -268,6 +324,7 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     jobs: list[Job] = []
     left: list[LeftOut] = []
     sha = {str(d.source): sha256_file(d.source) for m in scene.materials for d in m.layers}
+    layout = {src: source_layout(src) for src in sha}
     owners: dict[str, str] = {}
 
     def add(job: Job, dep_keys: list[str] = ()) -> Job:
@@ -279,7 +336,10 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
                                "another output = \"...\"")
             owners[f] = job.material
         job.key = _key(job, sha, list(dep_keys))
-        job.memory = job_memory(job.kind, mat.size, len(job.sources))
+        channels, itemsize = layout[job.sources[0]] if job.sources else (1, 2)
+        job.memory = job_memory(job.kind, mat.size, len(job.sources),
+                                options=job.layer_options[0] if job.layer_options else None,
+                                channels=channels, itemsize=itemsize)
         jobs.append(job)
         return job
 
