@@ -1,0 +1,70 @@
+"""The per-process thread budget: parallel jobs share the cores, and the budget never changes bytes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+
+import OpenImageIO as oiio
+import pytest
+
+from conftest import height_png
+from leanbake import workers
+
+
+def _budget_seen() -> tuple[int, int, int, str | None]:
+    """In a worker: its budget, OpenImageIO's two thread attributes and the environment variable."""
+    return (workers.thread_budget(), oiio.get_int_attribute("threads"), oiio.get_int_attribute("exr_threads"),
+            os.environ.get(workers.THREADS_ENV))
+
+
+@pytest.mark.parametrize("size", [1, 2, 3])
+def test_pool_workers_get_a_fair_share_of_the_cores(size, monkeypatch):
+    monkeypatch.delenv(workers.THREADS_ENV, raising=False)
+    cores = len(os.sched_getaffinity(0))
+    share = max(1, cores // size)
+    with workers.WorkerPool(size) as pool:
+        seen = pool.run([(f"job{i}", _budget_seen, ()) for i in range(size)])
+    assert set(seen.values()) == {(share, share, share, str(share))}
+
+
+def test_pool_budget_divides_the_callers_budget(monkeypatch):
+    monkeypatch.setenv(workers.THREADS_ENV, "6")
+    assert workers.share_of_cores(2) == 3 and workers.share_of_cores(4) == 1 and workers.share_of_cores(12) == 1
+    with workers.WorkerPool(1) as pool:
+        assert pool.run([("j", _budget_seen, ())])["j"][:3] == (6, 6, 6)
+
+
+@pytest.mark.parametrize("value", ["", "0", "-2", "many"])
+def test_unusable_budget_variable_means_every_core(value, monkeypatch):
+    monkeypatch.setenv(workers.THREADS_ENV, value)
+    assert workers.thread_budget() == len(os.sched_getaffinity(0))
+
+
+def test_budget_of_one_runs_inline_in_the_calling_thread(monkeypatch):
+    monkeypatch.setenv(workers.THREADS_ENV, "1")
+    with workers.thread_pool() as pool:
+        assert pool.submit(threading.get_ident).result() == threading.get_ident()
+        assert list(pool.map(lambda x: x * x, range(4))) == [0, 1, 4, 9]
+        with pytest.raises(ZeroDivisionError):  # raised by result(), as from a thread pool
+            pool.submit(lambda: 1 / 0).result()
+    monkeypatch.setenv(workers.THREADS_ENV, "2")
+    with workers.thread_pool() as pool:
+        assert pool.submit(threading.get_ident).result() != threading.get_ident()
+
+
+def test_thread_budget_never_changes_the_bytes(tmp_path, rng):
+    """The same bake with budgets 1 (inline) and 3 (three sink threads): identical files.
+    1100 x 1024 texels: more than one band of the banded pipeline."""
+    src = height_png(tmp_path / "h.png", rng.random((1100, 1024)))
+    outs = {}
+    for n in ("1", "3"):
+        out = tmp_path / f"t{n}"
+        p = subprocess.run([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
+                           capture_output=True, text=True, timeout=300,
+                           env={**os.environ, workers.THREADS_ENV: n})
+        assert p.returncode == 0, p.stderr
+        outs[n] = {f.name: f.read_bytes() for f in sorted(out.iterdir())}
+    assert len(outs["1"]) >= 5 and outs["1"] == outs["3"]
