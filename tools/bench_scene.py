@@ -7,17 +7,30 @@ prints figures and asserts nothing about speed.
   sums of periodic waves, see ``tools/bench.py``) and a scene of one
   single-layer material per map, target ``default`` (EXR half + DDS unorm16
   pairs and a manifest per map), in ``bench_out/scene/``.
-* Runs, alternating, ``--rounds`` times (at least 3): ``leanbake build -j 1``,
-  ``leanbake build -j 2`` (each into a fresh output directory, so every map is
-  baked), ``make -j1`` and ``make -j2`` of a makefile with one
-  ``maketx --bumpslopes`` rule per map (the maketx of the OpenImageIO wheel).
-* Prints the median wall time of each with its min-max, the throughput in
-  maps per second, the median CPU seconds per map (user + system of the
-  run and its children: work that ``-j 2`` adds shows here even when the
-  machine is busy), the ``-j 2`` throughput against the ideal (twice the
-  ``-j 1`` throughput; the target is at least 85 %), and leanbake against
-  maketx.  The load average before and after is printed too: on a shared
-  machine the figures are only as good as the machine was quiet.
+* Runs, alternating, ``--rounds`` times (at least 3), each into a fresh output
+  directory so every map is baked:
+
+  - ``leanbake build -j 1`` with the whole thread budget (``LEANBAKE_THREADS``
+    = the usable cores: a single job's own threads use what they can);
+  - ``leanbake build -j 1`` with ``LEANBAKE_THREADS=1`` (a single job of one
+    thread: what each of the ``-j 2`` workers gets on 2 cores);
+  - ``leanbake build -j 2`` (each worker's budget: cores // 2, see
+    ``leanbake.workers``);
+  - ``make -j1`` and ``make -j2`` of a makefile with one ``maketx --bumpslopes``
+    rule per map (the maketx of the OpenImageIO wheel).
+
+* Prints, per run, the median wall time with min-max, maps per second, CPU
+  seconds per map (user + system of the run and its children: work that
+  ``-j 2`` adds shows here even on a busy machine) and CPU use (CPU seconds /
+  (wall seconds x cores)).  Then the ``-j 2`` throughput against **the ideal,
+  2x a single job**, for both single jobs (the medians of the per-round
+  ratios of alternating runs; the target is >= 85 % of ideal), how many cores
+  the full-budget single job keeps busy (so whether 2x it is possible at
+  all), the CPU per map ``-j 2`` adds, ``make -j2``'s own scaling under the
+  same load, and ``-j 2``'s scaling relative to make's.  The load average
+  before and after is printed too: on a shared machine the wall-time figures
+  are only as good as the machine was quiet, and ``make -j2``'s scaling shows
+  what the load left.
 """
 
 from __future__ import annotations
@@ -148,7 +161,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  CPU per map: -j 2 {cpu_j2:.3f} s vs one-thread -j 1 {cpu_j1:.3f} s "
           f"({100 * (cpu_j2 / cpu_j1 - 1):+.0f}%: the per-job cost -j 2 adds, load-independent)")
     mk = statistics.median(a / b for a, b in zip(times["make -j1 maketx"], times["make -j2 maketx"]))
-    print(f"  make -j2 maketx throughput: {mk:.2f}x make -j1 = {100 * mk / 2:.0f}% of ideal")
+    print(f"  make -j2 maketx throughput: {mk:.2f}x make -j1 = {100 * mk / 2:.0f}% of ideal "
+          "(what the machine's load left for a second job)")
+    print(f"  -j 2 scaling relative to make's under the same load: one-thread single job "
+          f"{statistics.median(pairs[J1_ONE]) / mk:.2f}, full-budget single job {statistics.median(pairs[J1]) / mk:.2f}")
     print(f"  build -j 2 / make -j2 maketx wall time: {med[J2] / med['make -j2 maketx']:.2f}")
     print("  (leanbake: two EXRs, two DDS files and a manifest per map; maketx: one 6-channel half EXR)")
 
