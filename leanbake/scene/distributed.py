@@ -258,7 +258,10 @@ def memory_workers(client) -> int:
         Workers; ClusterUnavailable when the scheduler does not answer.
     """
     try:
-        info = client.scheduler_info(n_workers=-1)
+        try:
+            info = client.scheduler_info(n_workers=-1)  # every worker (newer Dask lists only some by default)
+        except TypeError:  # a Dask without n_workers, which lists them all
+            info = client.scheduler_info()
     except Exception as e:  # noqa: BLE001 - a lost scheduler raises comm errors of several kinds
         raise ClusterUnavailable(f"the Dask scheduler stopped answering: {type(e).__name__}: {e}") from None
     return sum(1 for w in info.get("workers", {}).values() if MEMORY in (w.get("resources") or {}))
