@@ -154,8 +154,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  -j 2 throughput vs {what}: {ratio:.2f}x (rounds {min(pairs[k]):.2f}-{max(pairs[k]):.2f}) "
               f"= {100 * ratio / 2:.0f}% of ideal (ideal: 2x that single job; target >= 85%)")
     used = statistics.median(c / t for c, t in zip(cpu[J1], times[J1]))
-    print(f"  -j 1 with {CORES} threads keeps {used:.2f} cores busy: so 2x it needs {2 * used:.2f} cores "
-          f"of the {CORES}; on this machine -j 2 can gain at most {min(2.0, CORES / used):.2f}x over it")
+    print(f"  -j 1 with {CORES} threads keeps {used:.2f} cores busy (on an idle machine: its own parallelism): "
+          f"2x it needs {2 * used:.2f} cores of the {CORES}, so -j 2 can gain at most "
+          f"{min(2.0, CORES / used):.2f}x over it")
     cpu_j1 = statistics.median(cpu[J1_ONE]) / args.maps
     cpu_j2 = statistics.median(cpu[J2]) / args.maps
     print(f"  CPU per map: -j 2 {cpu_j2:.3f} s vs one-thread -j 1 {cpu_j1:.3f} s "
