@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
 traceback); 2 usage error (one line: click's errors are reformatted by :class:`OneLineErrors`);
-75 the output directory is locked and the command must not wait (build
+69 the Dask cluster is unavailable (``build --scheduler``); 75 the output directory is locked and the command must not wait (build
 ``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
 
 Commands live in ``cli`` (bake, info) and in ``cli_layers``, ``cli_scene``
