@@ -10,6 +10,12 @@ The reference here takes the exact moments from tests/leanref.py (plain numpy bo
 averages of the slopes), the decoded ones from the written EXR and DDS files (read
 with OpenImageIO and by DDS offsets, decoded from the manifest alone), and the
 matrix norms from numpy's eigvalsh; nothing of leanbake's precision code.
+
+A default bake counts the criterion in the banded float32 pipeline: its figures
+agree with the re-derivation within the pipeline's proven bound W
+(``banded.texel_error_bound``, used here as the tolerance only), its quantiles
+also within the histogram's resolution, never above the truth.  A bake that
+takes the in-memory float64 path (here ``--dds-format auto``) agrees to 1e-6.
 """
 
 from __future__ import annotations
@@ -60,52 +66,96 @@ def gravel(n=64, seed=3):
     return np.rint(h * 65535) / 65535
 
 
-@pytest.fixture(scope="module")
-def baked(tmp_path_factory):
+def _baked(tmp_path_factory, dds_format):
     tmp = tmp_path_factory.mktemp("texel")
     h = gravel()
     src = height_png(tmp / "gravel.png", h)
     out = tmp / "out"
     run_cli("bake", src, "-o", out, "--height-scale", "4", "--format", "exr,dds", "--exr-type", "half",
-            "--dds-format", "unorm16", "--precision-map", out / "smax.exr", "--precision-map-levels", "-q",
+            "--dds-format", dds_format, "--precision-map", out / "smax.exr", "--precision-map-levels", "-q",
             check=True)
     manifest = out / "gravel.lean.json"
     exact = leanref.ref_levels(leanref.ref_moments(leanref.ref_slopes(h, 4.0)))
     decoded = leanref.decode_manifest(manifest)
     ref = {c: [ref_smax(e, d) for e, d in zip(exact, decoded[c]["levels"])] for c in decoded}
-    return {"doc": json.loads(manifest.read_text()), "exact": exact, "ref": ref, "out": out, "src": src}
+    doc = json.loads(manifest.read_text())
+    if dds_format == "auto":          # the in-memory float64 path: exact to rounding
+        tol = {c: 0.0 for c in decoded}
+    else:                             # the banded float32 pipeline: its proven bound, in 1/s
+        from leanbake.core import banded, inputs, pipeline
+        from leanbake.core.encoding import ENCODINGS
+        from leanbake.options import BakeOptions
+        options = BakeOptions(height_scale=4.0, formats=("exr", "dds"))
+        bands = banded.ImageBands(inputs.read_image(src), "height", options)
+        stats = banded.plan(bands, options, [ENCODINGS["half"], ENCODINGS["unorm16"]])
+        tol = {c: banded.texel_error_bound(stats, ENCODINGS[decoded[c]["encoding"]], options) for c in decoded}
+    return {"doc": doc, "exact": exact, "ref": ref, "out": out, "src": src, "tol": tol,
+            "banded": dds_format != "auto"}
 
 
-def test_manifest_figures_match_the_re_derivation(baked):
+@pytest.fixture(scope="module")
+def baked(tmp_path_factory):
+    """A default (banded) bake: EXR half + DDS unorm16, with the precision map's mip chain."""
+    return _baked(tmp_path_factory, "unorm16")
+
+
+@pytest.fixture(scope="module")
+def baked_in_memory(tmp_path_factory):
+    """The same through the in-memory float64 path (``--dds-format auto``: DDS float16)."""
+    return _baked(tmp_path_factory, "auto")
+
+
+RES = 2.0 ** -10   # the banded quantiles' histogram resolution (banded.HIST_BITS)
+
+
+@pytest.mark.parametrize("which", ["baked", "baked_in_memory"])
+def test_manifest_figures_match_the_re_derivation(request, which):
+    baked = request.getfixturevalue(which)
     doc, ref = baked["doc"], baked["ref"]
     for container in ("exr", "dds"):
         rec = doc["precision"][container]
         assert rec["tau"] == 1.0
         want = ref_quantiles(ref[container])
+        w = baked["tol"][container]
         for key in ("min", "p001", "p01", "p50"):
-            assert rec["texel_safe_shininess"][key] == pytest.approx(want[key], rel=1e-6), (container, key)
+            got = rec["texel_safe_shininess"][key]
+            if not baked["banded"]:
+                assert got == pytest.approx(want[key], rel=1e-6), (container, key)
+            elif key == "min":            # exact minimum of the float32 pipeline's values: within W
+                assert abs(1 / got - 1 / want[key]) <= w * (1 + 1e-6), (container, key, got, want[key], w)
+            else:                         # never above the truth (beyond W), at most RES below
+                assert 1 / got >= 1 / want[key] - w * (1 + 1e-6), (container, key, got, want[key])
+                assert 1 / got <= (1 / want[key] + w) * (1 + RES) * (1 + 1e-6), (container, key, got, want[key])
         # ordered, and the quantile really bounds the share of texels below it
         t = rec["texel_safe_shininess"]
         assert t["min"] <= t["p001"] <= t["p01"] <= t["p50"]
         flat = np.concatenate([lv.ravel() for lv in ref[container]])
-        below = lambda s: np.mean(flat < s * (1 - 1e-9))   # (1e-9: the re-derivation's rounding)
+        # (1e-9: the re-derivation's rounding; W: the banded pipeline's values against float64)
+        below = lambda s: np.mean(flat < s * (1 - 1e-9) / (1 + w * s))
         assert below(t["p001"]) <= 0.001 and below(t["p01"]) <= 0.01
 
 
-def test_precision_map_is_level0_s_max_safe_in_every_container(baked):
-    ref = baked["ref"]
+def _map_close(got, want, w):
+    """s_max pixels: in 1/s within W (0 for the in-memory path) plus float32 storage (rel 1e-6)."""
+    finite = np.isfinite(want)
+    np.testing.assert_array_equal(np.isfinite(got), finite)
+    g, t = 1 / got[finite], 1 / want[finite]
+    assert np.all(np.abs(g - t) <= w * (1 + 1e-6) + 1e-6 * t), np.max(np.abs(g - t) - w)
+
+
+@pytest.mark.parametrize("which", ["baked", "baked_in_memory"])
+def test_precision_map_is_level0_s_max_safe_in_every_container(request, which):
+    baked = request.getfixturevalue(which)
+    ref, w = baked["ref"], max(baked["tol"].values())
     f = OpenEXR.File(str(baked["out"] / "smax.exr"))                   # second, independent reader
     want0 = np.minimum(ref["exr"][0], ref["dds"][0])
     got0 = np.array(f.parts[0].channels["Y"].pixels, dtype=np.float64)
     assert got0.shape == want0.shape
-    finite = np.isfinite(want0)
-    np.testing.assert_array_equal(np.isfinite(got0), finite)
-    np.testing.assert_allclose(got0[finite], want0[finite], rtol=1e-6)
+    _map_close(got0, want0, w)
     levels = leanref.read_exr_levels_oiio(baked["out"] / "smax.exr")   # the optional mip chain
     assert len(levels) == len(ref["exr"])
     for got, a, b in zip(levels, ref["exr"], ref["dds"]):
-        want = np.minimum(a, b)
-        np.testing.assert_allclose(got[..., 0][np.isfinite(want)], want[np.isfinite(want)], rtol=1e-6)
+        _map_close(got[..., 0].astype(np.float64), np.minimum(a, b), w)
 
 
 def test_level0_has_no_covariance_so_only_one_over_s_protects_it(baked):

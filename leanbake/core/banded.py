@@ -342,6 +342,8 @@ class _Quantizer:
             self.c = (base - target.offset) * enc.levels / target.scale
             self.lo = 0.0 if enc.name == "unorm16" else -float(enc.levels)
         self.dtype = np.dtype(enc.dtype)
+        #: value units per stored unit of the rounding error d (1 for the float encodings)
+        self.unit = np.ones(4) if enc.is_float else target.scale / enc.levels
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
         """Stored texels (n, w, 4) of internal planes ``rows`` (4, n, w); updates the target's
@@ -349,31 +351,290 @@ class _Quantizer:
         n, w = rows.shape[1:]
         out = np.empty((n, w, 4), self.dtype)
         step = max(1, CHUNK_TEXELS // max(1, w))
-        a, c = self.a.astype(rows.dtype), self.c.astype(rows.dtype)
-        err = self.target.error
-        x_buf = np.empty((min(step, n), w), rows.dtype)
-        d_buf = np.empty((min(step, n), w), rows.dtype)
+        d_buf = np.empty((4, min(step, n), w), rows.dtype)
         for r in range(0, n, step):
             m = min(step, n - r)
-            x, d = x_buf[:m], d_buf[:m]
-            for k in range(4):
-                src = rows[k, r:r + m]
-                if a[k] == 1 and c[k] == 0:
-                    x = src
-                else:
-                    x = np.multiply(src, a[k], out=x_buf[:m])
-                    x += c[k]
-                if self.enc.is_float:
-                    q = x.astype(self.dtype)
-                    out[r:r + m, :, k] = q
-                    d[...] = q
-                else:
-                    np.clip(x, self.lo, self.enc.levels, out=d)
-                    np.rint(d, out=d)
-                    out[r:r + m, :, k] = d
-                d -= x
-                err[k] = max(err[k], float(d.max()), -float(d.min()))
+            self.chunk(rows, out, r, m, d_buf[:, :m])
         return out
+
+    def chunk(self, rows: np.ndarray, out: np.ndarray | None, r: int, m: int, d: np.ndarray,
+              channels=range(4)) -> None:
+        """Rows r .. r + m of internal planes ``rows`` (4, n, w) into ``out`` (n, w, 4).
+
+        ``d`` (4, m, w), in the type of ``rows``, receives the rounding error
+        stored - exact of each of ``channels`` in stored units.  With ``out``
+        None only ``d`` is computed (the same numbers; the target's error is
+        left alone), else the target's largest error is updated.
+        """
+        a, c = self.a.astype(rows.dtype), self.c.astype(rows.dtype)
+        err = self.target.error
+        x_buf = np.empty(d.shape[1:], rows.dtype)
+        for k in channels:
+            src = rows[k, r:r + m]
+            dk = d[k]
+            if a[k] == 1 and c[k] == 0:
+                x = src
+            else:
+                x = np.multiply(src, a[k], out=x_buf)
+                x += c[k]
+            if self.enc.is_float:
+                q = x.astype(self.dtype)
+                if out is not None:
+                    out[r:r + m, :, k] = q
+                dk[...] = q
+            else:
+                np.clip(x, self.lo, self.enc.levels, out=dk)
+                np.rint(dk, out=dk)
+                if out is not None:
+                    out[r:r + m, :, k] = dk
+            dk -= x
+            if out is not None:
+                err[k] = max(err[k], float(dk.max()), -float(dk.min()))
+
+
+# --------------------------------------------------------------------------
+# The per-texel criterion, in bands
+# --------------------------------------------------------------------------
+
+#: Mantissa bits of float32 kept by the quantile histogram of the per-texel criterion:
+#: bins [v, v (1 + 2^-HIST_BITS)) of the texel's 1 / s_max, log-spaced (see :class:`TexelHistogram`).
+HIST_BITS = 10
+_HIST_SHIFT = 23 - HIST_BITS
+_HIST_BINS = (0x7F800000 >> _HIST_SHIFT) + 1     # up to +inf
+
+
+class TexelHistogram:
+    """s_max of every texel of every level in bounded memory: the exact minimum and quantiles.
+
+    Each texel contributes ``worst`` = 1 / s_max (<= 0: unbounded).  The
+    largest worst is kept exactly (so the minimum s_max is exact); the others
+    go to a histogram of float32 ``worst`` by its top bits (exponent and
+    :data:`HIST_BITS` mantissa bits), bins of relative width 2^-HIST_BITS.
+    A quantile is reported as the s_max at the upper edge of its bin's worst,
+    never above the true quantile and at most a factor 1 + 2^-HIST_BITS below it.
+
+    Parameters
+    ----------
+    tau : float
+        The criterion's tolerance (recorded).
+    """
+
+    def __init__(self, tau: float) -> None:
+        self.tau = float(tau)
+        self.counts = np.zeros(_HIST_BINS, np.int64)
+        self.unbounded = 0
+        self.n = 0
+        self.top = -np.inf          # largest worst seen (float64)
+        self._keys: list[np.ndarray] = []
+
+    def add(self, worst: np.ndarray) -> None:
+        """Count the texels of ``worst`` (any shape, float32 or float64; <= 0: unbounded).
+
+        Parameters
+        ----------
+        worst : ndarray
+            1 / s_max per texel.
+
+        Returns
+        -------
+        None
+        """
+        if worst.size == 0:
+            return
+        self.n += worst.size
+        self.top = max(self.top, float(worst.max()))
+        self.unbounded += int(np.count_nonzero(worst <= 0))
+        w32 = np.maximum(worst, 0, dtype=np.float32, casting="unsafe")
+        keys = w32.view(np.int32).ravel()
+        keys >>= _HIST_SHIFT
+        self._keys.append(keys)
+
+    def flush(self) -> None:
+        """Fold the keys gathered since the last flush into the counts (one bincount per band).
+
+        Returns
+        -------
+        None
+        """
+        if self._keys:
+            keys = self._keys[0] if len(self._keys) == 1 else np.concatenate(self._keys)
+            self._keys = []
+            self.counts += np.bincount(keys, minlength=_HIST_BINS)
+
+    def summary(self) -> dict:
+        """``{"min", "p001", "p01", "p50"}`` as :func:`leanbake.core.precision.texel_summary` defines them.
+
+        Returns
+        -------
+        dict
+            Key -> Blinn-Phong exponent (None: unbounded); ``min`` exact, the
+            quantiles rounded down to their bin's edge (never above the truth).
+        """
+        from leanbake.core.precision import TEXEL_QUANTILES
+
+        self.flush()
+        n = self.n
+        counts = self.counts.copy()
+        counts[0] -= self.unbounded            # the unbounded texels were counted in bin 0
+        # bins from the largest worst (smallest s_max) down
+        desc = np.cumsum(counts[::-1])
+        top_s = (1.0 / self.top) if self.top > 0 else None
+        out = {"min": top_s}
+        for key, q in TEXEL_QUANTILES.items():
+            k = min(n - 1, int(np.floor(q * n)))
+            j = int(np.searchsorted(desc, k, side="right"))   # first bin with more than k texels above
+            if j >= len(desc) or top_s is None:
+                out[key] = None
+                continue
+            b = len(counts) - 1 - j                           # the quantile's bin
+            hi_edge = np.array([(b + 1) << _HIST_SHIFT], np.int32).view(np.float32)[0]
+            s = 1.0 / float(hi_edge) if np.isfinite(hi_edge) else 0.0
+            out[key] = max(top_s, s)
+        return out
+
+    def record(self) -> dict:
+        """The manifest's per-texel record: ``{"tau", "texel_safe_shininess": summary}``.
+
+        Returns
+        -------
+        dict
+        """
+        return {"tau": self.tau, "texel_safe_shininess": self.summary()}
+
+
+def texel_error_bound(stats: Stats, encoding: Encoding, options, tau: float = 1.0) -> float:
+    """Proven bound W on |1/s_max computed here - 1/s_max against the float64 pipeline's values|,
+    per texel of every level, for a pair stored in ``encoding`` (derived in docs/numerics.md,
+    "The per-texel criterion in bands").
+
+    The stored texels are the file's; only the exact values they are compared
+    with carry the pipeline's error e = :func:`pipeline_error` per channel.
+    With b = max|B| and h the largest rounding error per channel (the
+    encoding's bound): dSigma moves by at most
+    W_S = max_i(e_Mii + e_Bi (2 b + e_Bi)) + e_Mxy + b (e_Bx + e_By) + e_Bx e_By
+    (Gershgorin), lam by at most W_S (Weyl), |dB|^2 by at most
+    W_B = sum_i (2 h_Bi e_Bi + e_Bi^2); with the arithmetic of the criterion
+    itself (32 eps of the working type times the largest term),
+    W = max(W_S / tau, W_B / tau^2) + W_S + rounding.  Every texel's 1/s_max,
+    so the minimum and every quantile too, moves by at most W.
+
+    Parameters
+    ----------
+    stats : Stats
+        A complete statistics pass (after :func:`run`).
+    encoding : Encoding
+        The storage encoding of the pair.
+    options : BakeOptions
+        For the bases.
+    tau : float
+        The criterion's tolerance.
+
+    Returns
+    -------
+    float
+        W, in units of 1/s (Blinn-Phong exponent^-1).
+    """
+    base = bases(options)
+    e, h = {}, {}
+    for role in LEAN_LAYOUT:
+        lo, hi = stats.value_range(role, base[role])
+        scale, offset = encoding.range_for(lo, hi)
+        e[role] = pipeline_error(stats, role, encoding, scale, offset, base[role])
+        h[role] = encoding.error_bound(np.maximum(np.abs(lo), np.abs(hi)), scale, offset)
+    ebx, eby, exx, eyy = e["lean2"]
+    exy = e["lean1"][3]
+    hbx, hby, hxx, hyy = h["lean2"]
+    hxy = h["lean1"][3]
+    b = stats.b_max
+    w_s = max(exx + ebx * (2 * b + ebx), eyy + eby * (2 * b + eby)) + exy + b * (ebx + eby) + ebx * eby
+    w_b = 2 * hbx * ebx + ebx ** 2 + 2 * hby * eby + eby ** 2
+    terms = (max(hxx, hyy) + hxy + hbx * (2 * b + hbx) + hby * (2 * b + hby)) / tau + (hbx ** 2 + hby ** 2) / tau ** 2
+    m_max = float(np.max(stats.max_internal("lean2")[2:])) + float(base["lean2"][2])
+    rounding = 32 * EPS[np.dtype(stats.dtype)] * terms + 16 * EPS[np.dtype(np.float64)] * m_max
+    return float(max(w_s / tau, w_b / tau ** 2) + w_s + rounding)
+
+
+class _Criterion:
+    """Per-texel 1 / s_max of one encoding's chunks, from the rounding errors of both roles.
+
+    With stored values decoding to value + d (value units), B = (B.x, B.y)
+    and dB = d of lean2's first two channels, dM = d of (M.xx, M.xy, M.yy):
+    dSigma = dM - (dB B^T + B dB^T + dB dB^T), exactly Sigma_decoded - Sigma.
+    lam = max(0, lambda_min(Sigma)) + the baked roughness (level 0 holds one
+    slope per texel, so there Sigma = 0 and lam is the baked roughness alone).
+    """
+
+    def __init__(self, q1: _Quantizer, q2: _Quantizer, base2: np.ndarray, tau: float) -> None:
+        self.u2 = q2.unit             # lean2: B.x, B.y, M.xx, M.yy
+        self.u1 = float(q1.unit[3])   # lean1: M.xy
+        self.r = float(base2[2])      # the baked roughness 1/S on M.xx and M.yy
+        self.tau = float(tau)
+
+    def worst(self, level: int, l1: np.ndarray, l2: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        """1 / s_max (<= 0: unbounded) of m x w texels: internal rows ``l1``, ``l2`` (4, m, w) and
+        their stored-unit errors ``d1``, ``d2`` (4, m, w), which are overwritten."""
+        dt = l2.dtype
+        bx, by = l2[0], l2[1]
+        dbx, dby, dxx, dyy = d2[0], d2[1], d2[2], d2[3]
+        dxy = d1[3]
+        for plane, u in ((dbx, self.u2[0]), (dby, self.u2[1]), (dxx, self.u2[2]), (dyy, self.u2[3]),
+                         (dxy, self.u1)):
+            if u != 1:
+                plane *= dt.type(u)
+        t = d1[0]
+        # P_xx = dM_xx - dB_x (2 B_x + dB_x), likewise yy; P_xy = dM_xy - dB_x (B_y + dB_y) - B_x dB_y
+        np.multiply(bx, 2, out=t)
+        t += dbx
+        t *= dbx
+        dxx -= t
+        np.multiply(by, 2, out=t)
+        t += dby
+        t *= dby
+        dyy -= t
+        np.add(by, dby, out=t)
+        t *= dbx
+        dxy -= t
+        np.multiply(bx, dby, out=t)
+        dxy -= t
+        # |dB|^2 into dbx
+        dbx *= dbx
+        dby *= dby
+        dbx += dby
+        # spectral norm of [[P_xx, P_xy], [P_xy, P_yy]]: |mean| + hypot(half difference, P_xy)
+        half = d1[1]
+        np.subtract(dxx, dyy, out=half)
+        half *= 0.5
+        np.hypot(half, dxy, out=half)
+        dxx += dyy
+        np.abs(dxx, out=dxx)
+        dxx *= 0.5
+        dxx += half
+        if self.tau != 1:
+            dxx *= dt.type(1 / self.tau)
+            dbx *= dt.type(1 / self.tau ** 2)
+        worst = np.maximum(dxx, dbx, out=dxx)
+        if level > 0:      # lam = max(0, lambda_min(Sigma) + r), Sigma = M - B B^T from the exact values
+            sxx, syy, sxy = d2[1], d2[3], d1[1]
+            np.multiply(bx, bx, out=sxx)
+            np.subtract(l2[2], sxx, out=sxx)
+            np.multiply(by, by, out=syy)
+            np.subtract(l2[3], syy, out=syy)
+            np.multiply(bx, by, out=sxy)
+            np.subtract(l1[3], sxy, out=sxy)
+            lam = d1[2]
+            np.subtract(sxx, syy, out=lam)
+            lam *= 0.5
+            np.hypot(lam, sxy, out=lam)
+            sxx += syy
+            sxx *= 0.5
+            sxx -= lam
+            if self.r:
+                sxx += self.r
+            np.maximum(sxx, 0, out=sxx)
+            worst -= sxx
+        elif self.r:
+            worst -= dt.type(self.r)
+        return worst
 
 
 class _Collect:
@@ -655,10 +916,14 @@ class PairResult:
         ``decoded``; ``bound`` and ``error`` include :func:`pipeline_error`.
     levels : int
         Mip levels of the chain.
+    texel : dict
+        Encoding name -> the per-texel record ``{"tau", "texel_safe_shininess"}``
+        (:meth:`TexelHistogram.record`), for the encodings written with ``texel``.
     """
     stats: Stats
     coded: dict[tuple[str, str], EncodedTexture]
     levels: int
+    texel: dict[str, dict] = field(default_factory=dict)
 
 
 def check_range(stats: Stats, encodings, options) -> None:
@@ -757,14 +1022,68 @@ def measure(bands, options, stats: Stats, encodings, done: dict | None = None) -
     return done
 
 
-def run(bands, options, stats: Stats, targets: list[Target],
-        collect: bool = False, progress=None) -> PairResult | tuple[PairResult, dict]:
+class _Sink:
+    """One target, band by band: quantize, write, and for a lean2 target with a criterion count
+    each texel's 1 / s_max (the criterion needs lean1's M.xy error too, recomputed here
+    with the lean1 quantizer's own arithmetic, so the same numbers)."""
+
+    def __init__(self, q: _Quantizer, t: Target, criterion: _Criterion | None = None,
+                 q1: _Quantizer | None = None, hist: TexelHistogram | None = None,
+                 keep_worst: bool = False) -> None:
+        self.q, self.t, self.criterion, self.q1, self.hist = q, t, criterion, q1, hist
+        self.keep_worst = keep_worst
+
+    def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
+        worst_rows = []
+        q, t, crit = self.q, self.t, self.criterion
+        for level, r0, rows in items:
+            own = rows[t.role]
+            n, w = own.shape[1:]
+            step = max(1, CHUNK_TEXELS // max(1, w))
+            d = np.empty((4, min(step, n), w), own.dtype)
+            d1 = np.empty((4, min(step, n), w), own.dtype) if crit is not None else None
+            out = np.empty((n, w, 4), q.dtype)
+            keep = np.empty((n, w), own.dtype) if self.keep_worst else None
+            for r in range(0, n, step):
+                m = min(step, n - r)
+                q.chunk(own, out, r, m, d[:, :m])
+                if crit is not None:
+                    self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,))
+                    worst = crit.worst(level, rows["lean1"][:, r:r + m], own[:, r:r + m], d1[:, :m], d[:, :m])
+                    self.hist.add(worst)
+                    if keep is not None:
+                        keep[r:r + m] = worst
+            if t.writer is not None:
+                t.writer.write_rows(level, r0, out)
+            if keep is not None:
+                worst_rows.append((level, r0, keep))
+        if self.hist is not None:
+            self.hist.flush()
+        return worst_rows
+
+
+def _map_rows(parts: list[list[tuple[int, int, np.ndarray]]], texel_map) -> None:
+    """Write s_max per texel, safe in every encoding (the largest 1 / s_max of them), to ``texel_map``."""
+    for pieces in zip(*parts):
+        level, r0 = pieces[0][0], pieces[0][1]
+        if level >= len(texel_map.sizes):
+            continue
+        worst = np.maximum.reduce([p[2] for p in pieces]).astype(np.float32)
+        s = np.full(worst.shape, np.inf, np.float32)
+        np.divide(1, worst, out=s, where=worst > 0)
+        texel_map.write_rows(level, r0, s[..., None])
+
+
+def run(bands, options, stats: Stats, targets: list[Target], collect: bool = False, progress=None,
+        texel: bool = False, tau: float = 1.0, texel_map=None) -> PairResult | tuple[PairResult, dict]:
     """The write pass: every target's texels, band by band.
 
     ``targets`` with a writer get their stored rows; all get their error
     measured.  Scales and offsets come from ``stats``.  With ``collect`` the
     float64 values of every level are returned too (tests only: it keeps
-    the whole chain).
+    the whole chain).  With ``texel`` the per-texel criterion of every
+    encoding written (both roles present) is counted as the texels are
+    quantized (:class:`TexelHistogram`).
 
     Parameters
     ----------
@@ -781,6 +1100,14 @@ def run(bands, options, stats: Stats, targets: list[Target],
         Also return every level's float64 values.
     progress : callable, optional
         Called with a ``band i/n`` line about eight times.
+    texel : bool
+        Count the per-texel criterion of every encoding with both roles written.
+    tau : float
+        The criterion's tolerance (> 0).
+    texel_map : object, optional
+        A stream writer with ``sizes`` (its levels) and ``write_rows(level, r0,
+        rows)``: receives (n, w, 1) float32 s_max per texel, the minimum over
+        the encodings (+inf: unbounded), for its levels (needs ``texel``).
 
     Returns
     -------
@@ -806,18 +1133,33 @@ def run(bands, options, stats: Stats, targets: list[Target],
             t.encoding.range_for(*stats.value_range(t.role, base[t.role]))
         t.error = np.zeros(4)
     quant = [(_Quantizer(t, SIGNS[t.role], base[t.role]), t) for t in targets]
+    hists: dict[str, TexelHistogram] = {}
+    sinks = []
+    for q, t in quant:
+        mate = next((q1 for q1, t1 in quant if t1.role == "lean1" and t1.encoding.name == t.encoding.name
+                     and t1.writer is not None), None)
+        if texel and t.role == "lean2" and t.writer is not None and mate is not None \
+                and t.encoding.name not in hists:
+            hists[t.encoding.name] = TexelHistogram(tau)
+            sinks.append(_Sink(q, t, _Criterion(mate, q, base["lean2"], tau), mate, hists[t.encoding.name],
+                               keep_worst=texel_map is not None))
+        else:
+            sinks.append(_Sink(q, t))
+    if texel_map is not None and not hists:
+        raise ValueError("a precision map needs the per-texel criterion of a written pair")
+    # the sinks with a criterion first: they take longest
+    sinks.sort(key=lambda sink: sink.criterion is None)
     collectors = {r: _Collect(sizes, SIGNS[r], base[r]) for r in LEAN_LAYOUT} if collect else None
-
-    def sink_job(qt, items):
-        q, t = qt
-        for level, r0, rows in items:
-            stored = q(rows[t.role])
-            if t.writer is not None:
-                t.writer.write_rows(level, r0, stored)
 
     band_list = _bands(h, w)
     with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
         pending = []
+
+        def drain():
+            parts = [f.result() for f in pending]
+            if texel_map is not None:
+                _map_rows([p for p, sink in zip(parts, sinks) if sink.keep_worst], texel_map)
+
         for i, (r0, r1) in enumerate(band_list):
             b, clamped, invalid = bands(r0, r1)
             rows0 = band_values(b, stats.dtype)
@@ -839,9 +1181,8 @@ def run(bands, options, stats: Stats, targets: list[Target],
                         emit(c, *out)
 
             emit(0, r0, rows0)
-            for f in pending:
-                f.result()
-            pending = [pool.submit(sink_job, qt, items) for qt in quant]
+            drain()
+            pending = [pool.submit(sink, items) for sink in sinks]
             if collectors:
                 for level, row, rows in items:
                     for r, c in collectors.items():
@@ -849,8 +1190,7 @@ def run(bands, options, stats: Stats, targets: list[Target],
             every = max(1, len(band_list) // 8)
             if progress is not None and len(band_list) > 1 and (i + 1) % every == 0:
                 progress(f"band {i + 1}/{len(band_list)}")
-        for f in pending:
-            f.result()
+        drain()
     if gather:
         check_range(stats, [t.encoding for t in targets], options)
         if not float32_is_enough(stats, [t.encoding for t in targets], options):  # proven impossible
@@ -865,7 +1205,7 @@ def run(bands, options, stats: Stats, targets: list[Target],
         bound = t.encoding.error_bound(max_abs, t.scale, t.offset) + extra
         coded[(t.encoding.name, t.role)] = EncodedTexture(t.encoding, [], [], t.scale, t.offset,
                                                          np.asarray(bound, float), error)
-    result = PairResult(stats, coded, len(sizes))
+    result = PairResult(stats, coded, len(sizes), {name: hist.record() for name, hist in hists.items()})
     if collect:
         return result, {r: c.levels for r, c in collectors.items()}
     return result

@@ -402,23 +402,35 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         raise BadInput(f"output name {name!r} {why}")
     precision.check_engine(options.resolved(False))  # before anything is read or made
     progress.step(f"{name}: reading {source}")
+    precision_mode = precision.parse_precision_mode(precision_mode)
+    tau = precision.check_tau(tau)
+    if precision_map is not None:
+        precision.check_precision_map_path(precision_map)
     # The banded pipeline keeps no whole chain: features that need one (the tent filter, an
-    # engine's import, auto formats, the per-texel criterion) take the in-memory path.
-    per_texel = precision_mode != "global" or precision_map is not None
-    is_banded = (options.mip_filter == "box" and options.engine is None and not options.has_auto()
-                 and not per_texel)
+    # engine's import, auto formats) take the in-memory path.  Both count the per-texel criterion.
+    is_banded = options.mip_filter == "box" and options.engine is None and not options.has_auto()
     src = loaded or load_source(source, options, outdir, slopes=not is_banded)
     outdir = ensure_dir(outdir)
     if is_banded:
-        written, stats, b_max, shading = _banded_textures(out, outdir, name, src, options, progress,
-                                                          shininess, allow_unsafe, str(source))
+        written, stats, b_max, texel = _banded_textures(
+            out, outdir, name, src, options, progress, tau,
+            None if precision_map is None else (precision_map, precision_map_levels))
+        shading = None
+        if shininess is not None and precision_mode == "global":
+            progress.step(f"{name}: max safe shininess of every pixel format")
+            shading = _banded_shininess(src, options, written.stats, shininess, allow_unsafe, str(source),
+                                        written.coded)
+        elif shininess is not None:
+            shading = precision.check_texel_shininess(
+                {pf.label: texel[c] for c, pf in options.pixel_formats().items()}, shininess,
+                precision_mode, allow_unsafe, str(source))
         progress.step(f"{name}: manifest and commit")
         doc = {
             **manifest.header("lean", name, build), "source": src.record,
             "options": options.record(), "conventions": options.conventions(),
             "stats": stats,
             "textures": written.records,
-            "precision": {c: precision.lean_precision(b_max, coded) for c, coded in written.encoded.items()},
+            "precision": precision.manifest_precision(b_max, written.encoded, texel),
             **({"shininess": shading} if shading is not None else {}),
         }
         shaders_mod.stage(out, outdir, doc, options.shaders)
@@ -428,7 +440,6 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     progress.step(f"{name}: mip chain {src.size[0]}x{src.size[1]}")
     roles = lean_roles(src.slopes.b, options)
     b_max = float(np.abs(src.slopes.b).max())  # the mean slope never exceeds level 0's
-    precision_mode = precision.parse_precision_mode(precision_mode)
     if shininess is None or precision_mode != "global":
         shading, wide = None, False
     else:
@@ -460,12 +471,20 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     return doc
 
 
-def _banded_textures(out, outdir, name, src, options, progress, shininess, allow_unsafe, where):
-    """The banded pipeline: (WrittenTextures, stats record, b_max, shininess record).
+@dataclass
+class _BandedWritten(WrittenTextures):
+    """:class:`WrittenTextures` of a banded bake, with what its shininess table needs."""
+    stats: object = None
+    coded: dict = field(default_factory=dict)
+    bands: object = None
+
+
+def _banded_textures(out, outdir, name, src, options, progress, tau, precision_map):
+    """The banded pipeline: (written textures, stats record, b_max, container -> per-texel record).
 
     Every file is staged in ``out`` and written band by band by its
-    container's stream writer; with ``shininess`` the pixel formats that are
-    not written are measured too, after the write pass.
+    container's stream writer; the per-texel criterion is counted as the
+    texels are quantized.  ``precision_map``: None or (path, every level).
     """
     w, h = src.size
     written_pf = list(options.pixel_formats().values())
@@ -476,7 +495,7 @@ def _banded_textures(out, outdir, name, src, options, progress, shininess, allow
         inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
     levels = len(maths.level_sizes(w, h))
     wrap = "periodic" if options.edge == "wrap" else "clamp"
-    files, targets = [], []
+    files, targets, smap = [], [], None
     try:
         for pf in written_pf:
             for role in LEAN_LAYOUT:
@@ -484,9 +503,13 @@ def _banded_textures(out, outdir, name, src, options, progress, shininess, allow
                 writer = registry.open_stream(tmp, w, h, levels, pf, LEAN_LAYOUT[role], wrap, options)
                 files.append((pf, role, tmp, writer))
                 targets.append(banded.Target(ENCODINGS[pf.encoding], role, writer))
-        progress.step(f"{name}: {levels} levels, {stats.dtype} pipeline, {len(targets)} textures")
+        if precision_map is not None:
+            smap = precision.open_precision_map(out, precision_map[0], w, h, levels if precision_map[1] else 1)
+        progress.step(f"{name}: {levels} levels, {stats.dtype} pipeline, {len(targets)} textures, "
+                      "per-texel precision")
         result = banded.run(bands, options, stats, targets,
-                            progress=lambda text: progress.step(f"{name}: {text}"))
+                            progress=lambda text: progress.step(f"{name}: {text}"), texel=True, tau=tau,
+                            texel_map=smap)
         progress.step(f"{name}: closing and hashing {len(files)} files")
         inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
 
@@ -495,27 +518,28 @@ def _banded_textures(out, outdir, name, src, options, progress, shininess, allow
             return sha256_file(f[2])
         with ThreadPoolExecutor(max_workers=2) as pool:
             hashes = list(pool.map(finish, files))
+        if smap is not None:
+            smap.close()
     except LeanbakeError as e:
         for f in files:
             f[3].abort()
+        if smap is not None:
+            smap.abort()
         if isinstance(e, BadInput):
             raise
         message = str(e)
         for f in files:  # name the outputs, not their temporary files
             message = message.replace(str(f[2]), str(out.target_of(f[2])))
+        if smap is not None:
+            message = message.replace(smap.path, str(out.target_of(smap.path)))
         raise OutputError(message) from None
     except BaseException:
         for f in files:
             f[3].abort()
+        if smap is not None:
+            smap.abort()
         raise
-    shading = None
-    if shininess is not None:
-        progress.step(f"{name}: max safe shininess of every pixel format")
-        every = [ENCODINGS[e] for e in dict.fromkeys(registry.ENCODING_LABELS.values())]
-        coded = banded.measure(bands, options, stats, every, result.coded)
-        shading, _ = precision.check_shininess(None, stats.b_max, options, shininess, allow_unsafe, where,
-                                               files=precision.shininess_table(coded, stats.b_max))
-    written = WrittenTextures()
+    written = _BandedWritten(stats=stats, coded=result.coded, bands=bands)
     for (pf, role, tmp, _), digest in zip(files, hashes):
         coded = result.coded[(pf.encoding, role)]
         written.records.append({
@@ -527,5 +551,17 @@ def _banded_textures(out, outdir, name, src, options, progress, shininess, allow
                          for k, sem in enumerate(LEAN_LAYOUT[role])],
         })
         written.encoded.setdefault(pf.container, {})[role] = coded
+    texel = {pf.container: result.texel[pf.encoding] for pf in written_pf}
     stats_record = {"texels": stats.texels, "clamped_texels": stats.clamped, "invalid_texels": stats.invalid}
-    return written, stats_record, stats.b_max, shading
+    return written, stats_record, stats.b_max, texel
+
+
+def _banded_shininess(src, options, stats, shininess, allow_unsafe, where, coded):
+    """The manifest's global ``shininess`` record of a banded bake: the pixel formats that are not
+    written are measured too (a second pass over the bands, no texels kept)."""
+    bands = banded.ImageBands(src.image, src.kind, options)
+    every = [ENCODINGS[e] for e in dict.fromkeys(registry.ENCODING_LABELS.values())]
+    coded = banded.measure(bands, options, stats, every, coded)
+    shading, _ = precision.check_shininess(None, stats.b_max, options, shininess, allow_unsafe, where,
+                                           files=precision.shininess_table(coded, stats.b_max))
+    return shading

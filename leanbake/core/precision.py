@@ -345,6 +345,23 @@ def texel_safe_shininess_of(exact: dict[str, np.ndarray], decoded: dict[str, np.
         return np.where(worst > 0, 1.0 / np.where(worst > 0, worst, 1.0), np.inf)
 
 
+def check_tau(tau: float) -> float:
+    """``tau`` as a float, or BadInput unless it is a positive, finite tolerance.
+
+    Parameters
+    ----------
+    tau : float
+        The per-texel criterion's tolerance.
+
+    Returns
+    -------
+    float
+    """
+    if not (tau > 0 and math.isfinite(tau)):
+        raise BadInput(f"tau = {tau}: must be a positive number")
+    return float(tau)
+
+
 def texel_safe_shininess(roles: dict[str, list[np.ndarray]], encoding: str,
                          tau: float = DEFAULT_TAU, rows: int = 256) -> list[np.ndarray]:
     """s_max per texel of every level of a LEAN pair stored in ``encoding``.
@@ -367,8 +384,7 @@ def texel_safe_shininess(roles: dict[str, list[np.ndarray]], encoding: str,
         Per level, (h, w) float64 s_max (inf: unbounded); see
         :func:`texel_safe_shininess_of`.
     """
-    if not (tau > 0 and math.isfinite(tau)):
-        raise BadInput(f"tau = {tau}: must be a positive number")
+    check_tau(tau)
     enc = ENCODINGS[encoding]
     # only M.xy of lean1 enters the criterion; lean2 = (B.x, B.y, M.xx, M.yy) all of it
     used = {"lean1": [3], "lean2": [0, 1, 2, 3]}
@@ -597,6 +613,34 @@ def write_precision_map(out, path, texel_levels: dict[str, list[np.ndarray]], al
     tmp = out.stage(path)
     exr.write_exr(tmp, [lv.astype(np.float32)[..., None] for lv in levels], ("Y",), "float",
                   attributes={"leanbake:semantics": "texel_safe_shininess"})
+
+
+def open_precision_map(out, path, width: int, height: int, levels: int):
+    """Stage the precision map of a banded bake and open it for rows: the file of
+    :func:`write_precision_map`, written band by band.
+
+    Parameters
+    ----------
+    out : leanbake.fileio.OutputSet
+        The bake's staged outputs.
+    path : str or Path
+        The ``.exr`` to write.
+    width, height : int
+        Level-0 size in texels.
+    levels : int
+        Levels to write: 1 (level 0 only) or the whole chain.
+
+    Returns
+    -------
+    leanbake.formats.exr.ExrStreamWriter
+        Takes (n, w, 1) float32 s_max rows per level (``write_rows``), ``close``, ``abort``.
+    """
+    from leanbake.formats import exr
+
+    check_precision_map_path(path)
+    tmp = out.stage(path)
+    return exr.ExrStreamWriter(tmp, width, height, levels, ("Y",), "float",
+                               attributes={"leanbake:semantics": "texel_safe_shininess"})
 
 
 def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: float = DEFAULT_TAU
