@@ -54,6 +54,9 @@ LEVEL0_ULPS = {"lean1": np.array([8.0, 8.0, 16.0, 4.0]), "lean2": np.array([2.0,
 #: 2 * 2^-53 (a 2x2 sum; the taps of a non-integer ratio at most K * 2^-53 with K <= 4),
 #: 15 levels at most; 2^-47 covers it with margin.
 REDUCER_ERROR = 2.0 ** -47
+#: Levels 1 and down are summed in float64 and rounded once to float32 before they are
+#: quantized (half the conversions and arithmetic of float64): 1 eps * max|internal|.
+CAST_ULPS = 1.0
 EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
 
 #: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).
@@ -326,7 +329,7 @@ class Target:
     error: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
-CHUNK_TEXELS = 1 << 17  # quantize in cache-sized pieces
+CHUNK_TEXELS = 1 << 15  # quantize in cache-sized pieces (measured: 2^15 beats 2^14, 2^16, 2^17)
 
 
 class _Quantizer:
@@ -445,7 +448,7 @@ class TexelHistogram:
         self.top = max(self.top, float(worst.max()))
         self.unbounded += int(np.count_nonzero(worst <= 0))
         w32 = np.maximum(worst, 0, dtype=np.float32, casting="unsafe")
-        keys = w32.view(np.int32).ravel()
+        keys = w32.view(np.int32).reshape(-1)
         keys >>= _HIST_SHIFT
         self._keys.append(keys)
 
@@ -457,7 +460,7 @@ class TexelHistogram:
         None
         """
         if self._keys:
-            keys = self._keys[0] if len(self._keys) == 1 else np.concatenate(self._keys)
+            keys = np.concatenate(self._keys, dtype=np.intp)   # bincount counts intp without a copy
             self._keys = []
             self.counts += np.bincount(keys, minlength=_HIST_BINS)
 
@@ -514,7 +517,8 @@ def texel_error_bound(stats: Stats, encoding: Encoding, options, tau: float = 1.
     W_S = max_i(e_Mii + e_Bi (2 b + e_Bi)) + e_Mxy + b (e_Bx + e_By) + e_Bx e_By
     (Gershgorin), lam by at most W_S (Weyl), |dB|^2 by at most
     W_B = sum_i (2 h_Bi e_Bi + e_Bi^2); with the arithmetic of the criterion
-    itself (32 eps of the working type times the largest term),
+    itself (32 eps of the working type times the largest term, 16 eps (max M + b^2) for lam,
+    2^-63 for squares below float32's normal range),
     W = max(W_S / tau, W_B / tau^2) + W_S + rounding.  Every texel's 1/s_max,
     so the minimum and every quantile too, moves by at most W.
 
@@ -550,8 +554,23 @@ def texel_error_bound(stats: Stats, encoding: Encoding, options, tau: float = 1.
     w_b = 2 * hbx * ebx + ebx ** 2 + 2 * hby * eby + eby ** 2
     terms = (max(hxx, hyy) + hxy + hbx * (2 * b + hbx) + hby * (2 * b + hby)) / tau + (hbx ** 2 + hby ** 2) / tau ** 2
     m_max = float(np.max(stats.max_internal("lean2")[2:])) + float(base["lean2"][2])
-    rounding = 32 * EPS[np.dtype(stats.dtype)] * terms + 16 * EPS[np.dtype(np.float64)] * m_max
+    eps = EPS[np.dtype(stats.dtype)]
+    # the criterion's arithmetic: the error terms, and lam's Sigma = M - B B^T (levels 1..)
+    rounding = 32 * eps * terms + 16 * eps * (m_max + b * b) + 2.0 ** -63
     return float(max(w_s / tau, w_b / tau ** 2) + w_s + rounding)
+
+
+def _hypot(a: np.ndarray, b: np.ndarray, scratch: np.ndarray) -> None:
+    """a <- sqrt(a^2 + b^2) in place (numpy's hypot is a scalar libm call per element, 20x slower).
+
+    Relative error a few eps; squares below the type's smallest normal lose
+    their relative precision (an absolute error under 2^-63 for float32, far
+    below any 1/s a criterion could report).
+    """
+    np.multiply(a, a, out=a)
+    np.multiply(b, b, out=scratch)
+    a += scratch
+    np.sqrt(a, out=a)
 
 
 class _Criterion:
@@ -604,7 +623,7 @@ class _Criterion:
         half = d1[1]
         np.subtract(dxx, dyy, out=half)
         half *= 0.5
-        np.hypot(half, dxy, out=half)
+        _hypot(half, dxy, t)
         dxx += dyy
         np.abs(dxx, out=dxx)
         dxx *= 0.5
@@ -624,7 +643,7 @@ class _Criterion:
             lam = d1[2]
             np.subtract(sxx, syy, out=lam)
             lam *= 0.5
-            np.hypot(lam, sxy, out=lam)
+            _hypot(lam, sxy, t)
             sxx += syy
             sxx *= 0.5
             sxx -= lam
@@ -816,7 +835,8 @@ def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, b
     """Proven bound (4,) on |stored value computed here - the float64 pipeline's value|, before
     rounding to ``encoding``, plus the rounding-decision arithmetic, in value units.
 
-    eps * (LEVEL0_ULPS * max|internal|) + REDUCER_ERROR * max|internal| + the quantizer's
+    eps * (LEVEL0_ULPS * max|internal|) + REDUCER_ERROR * max|internal| (+ CAST_ULPS * eps *
+    max|internal| in float32, for levels 1 and down rounded to float32) + the quantizer's
     arithmetic: 1.5 eps * (2 max|internal| + |base - offset| + scale) for the integer
     encodings (first order 1 eps; 0.5 covers the higher orders with room), eps * max|value|
     for the float ones.  See docs/numerics.md.
@@ -845,6 +865,8 @@ def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, b
     eps = EPS[dtype]
     m = stats.max_internal(role)
     values = eps * LEVEL0_ULPS[role] * m + REDUCER_ERROR * m
+    if dtype == np.float32:
+        values = values + eps * CAST_ULPS * m
     if encoding.is_float:
         lo, hi = stats.value_range(role, base)
         return values + eps * np.maximum(np.abs(lo), np.abs(hi))
@@ -1174,7 +1196,9 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
             items: list[tuple[int, int, dict]] = []
 
             def emit(level, row, rows):
-                items.append((level, row, rows))
+                # levels 1.. are float64 sums: quantized in the working type (CAST_ULPS)
+                items.append((level, row, rows if level == 0 else
+                              {r: a.astype(stats.dtype, copy=False) for r, a in rows.items()}))
                 for c in children[level]:
                     out = reducers[c].push(rows)
                     if out is not None:
