@@ -237,3 +237,28 @@ def test_reader_never_crashes_on_corruption():
             dds.read_dds(data)
         except BadInput as e:
             assert "\n" not in str(e)
+
+
+@pytest.mark.parametrize("order", ["level0-first", "interleaved", "reversed"])
+def test_stream_writer_hashes_the_bytes_of_the_file(tmp_path, order):
+    """DdsStreamWriter.sha256 (hashed as rows are written, the out-of-order rest read back) is
+    the sha256 of the file's bytes, whatever order the rows come in, and the file is write_dds's."""
+    import hashlib
+
+    rng = np.random.default_rng(4)
+    levels = [rng.integers(0, 65536, (h, w, 4)).astype(np.uint16)
+              for w, h in [(37, 20), (18, 10), (9, 5), (4, 2), (2, 1), (1, 1)]]
+    rows = [(k, r0, lv[r0:r0 + 3]) for k, lv in enumerate(levels) for r0 in range(0, lv.shape[0], 3)]
+    if order == "interleaved":
+        rows.sort(key=lambda x: (x[1], x[0]))
+    elif order == "reversed":
+        rows.reverse()
+    path = tmp_path / "s.dds"
+    w = dds.DdsStreamWriter(path, 37, 20, len(levels), 11)
+    for k, r0, part in rows:
+        w.write_rows(k, r0, part)
+    digest = w.sha256()
+    w.close()
+    assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
+    dds.write_dds(tmp_path / "w.dds", levels, 11)
+    assert path.read_bytes() == (tmp_path / "w.dds").read_bytes()

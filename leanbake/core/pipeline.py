@@ -514,7 +514,12 @@ def _banded_textures(out, outdir, name, src, options, progress, tau, precision_m
         inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
 
         def finish(f):
-            f[3].close()
+            writer = f[3]
+            if hasattr(writer, "sha256"):   # hashed as written, only the out-of-order part read back
+                digest = writer.sha256()
+                writer.close()
+                return digest
+            writer.close()
             return sha256_file(f[2])
         with ThreadPoolExecutor(max_workers=2) as pool:
             hashes = list(pool.map(finish, files))

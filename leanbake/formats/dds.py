@@ -19,6 +19,7 @@ File layout (all integers little-endian uint32):
 
 from __future__ import annotations
 
+import hashlib
 import os
 import struct
 from dataclasses import dataclass, field
@@ -190,9 +191,14 @@ class DdsStreamWriter:
             self.offsets.append(off)
             off += w * h * texel
             w, h = _next_size(w, h)
+        self.size = off
+        header = header_bytes(width, height, levels, dxgi_format)
+        # sha256 of the bytes in file order, as they are written: the header and every row
+        # that continues the hashed prefix (level 0 arrives in order); the rest is read back
+        self._sha, self._hashed = hashlib.sha256(header), len(header)
         try:
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            os.pwrite(self._fd, header_bytes(width, height, levels, dxgi_format), 0)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+            os.pwrite(self._fd, header, 0)
             os.ftruncate(self._fd, off)
         except OSError as e:
             self.close()
@@ -221,12 +227,36 @@ class DdsStreamWriter:
                                 f"({w}x{h}, {self.channels} x {self.dtype})")
         data = memoryview(np.ascontiguousarray(rows)).cast("B")
         off = self.offsets[level] + r0 * w * self.channels * self.dtype.itemsize
+        if off == self._hashed:
+            self._sha.update(data)
+            self._hashed += len(data)
         try:
             while len(data):
                 n = os.pwrite(self._fd, data, off)
                 data, off = data[n:], off + n
         except OSError as e:
             raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
+
+    def sha256(self) -> str:
+        """Hex sha256 of the whole file: the bytes hashed as they were written, then the rest
+        (the smaller levels, written out of file order) read back.  Call before :meth:`close`.
+
+        Returns
+        -------
+        str
+            64 lowercase hex digits; LeanbakeError when the file cannot be read back.
+        """
+        sha, off = self._sha.copy(), self._hashed
+        try:
+            while off < self.size:
+                chunk = os.pread(self._fd, min(1 << 20, self.size - off), off)
+                if not chunk:
+                    raise OSError("file shorter than written")
+                sha.update(chunk)
+                off += len(chunk)
+        except OSError as e:
+            raise LeanbakeError(f"{self.path}: cannot read DDS back: {getattr(e, 'strerror', None) or e}") from None
+        return sha.hexdigest()
 
     def close(self) -> None:
         """Close the file (also :meth:`abort`; safe to call twice).
