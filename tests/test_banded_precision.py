@@ -191,3 +191,25 @@ def test_memory_model_of_a_16k_bake_fits_4_gib():
     need = pipeline.memory_need(BakeOptions())(16384, 16384, 1, 2)
     assert need < 4 * 2**30
     assert need < 16384 * 16384 * inputs.BAKE_BYTES_PER_TEXEL / 10
+
+
+def test_half_rounding_by_bits_is_numpys():
+    """banded._to_half (integer operations on float32 bits) gives numpy's float16 for every finite
+    |x| < 65520: all patterns of the subnormal range (sampled), around every boundary, and random."""
+    def check(x):
+        out = np.empty(x.shape, np.float16)
+        d = np.empty(x.shape, np.float32)
+        banded._to_half(x, out, d)
+        q = x.astype(np.float16)
+        np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
+        np.testing.assert_array_equal(d, q.astype(np.float32) - x)
+
+    for lo, hi, step in ((0, 0x38800000, 97), (0x38800000 - 8192, 0x38800000 + 8192, 1),
+                         (0x33000000 - 512, 0x33000000 + 512, 1), (0x477FE000 - 4096, 0x477FF000, 1),
+                         (0x3F7FE000, 0x3F802000, 1)):
+        a = np.arange(lo, hi, step, dtype=np.uint32)
+        for sign in (0, 0x80000000):
+            check((a | np.uint32(sign)).view(np.float32))
+    rng = np.random.default_rng(2)
+    x = (rng.standard_normal(1 << 18) * 10.0 ** rng.uniform(-12, 4.7, 1 << 18)).astype(np.float32)
+    check(x[np.abs(x) < 65520])

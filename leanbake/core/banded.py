@@ -332,6 +332,40 @@ class Target:
 CHUNK_TEXELS = 1 << 15  # quantize in cache-sized pieces (measured: 2^15 beats 2^14, 2^16, 2^17)
 
 
+_U32 = np.uint32
+
+
+def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
+    """float32 ``x`` rounded to half (to nearest, ties to even) by integer operations on its bits.
+
+    The same bits as ``x.astype(np.float16)`` for every finite |x| < 65520
+    (larger values are refused before, :func:`check_range`), several times
+    faster where values fall in half's subnormal range, where numpy's
+    conversion takes a slow path.  ``out`` (float16, any strides) receives
+    the half texels (None: only ``d``), ``d`` (float32) the error q - x.
+    """
+    b = x.view(_U32)
+    a = b & _U32(0x7FFFFFFF)
+    r = a >> _U32(13)
+    r &= _U32(1)
+    r += _U32(0xFFF)
+    r += a
+    r &= _U32(0xFFFFE000)          # |x| rounded to 11 significant bits (normal half range)
+    sub = a < _U32(0x38800000)     # |x| < 2^-14: half subnormals, multiples of 2^-24
+    s = a.view(np.float32) + np.float32(0.5)
+    sign = b & _U32(0x80000000)
+    if out is not None:
+        h = r >> _U32(13)
+        h -= _U32(0x1C000)         # exponent bias 127 -> 15
+        np.copyto(h, s.view(_U32) - _U32(0x3F000000), where=sub)
+        h |= sign >> _U32(16)
+        np.copyto(out.view(np.uint16), h, casting="unsafe")
+    s -= np.float32(0.5)
+    np.copyto(r, s.view(_U32), where=sub)
+    r |= sign
+    np.subtract(r.view(np.float32), x, out=d)
+
+
 class _Quantizer:
     """Turns internal rows of one role into one encoding's stored texels, measuring the error."""
 
@@ -380,6 +414,9 @@ class _Quantizer:
             else:
                 x = np.multiply(src, a[k], out=x_buf)
                 x += c[k]
+            if self.enc.name == "half" and x.dtype == np.float32:
+                _to_half(x, None if out is None else out[r:r + m, :, k], dk)
+                continue
             if self.enc.is_float:
                 q = x.astype(self.dtype)
                 if out is not None:
@@ -391,8 +428,9 @@ class _Quantizer:
                 if out is not None:
                     out[r:r + m, :, k] = dk
             dk -= x
-            if out is not None:
-                err[k] = max(err[k], float(dk.max()), -float(dk.min()))
+        if out is not None:
+            for k in channels:
+                err[k] = max(err[k], float(d[k].max()), -float(d[k].min()))
 
 
 # --------------------------------------------------------------------------
