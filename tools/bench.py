@@ -110,8 +110,9 @@ def _tile_map(path: Path, tile_path: Path, size: int) -> Path:
     return path
 
 
-def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int]:
-    """Run ``cmd`` (in ``cwd``); return (wall seconds, peak RSS in bytes) of that process alone."""
+def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int, float]:
+    """Run ``cmd`` (in ``cwd``); return (wall seconds, peak RSS in bytes, CPU seconds user + sys)
+    of that process alone (its threads included)."""
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -120,7 +121,7 @@ def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int]:
     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
     if proc.returncode != 0:
         raise SystemExit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{err}")
-    return wall, usage.ru_maxrss * 1024
+    return wall, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
 
 
 def maketx_path() -> str:
@@ -156,24 +157,28 @@ def load() -> str:
 def alternate(commands: dict[str, list[str]], rounds: int, label: str,
               cwd: dict[str, str] | None = None) -> dict[str, list[tuple[float, int]]]:
     """Run every command once per round, in turn, ``rounds`` times; print each run."""
-    runs: dict[str, list[tuple[float, int]]] = {k: [] for k in commands}
+    runs: dict[str, list[tuple[float, int, float]]] = {k: [] for k in commands}
     for r in range(rounds):
         for name, cmd in commands.items():
-            wall, peak = run_timed(cmd, (cwd or {}).get(name))
-            runs[name].append((wall, peak))
-            print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB",
-                  flush=True)
+            wall, peak, cpu = run_timed(cmd, (cwd or {}).get(name))
+            runs[name].append((wall, peak, cpu))
+            print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  "
+                  f"peak RSS {peak / 2**20:7.0f} MiB", flush=True)
     return runs
 
 
-def med(runs: list[tuple[float, int]]) -> float:
-    return statistics.median(w for w, _ in runs)
+def med(runs: list[tuple[float, int, float]]) -> float:
+    return statistics.median(r[0] for r in runs)
 
 
-def row(name: str, runs: list[tuple[float, int]]) -> str:
-    walls = [w for w, _ in runs]
+def med_cpu(runs: list[tuple[float, int, float]]) -> float:
+    return statistics.median(r[2] for r in runs)
+
+
+def row(name: str, runs: list[tuple[float, int, float]]) -> str:
+    walls = [r[0] for r in runs]
     return (f"  {name:18s} {med(runs):9.2f} {min(walls):7.2f} {max(walls):7.2f} "
-            f"{max(p for _, p in runs) / 2**20:13.0f}")
+            f"{max(r[1] for r in runs) / 2**20:13.0f} {med_cpu(runs):9.2f}")
 
 
 def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[str, list[tuple[float, int]]]:
@@ -194,13 +199,16 @@ def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[
     print(f"bake of a {SIZE}x{SIZE} 16-bit height map, {rounds} alternating rounds; {load()}", flush=True)
     runs = alternate(commands, rounds, f"{SIZE}^2", {"before exr+dds": baseline} if baseline else None)
     print()
-    print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s}")
+    print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s} {'CPU s':>9s}")
     for k in commands:
         print(row(k, runs[k]))
     m = med(runs["maketx"])
     print(f"  ratio leanbake exr+dds / maketx: {med(runs['leanbake exr+dds']) / m:.2f}")
     print(f"  ratio leanbake exr only / maketx: {med(runs['leanbake exr only']) / m:.2f}")
+    print(f"  CPU (user + sys) ratio exr+dds / maketx: {med_cpu(runs['leanbake exr+dds']) / med_cpu(runs['maketx']):.2f}"
+          " (less distorted by a loaded machine than wall time)")
     if baseline:
+        print(f"  CPU ratio exr+dds / before: {med_cpu(runs['leanbake exr+dds']) / med_cpu(runs['before exr+dds']):.3f}")
         print(f"  ratio before exr+dds / maketx: {med(runs['before exr+dds']) / m:.2f} "
               f"(the checkout in {baseline})")
     per_round = [a[0] / b[0] for a, b in zip(runs["leanbake exr+dds"], runs["maketx"])]
@@ -240,7 +248,7 @@ def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int, known: dict)
     for size, r in results.items():
         mk = f"{med(r['maketx']) / mtex[size]:16.3f}" if "maketx" in r else f"{'-':>16s}"
         print(f"  {size:6d} {len(r['leanbake']):4d} {med(r['leanbake']):9.2f} {per[size]:9.3f} "
-              f"{100 * (per[size] / mean - 1):+7.0f}% {max(p for _, p in r['leanbake']) / 2**20:13.0f} {mk}")
+              f"{100 * (per[size] / mean - 1):+7.0f}% {max(x[1] for x in r['leanbake']) / 2**20:13.0f} {mk}")
     if flat:
         print(f"  spread from 2048^2 up: {100 * (min(flat) / mean - 1):+.0f}% .. {100 * (max(flat) / mean - 1):+.0f}% "
               "of the mean")
@@ -251,11 +259,14 @@ class _Steps:
     """A Progress stand-in that records when each step of a bake begins."""
 
     def __init__(self) -> None:
-        self.t0 = time.perf_counter()
-        self.steps: list[tuple[float, str]] = []
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+        self.steps: list[tuple[float, str, float]] = []
 
     def step(self, text: str) -> None:
-        self.steps.append((time.perf_counter() - self.t0, text.split(": ", 1)[-1]))
+        self.steps.append((time.perf_counter() - self.t0, text.split(": ", 1)[-1], time.process_time() - self.c0))
+
+    def now(self) -> tuple[float, str, float]:
+        return time.perf_counter() - self.t0, "", time.process_time() - self.c0
 
     message = advance = step
 
@@ -275,10 +286,13 @@ def bench_stages(workdir: Path) -> None:
     steps = _Steps()
     out = workdir / "stages"
     pipeline.bake(src, out, BakeOptions(height_scale=HEIGHT_SCALE, max_clamped=1.0), progress=steps)
-    marks = [(t, text) for t, text in steps.steps if not text.startswith("band ")]
-    for (t, text), (t_next, _) in zip(marks, marks[1:] + [(time.perf_counter() - steps.t0, "")]):
-        print(f"  {text[:60]:60s} {t_next - t:6.2f} s")
-    print(f"  {'total':60s} {time.perf_counter() - steps.t0:6.2f} s")
+    end = steps.now()
+    marks = [m for m in steps.steps if not m[1].startswith("band ")]
+    print(f"  {'stage':60s} {'wall':>8s} {'CPU':>8s}")
+    for (t, text, c), (t_next, _, c_next) in zip(marks, marks[1:] + [end]):
+        print(f"  {text[:60]:60s} {t_next - t:6.2f} s {c_next - c:6.2f} s")
+    print(f"  {'total':60s} {end[0]:6.2f} s {end[2]:6.2f} s")
+    criterion_cost(src)
 
     t = time.perf_counter()
     inp = oiio.ImageInput.open(str(src))
@@ -309,6 +323,34 @@ def bench_stages(workdir: Path) -> None:
         path.unlink()
     shutil.rmtree(out, ignore_errors=True)
     print(f"  {load()}", flush=True)
+
+
+def criterion_cost(src: Path, rounds: int = 3) -> None:
+    """CPU seconds of the banded write pass (EXR half + DDS unorm16 pair, writers discarded) with
+    and without the per-texel criterion, alternating in this process; prints the medians."""
+    from leanbake.core import banded, inputs
+    from leanbake.core.encoding import ENCODINGS
+    from leanbake.options import BakeOptions
+
+    class Discard:
+        def write_rows(self, *args) -> None:
+            pass
+
+    options = BakeOptions(height_scale=HEIGHT_SCALE, max_clamped=1.0)
+    bands = banded.ImageBands(inputs.read_image(src), "height", options)
+    encodings = [ENCODINGS["half"], ENCODINGS["unorm16"]]
+    stats = banded.plan(bands, options, encodings)
+    cpu: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(rounds):
+        for texel in (False, True):
+            targets = [banded.Target(e, role, Discard()) for e in encodings for role in banded.LEAN_LAYOUT]
+            c0 = time.process_time()
+            banded.run(bands, options, stats, targets, texel=texel)
+            cpu[texel].append(time.process_time() - c0)
+    off, on = statistics.median(cpu[False]), statistics.median(cpu[True])
+    print(f"  per-texel criterion, {SIZE}^2, two containers: write pass {off:.2f} CPU s without, {on:.2f} with "
+          f"(+{on - off:.2f} CPU s, {1e9 * (on - off) / (2 * SIZE * SIZE * 4 / 3):.1f} ns per texel and container; "
+          f"medians of {rounds} alternating runs)")
 
 
 def bench_report(workdir: Path, shininess: float = 1000.0) -> None:

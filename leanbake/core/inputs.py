@@ -574,6 +574,11 @@ def source_slopes(img: SourceImage, kind: str, *, height_scale: float = 1.0,
     return Slopes(b, kind, clamped, int(np.count_nonzero(invalid)))
 
 
+#: Texels of slopes made at a time inside a band: the float64 temporaries stay in cache
+#: (the same numbers as the whole band at once, about twice as fast).
+SLOPE_CHUNK_TEXELS = 1 << 15
+
+
 def band_slopes(img: SourceImage, kind: str, r0: int, r1: int, *, height_scale: float = 1.0,
                 normal_y: str = "gl", edge: str = "wrap", slope_filter: str = "central",
                 input_normal_y: str | None = None) -> tuple[np.ndarray, int, int]:
@@ -605,9 +610,18 @@ def band_slopes(img: SourceImage, kind: str, r0: int, r1: int, *, height_scale: 
         h = img.raw.shape[0]
         halo = np.arange(r0 - 1, r1 + 1)
         halo = halo % h if edge == "wrap" else np.clip(halo, 0, h - 1)
-        b = maths.band_slopes_from_height(img.rows(halo)[..., 0], height_scale, edge=edge,
-                                          slope_filter=slope_filter, normal_y=normal_y)
-        return b, maths.clamp_slope_planes(b), 0
+        heights = img.rows(halo)[..., 0]
+        n, w = r1 - r0, heights.shape[1]
+        b = np.empty((2, n, w))
+        clamped = 0
+        step = max(1, SLOPE_CHUNK_TEXELS // max(1, w))  # each output row needs its rows +-1 only
+        for c0 in range(0, n, step):
+            c1 = min(n, c0 + step)
+            part = maths.band_slopes_from_height(heights[c0:c1 + 2], height_scale, edge=edge,
+                                                 slope_filter=slope_filter, normal_y=normal_y,
+                                                 out=b[:, c0:c1])
+            clamped += maths.clamp_slope_planes(part)
+        return b, clamped, 0
     n, invalid = decode_normal_pixels(img.rows(slice(r0, r1)), img.unorm)
     b, clamped = normal_map_slopes(n, invalid)
     if (input_normal_y or normal_y) != normal_y:

@@ -139,7 +139,8 @@ def _col_derivative(a: np.ndarray, edge: str) -> np.ndarray:
 
 
 def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = "wrap",
-                            slope_filter: str = "central", normal_y: str = "gl") -> np.ndarray:
+                            slope_filter: str = "central", normal_y: str = "gl",
+                            out: np.ndarray | None = None) -> np.ndarray:
     """:func:`slopes_from_height` of one band of rows, from the band and one halo row each side.
 
     ``h``: (n + 2, W) heights in stored units: rows r0 - 1 .. r1 of the image,
@@ -160,16 +161,18 @@ def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: s
         The derivative filter.
     normal_y : {"gl", "dx"}
         Tangent-space +y convention.
+    out : ndarray, optional
+        (2, n, W) float64 planes to write the slopes to (each plane's rows contiguous).
 
     Returns
     -------
     ndarray
-        (2, n, W) float64 planes (b.x, b.y), texel-space slopes.
+        (2, n, W) float64 planes (b.x, b.y), texel-space slopes (``out`` when given).
     """
     if slope_filter not in SLOPE_FILTERS:
         raise ValueError(f"unknown slope filter {slope_filter!r}")
     h = np.asarray(h, dtype=np.float64) * float(height_scale)
-    b = np.empty((2, h.shape[0] - 2, h.shape[1]))
+    b = np.empty((2, h.shape[0] - 2, h.shape[1])) if out is None else out
     dcol = _col_derivative(h, edge)
     if slope_filter == "sobel":
         dcol = 0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:])
