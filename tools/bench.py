@@ -16,12 +16,14 @@ prints figures, it asserts nothing about speed.
   would need about 13 GiB there).  Prints seconds per megatexel and each
   size's deviation from the mean of the sizes from 2048^2 up.
 * **Where the time goes**: one 4096^2 bake in this process, stage by stage
-  (from its progress steps), the EXR compression choices measured on the
-  baked texture, and the isolated 16-bit PNG decode.
+  (from its progress steps, wall and CPU seconds), the CPU cost of the per-texel
+  precision criterion (the write pass with and without it, alternating), the EXR
+  compression choices measured on the baked texture, and the isolated 16-bit PNG decode.
 * Then the reference shader and ``leanbake report`` timings.
 
 Machines are shared and noisy: the load average is printed before and after;
-compare ratios of runs made in the same alternation, not absolute seconds.
+compare ratios of runs made in the same alternation, not absolute seconds.  Every
+run also reports its CPU time (user + sys, all threads), which load inflates less.
 """
 
 from __future__ import annotations
