@@ -405,7 +405,7 @@ def test_job_memory_comes_from_the_pipeline_a_bake_takes(tmp_path, monkeypatch):
             banded_path = False
         except _Banded:
             banded_path = True
-        assert plan_mod.takes_banded_path(opts) == banded_path, j.id
+        assert pipeline.takes_banded_path(opts) == banded_path, j.id
         seen.add(banded_path)
         # 64 x 64 one-channel 16-bit PNGs (see make_sources)
         expect = (banded.memory_need(64, 64, 1, 2, exr_itemsize=2 if "exr" in opts.formats else 0)

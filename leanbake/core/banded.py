@@ -30,7 +30,6 @@ in the EXR pixel type, kept until level 0 is written), and a few bands
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -865,7 +864,7 @@ def statistics(bands, options, dtype=np.float32) -> Stats:
         return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
                 {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()})
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with workers.thread_pool() as pool:  # the process's thread budget
         parts = list(pool.map(one, _bands(h, w)))
     lo = {r: np.min([p[2][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
     hi = {r: np.max([p[3][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}

@@ -12,13 +12,13 @@ Library entry point: :func:`bake`.  The output set for a source named NAME:
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from leanbake import workers
 from leanbake.core import banded, inputs, maths, precision
 from leanbake.core.banded import LEAN_LAYOUT
 from leanbake import shaders as shaders_mod
@@ -190,7 +190,7 @@ def lean_roles(b: np.ndarray, options: BakeOptions) -> dict[str, list[np.ndarray
         ``lean1`` (N.x, N.y, N.z, M.xy) and ``lean2`` (B.x, B.y, M.xx, M.yy) ->
         (h, w, 4) float64 per level.
     """
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with workers.thread_pool() as pool:  # the process's thread budget
         chains = pool.map(lambda channels: lean_levels(b, options, channels), LEAN_LAYOUT.values())
         return dict(zip(LEAN_LAYOUT, chains))
 
@@ -266,12 +266,31 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         return record, coded
 
     written = WrittenTextures()
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with workers.thread_pool() as pool:  # the process's thread budget
         for (pf, role, _), (record, coded) in zip(jobs, pool.map(run, jobs)):
             written.records.append(record)
             written.encoded.setdefault(pf.container, {})[role] = coded
             coded.stored = []  # written; free the memory
     return written
+
+
+def takes_banded_path(options: BakeOptions) -> bool:
+    """Whether a bake with ``options`` runs the banded pipeline (:mod:`leanbake.core.banded`).
+
+    The banded pipeline keeps no whole chain, so the features that need one take the
+    in-memory float64 path: the tent filter, an engine's import, ``auto`` formats.  Both
+    count the per-texel criterion.  (Mixtures and combined bakes are always in memory.)
+
+    Parameters
+    ----------
+    options : BakeOptions
+        The bake's options.
+
+    Returns
+    -------
+    bool
+    """
+    return options.mip_filter == "box" and options.engine is None and not options.has_auto()
 
 
 def default_name(path) -> str:
@@ -406,9 +425,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
     tau = precision.check_tau(tau)
     if precision_map is not None:
         precision.check_precision_map_path(precision_map)
-    # The banded pipeline keeps no whole chain: features that need one (the tent filter, an
-    # engine's import, auto formats) take the in-memory path.  Both count the per-texel criterion.
-    is_banded = options.mip_filter == "box" and options.engine is None and not options.has_auto()
+    is_banded = takes_banded_path(options)
     src = loaded or load_source(source, options, outdir, slopes=not is_banded)
     outdir = ensure_dir(outdir)
     if is_banded:
@@ -521,7 +538,7 @@ def _banded_textures(out, outdir, name, src, options, progress, tau, precision_m
                 return digest
             writer.close()
             return sha256_file(f[2])
-        with ThreadPoolExecutor(max_workers=2) as pool:
+        with workers.thread_pool() as pool:  # the process's thread budget
             hashes = list(pool.map(finish, files))
         if smap is not None:
             smap.close()

@@ -14,10 +14,10 @@ This module is the one home of the shading exponent's default
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from leanbake import workers
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, channel_extremes, encode_levels
 from leanbake.errors import BadInput
 from leanbake.formats import engines, registry
@@ -96,7 +96,7 @@ def safe_shininess(roles: dict[str, list[np.ndarray]], b_max: float) -> dict[str
     """
     encodings = tuple(dict.fromkeys(registry.ENCODING_LABELS.values()))
     jobs = [(enc, role) for enc in encodings for role in roles]
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with workers.thread_pool() as pool:  # the process's thread budget
         done = dict(zip(jobs, pool.map(
             lambda job: encode_levels(roles[job[1]], ENCODINGS[job[0]], keep_decoded=False), jobs)))
     per_encoding = {}
@@ -667,7 +667,7 @@ def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: 
         Container -> per-level (h, w) s_max arrays.
     """
     items = list(pixel_formats.items())
-    with ThreadPoolExecutor(max_workers=2) as pool:   # numpy releases the GIL
+    with workers.thread_pool() as pool:   # the thread budget; numpy releases the GIL
         done = list(pool.map(lambda item: texel_precision(roles, item[1].encoding, tau), items))
     return ({c: d[0] for (c, _), d in zip(items, done)}, {c: d[1] for (c, _), d in zip(items, done)})
 

@@ -207,32 +207,12 @@ class Plan:
 LAYER_BYTES_PER_TEXEL = 64
 
 
-def takes_banded_path(options: BakeOptions) -> bool:
-    """Whether a scene job's bake with ``options`` runs the banded pipeline.
-
-    The rule of :func:`leanbake.core.pipeline.stage_bake` for a bake at the
-    global precision criterion (scene jobs never ask for a per-texel one): the
-    box filter, no engine import, no ``auto`` formats.  Tests pin this to the
-    pipeline's own choice.
-
-    Parameters
-    ----------
-    options : BakeOptions
-        A layer's bake options.
-
-    Returns
-    -------
-    bool
-    """
-    return options.mip_filter == "box" and options.engine is None and not options.has_auto()
-
-
 def job_memory(kind: str, size: tuple[int, int], layers: int = 1, *, options: BakeOptions | None = None,
                channels: int = 1, itemsize: int = 2) -> int:
     """Peak bytes of memory a job needs, from leanbake's own estimate of a bake.
 
     A single bake (``lean``) that takes the banded pipeline
-    (:func:`takes_banded_path`) needs what that pipeline's memory model says
+    (:func:`leanbake.core.pipeline.takes_banded_path`) needs what that pipeline's memory model says
     (:func:`leanbake.core.pipeline.memory_need`, i.e. :func:`leanbake.core.banded.memory_need`:
     the decoded map, the EXR levels kept until level 0 is written, a few
     bands), the same figure the bake checks before it reads pixels.  Other
@@ -261,7 +241,7 @@ def job_memory(kind: str, size: tuple[int, int], layers: int = 1, *, options: Ba
     w, h = size
     if kind == "mixture":
         return 2 * inputs.bake_memory(w, h)
-    if kind == "lean" and options is not None and takes_banded_path(options):
+    if kind == "lean" and options is not None and pipeline.takes_banded_path(options):
         return pipeline.memory_need(options)(w, h, channels, itemsize)
     return inputs.bake_memory(w, h) + max(0, layers - 1) * w * h * LAYER_BYTES_PER_TEXEL
 
