@@ -146,10 +146,11 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
     int
         Bytes.
     """
-    band = min(height, band_rows(width)) * width
+    rows = min(height, band_rows(width))
+    in_flight = min(BANDS_IN_FLIGHT, -(-height // rows))   # a map of one band has one in flight
     return (width * height * channels * itemsize
             + roles * exr_pending_bytes(width, height, exr_itemsize)
-            + BANDS_IN_FLIGHT * band * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
+            + in_flight * rows * width * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
 
 
 # --------------------------------------------------------------------------
