@@ -242,9 +242,6 @@ def test_single_spike_collapses_the_whole_map_lobe():
     assert 0.5 < plain < 0.7
 
 
-@pytest.mark.xfail(strict=True, reason="base slopes are drawn by filter weight only: the whole-map "
-                   "texel's four steep texels (weight 6.1e-5 each) are almost never drawn, so the "
-                   "estimate and its ci95 see the flat texels only (plain 6e-5 against an exact 0.60)")
 def test_single_spike_whole_map_estimate_lies_within_its_ci95_of_the_exact_error():
     b = spike_slopes()
     ev = evaluate.evaluate_surface(evaluate.Surface("spike", b), [S], BakeOptions(), encodings=["exr-float"])

@@ -19,13 +19,27 @@ the source, never on a technique:
 
 * two thirds *ellipse points* ``ht = B + A z``: ``B`` and
   ``A A^T = Sigma + I/s`` are the texel's exact (float64) footprint mean and
-  covariance, ``z`` uniform by area in the disc of radius :data:`RADIUS`,
-  stratified in both r^2 and angle (a Latin hypercube of the two): where a
-  single-lobe fit puts its energy;
-* one third *mode points*: slopes of base texels of the footprint, drawn by
-  jittered stratified sampling of the cumulative filter weight: where the
+  covariance, ``z`` uniform by area in the disc of radius :data:`RADIUS`:
+  where a single-lobe fit puts its energy.  They are drawn from a defensive
+  mixture too: :data:`GROUP_PEAK` of them near base slopes, ``b_t + N(0, I/s)``
+  with t by weight (density q(ht) = sum_t w_t N(ht; b_t, I/s) = G h.z^4, the
+  truth's own sum), the rest uniform, stratified in both r^2 and angle (a
+  Latin hypercube of the two); each gets the balance-heuristic weight of
+  :func:`ellipse_point_weights` (0 outside the ellipse).  So a truth whose
+  peaks are far narrower than the ellipse (a wide Sigma from a few steep
+  texels) is not missed;
+* one third *mode points*: slopes of base texels of the footprint, where the
   truth has its peaks (at high s a footprint of a few texels is a set of
-  glints that ellipse points alone would miss).
+  glints that ellipse points alone would miss).  The measure gives base
+  texel t the mass w_t (its filter weight), but the points are drawn from a
+  defensive mixture (:func:`mode_slopes`): :data:`GROUP_MODE_WEIGHT` of them
+  by weight, the rest by w_t c_t, with c_t = :func:`contribution_bound`
+  ``(1 + |b_t|^2)^4``, each part by jittered stratified sampling of its
+  cumulative mass, and every mode point carries the importance weight
+  (balance heuristic over the whole mixture, :func:`mode_point_weights`)
+  that keeps the sums unbiased for the measure.  So a base texel of tiny
+  weight whose lobe is huge (a grazing slope: 1/h.z^4 = (1 + |b|^2)^2) is
+  drawn in proportion to what it can contribute, not to its weight.
 
 Every group of every texel is drawn afresh (seeded by level, round and
 block, so a run is reproducible), so errors average out over texels and
@@ -51,6 +65,11 @@ GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 #: Half-vectors per group: :data:`GROUP_ELLIPSE` ellipse points, then mode points.
 GROUP_POINTS = 12
 GROUP_ELLIPSE = 8
+#: Of the GROUP_ELLIPSE ellipse-measure points, these are drawn near base slopes (the rest uniform).
+GROUP_PEAK = 2
+#: Mode points per group drawn by filter weight; the other GROUP_POINTS - GROUP_ELLIPSE -
+#: GROUP_MODE_WEIGHT are drawn by weight x :func:`contribution_bound`.
+GROUP_MODE_WEIGHT = 2
 
 
 def sqrt_cov(cov: np.ndarray) -> np.ndarray:
@@ -134,13 +153,40 @@ def ellipse_slopes(B: np.ndarray, sigma: np.ndarray, s: float, z: np.ndarray) ->
     return (B[:, None, :] + np.einsum("tij,tkj->tki", A, zz)).reshape(z.shape)
 
 
+def contribution_bound(b: np.ndarray) -> np.ndarray:
+    """c = (1 + |b|^2)^4: the bound, in units of (s / 2 pi)^2, of the lobe error's
+    integrands at slope ``b``.
+
+    Every lobe the report compares, the truth G (a mixture of N(ht; b_i, I/s)
+    / h.z^4 with weights summing to 1) and any technique's D (covariance at
+    least I/s), is at most (s / 2 pi) / h.z^4 = (s / 2 pi) (1 + |ht|^2)^2 at
+    slope ht.  So G^2 and (D - G)^2 at a mode point ht = b_t are at most
+    (s / 2 pi)^2 c_t, and base texel t's share of the mode part of
+    int G^2 dmu (and of int (D - G)^2 dmu) is at most w_t c_t (s / 2 pi)^2.
+
+    Parameters
+    ----------
+    b : ndarray
+        (..., 2) slopes.
+
+    Returns
+    -------
+    ndarray
+        (...) float64, >= 1, dimensionless.
+    """
+    return (1.0 + b[..., 0] ** 2 + b[..., 1] ** 2) ** 4
+
+
 def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
-                texels: np.ndarray | None = None) -> np.ndarray:
-    """Mode points (T', ..., 2): base slopes at quantiles ``q`` of each texel's
-    cumulative footprint weight (row-major over the footprint).
+                texels: np.ndarray | None = None, q_bound: np.ndarray | None = None):
+    """Mode points: base slopes at quantiles ``q`` of each texel's cumulative footprint
+    weight (row-major over the footprint), and optionally at quantiles ``q_bound`` of its
+    cumulative weight x :func:`contribution_bound`.
 
     ``q``: (T', ...) in [0, 1); ``texels``: (T',) indices into the sample's
-    texels (all of them in order when None).
+    texels (all of them in order when None).  With ``q_bound`` (T', ...) also
+    returns, per texel, Z = sum_t w_t c_t over the footprint (c_t =
+    :func:`contribution_bound` of b_t), which :func:`mode_point_weights` needs.
 
     Parameters
     ----------
@@ -151,36 +197,88 @@ def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
     weights : tuple of ndarray
         The level's (row, column) weights from :func:`footprints`.
     q : ndarray
-        (T', ...) quantiles in [0, 1).
+        (T', ...) quantiles in [0, 1) of the weight.
     texels : ndarray, optional
         (T',) indices into the sample's texels.
+    q_bound : ndarray, optional
+        (T', ...) quantiles in [0, 1) of weight x bound.
 
     Returns
     -------
-    ndarray
-        (T', ..., 2) base slopes.
+    ndarray or tuple
+        (T', ..., 2) base slopes drawn by weight; with ``q_bound`` the tuple
+        (by weight, (T', ..., 2) by weight x bound, (T',) Z).
     """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     if texels is not None:
         r, c = r[texels], c[texels]
     out = np.empty(q.shape + (2,))
+    if q_bound is not None:
+        out_b = np.empty(q_bound.shape + (2,))
+        z = np.empty(len(r))
+
+    def pick(cum, qq):
+        return np.divmod(np.minimum(np.searchsorted(cum, qq * cum[-1], side="right"), len(cum) - 1),
+                         cidx.shape[1])
+
     for t, (i, j) in enumerate(zip(r, c)):
         w = (rval[i][:, None] * cval[j][None, :]).ravel()
-        cum = np.cumsum(w)
-        pick = np.minimum(np.searchsorted(cum, q[t] * cum[-1], side="right"), len(w) - 1)
-        fr, fc = np.divmod(pick, cidx.shape[1])
+        fr, fc = pick(np.cumsum(w), q[t])
         out[t] = b0[ridx[i][fr], cidx[j][fc]]
-    return out
+        if q_bound is not None:
+            wc = w * contribution_bound(b0[ridx[i][:, None], cidx[j][None, :]]).ravel()
+            cum = np.cumsum(wc)
+            z[t] = cum[-1]
+            fr, fc = pick(cum, q_bound[t])
+            out_b[t] = b0[ridx[i][fr], cidx[j][fc]]
+    return out if q_bound is None else (out, out_b, z)
+
+
+def mode_point_weights(x: np.ndarray, z: np.ndarray, by_weight: int, by_bound: int) -> np.ndarray:
+    """Importance weights (T, ...) of mode points ``x`` (T, ..., 2) drawn ``by_weight`` per set
+    from w_t and ``by_bound`` per set from w_t c_t / Z (:func:`mode_slopes`).
+
+    The measure gives base texel t the mass w_t.  The set's draws come from
+    the mixture density p_t = (n_w w_t + n_c w_t c_t / Z) / n (n = n_w + n_c
+    points), and every point, whichever part drew it, gets the balance-heuristic
+    weight ``n w_t / (n p_t) = n / (n_w + n_c c_t / Z)``: it depends on the
+    drawn slope only (c_t = :func:`contribution_bound` of b_t), so texels of
+    equal slope need no sum over the footprint.  Then the weighted sum of
+    f(b_t) over the set has expectation n sum_t w_t f(b_t), as n points drawn
+    by weight alone would; the weights are at most n / n_w (defensive).
+
+    Parameters
+    ----------
+    x : ndarray
+        (T, ..., 2) base slopes drawn by :func:`mode_slopes`.
+    z : ndarray
+        (T,) Z = sum_t w_t c_t of each texel's footprint.
+    by_weight, by_bound : int
+        n_w and n_c.
+
+    Returns
+    -------
+    ndarray
+        (T, ...) float64 weights in (0, n / n_w].
+    """
+    c = contribution_bound(x)
+    zz = z.reshape((len(z),) + (1,) * (c.ndim - 1))
+    return (by_weight + by_bound) / (by_weight + by_bound * c / zz)
 
 
 def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndarray,
                       sigma: np.ndarray, s: float, groups: int, rng: np.random.Generator,
-                      texels: np.ndarray | None = None) -> np.ndarray:
+                      texels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(T', groups, GROUP_POINTS, 2) random evaluation slopes of texels of one level.
 
     ``B``, ``sigma``: (T', ...) exact moments of those texels; ``texels``: their
-    indices into the sample (None: all, in order).  Per group: the
-    :data:`GROUP_ELLIPSE` stratified ellipse points, then stratified mode points.
+    indices into the sample (None: all, in order).  Per group, the
+    :data:`GROUP_ELLIPSE` points of the ellipse measure (first
+    GROUP_ELLIPSE - :data:`GROUP_PEAK` stratified uniform points, then
+    GROUP_PEAK base slopes stratified by weight plus N(0, I/s) offsets), then
+    the :data:`GROUP_MODE_WEIGHT` mode points stratified by weight and the
+    rest stratified by weight x :func:`contribution_bound`.  Their weights
+    come from :func:`point_weights` once the truth at them is known.
 
     Parameters
     ----------
@@ -205,15 +303,98 @@ def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndar
 
     Returns
     -------
-    ndarray
+    slopes : ndarray
         (T', groups, GROUP_POINTS, 2) slopes.
+    z : ndarray
+        (T',) Z = sum_t w_t c_t of each footprint (:func:`mode_slopes`).
     """
     T = len(B)
-    ke, km = GROUP_ELLIPSE, GROUP_POINTS - GROUP_ELLIPSE
-    z = stratified_disc(rng, (T, groups), ke)
-    q = (np.arange(km) + rng.random((T, groups, km))) / km
-    return np.concatenate([ellipse_slopes(B, sigma, s, z), mode_slopes(b0, sample, weights, q, texels)],
-                          axis=2)
+    ku, kp, kw = GROUP_ELLIPSE - GROUP_PEAK, GROUP_PEAK, GROUP_MODE_WEIGHT
+    kc = GROUP_POINTS - GROUP_ELLIPSE - kw
+    disc = stratified_disc(rng, (T, groups), ku)
+    qp = (np.arange(kp) + rng.random((T, groups, kp))) / kp
+    qw = (np.arange(kw) + rng.random((T, groups, kw))) / kw
+    qc = (np.arange(kc) + rng.random((T, groups, kc))) / kc
+    by_w, by_c, zsum = mode_slopes(b0, sample, weights, np.concatenate([qp, qw], axis=2), texels, q_bound=qc)
+    peaks = by_w[:, :, :kp] + rng.standard_normal((T, groups, kp, 2)) / math.sqrt(s)
+    x = np.concatenate([ellipse_slopes(B, sigma, s, disc), peaks, by_w[:, :, kp:], by_c], axis=2)
+    return x, zsum
+
+
+def ellipse_point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma: np.ndarray,
+                          s: float, uniform: int, peak: int) -> np.ndarray:
+    """Importance weights (T, ...) of the ellipse-measure points ``x`` (T, ..., 2).
+
+    The measure is uniform by area over the ellipse E: (ht - B)^T S^-1 (ht - B)
+    <= RADIUS^2, S = Sigma + I/s, density u = 1 / |E| inside, |E| = pi RADIUS^2
+    sqrt(det S).  Per set, ``uniform`` points are drawn from u and ``peak``
+    from q(ht) = sum_t w_t N(ht; b_t, I/s) = G(ht) h.z^4, so every point,
+    either part, gets the balance-heuristic weight
+    ``n u / (n_u u + n_p q) = n / (n_u + n_p q |E|)`` inside E and 0 outside
+    (n = uniform + peak): the weighted sum of f over a set has expectation
+    n int_E f u, and the weights are at most n / n_u (defensive).
+
+    Parameters
+    ----------
+    x : ndarray
+        (T, ..., 2) slopes.
+    log_g : ndarray
+        (T, ...) log G at ``x`` (:func:`ground_truth`, G in 1/sr).
+    B, sigma : ndarray
+        (T, 2) and (T, 3) exact moments (Sigma without 1/s).
+    s : float
+        Blinn-Phong exponent.
+    uniform, peak : int
+        n_u and n_p.
+
+    Returns
+    -------
+    ndarray
+        (T, ...) float64 weights in [0, n / n_u].
+    """
+    S = shading.total_covariance(sigma, s)
+    det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+    pad = (1,) * (x.ndim - 2)
+    d = x - B.reshape((len(B),) + pad + (2,))
+    sxx, sxy, syy, dt = (a.reshape((len(B),) + pad) for a in (S[:, 0], S[:, 1], S[:, 2], det))
+    maha = (syy * d[..., 0] ** 2 - 2 * sxy * d[..., 0] * d[..., 1] + sxx * d[..., 1] ** 2) / dt
+    log_q = log_g - 2.0 * np.log1p(x[..., 0] ** 2 + x[..., 1] ** 2)
+    q_area = np.exp(log_q + math.log(math.pi * RADIUS ** 2) + 0.5 * np.log(dt))
+    n = uniform + peak
+    return np.where(maha <= RADIUS ** 2, n / (uniform + peak * q_area), 0.0)
+
+
+def point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma: np.ndarray, s: float,
+                  z: np.ndarray) -> np.ndarray:
+    """Importance weights (T, J, GROUP_POINTS) of :func:`evaluation_slopes` points.
+
+    A group's weighted sum of f over its points has expectation
+    ``GROUP_POINTS int f dmu``, mu the measure of the module docstring, for
+    any f: :func:`ellipse_point_weights` for the ellipse part,
+    :func:`mode_point_weights` for the mode part.
+
+    Parameters
+    ----------
+    x : ndarray
+        (T, J, GROUP_POINTS, 2) slopes from :func:`evaluation_slopes`.
+    log_g : ndarray
+        (T, J, GROUP_POINTS) log G at them.
+    B, sigma : ndarray
+        (T, 2) and (T, 3) exact moments.
+    s : float
+        Blinn-Phong exponent.
+    z : ndarray
+        (T,) from :func:`evaluation_slopes`.
+
+    Returns
+    -------
+    ndarray
+        (T, J, GROUP_POINTS) float64, dimensionless.
+    """
+    ke, kw = GROUP_ELLIPSE, GROUP_MODE_WEIGHT
+    return np.concatenate([
+        ellipse_point_weights(x[:, :, :ke], log_g[:, :, :ke], B, sigma, s, ke - GROUP_PEAK, GROUP_PEAK),
+        mode_point_weights(x[:, :, ke:], z, kw, GROUP_POINTS - ke - kw)], axis=2)
 
 
 # --------------------------------------------------------------------------

@@ -88,8 +88,9 @@ def lobe_texel_estimates(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, 
     return est, var
 
 
-def group_sums(log_d: np.ndarray, log_g: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group sums of (D - G)^2 and G^2, (T, J) each, from log values (T, J, k).
+def group_sums(log_d: np.ndarray, log_g: np.ndarray, s: float,
+               weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group weighted sums of (D - G)^2 and G^2, (T, J) each, from log values (T, J, k).
 
     Both lobes are at most (s / 2 pi) (1 + |ht|^2)^2 (the covariance is at least
     I/s), so scaling by s / 2 pi keeps every term finite without underflow
@@ -102,15 +103,20 @@ def group_sums(log_d: np.ndarray, log_g: np.ndarray, s: float) -> tuple[np.ndarr
         at k half-vectors of each of J groups of T texels.
     s : float
         Blinn-Phong exponent.
+    weight : ndarray, optional
+        (T, J, k) importance weights of the half-vectors
+        (:func:`leanbake.evaluation.groundtruth.evaluation_slopes`); 1 when None.
 
     Returns
     -------
     num, den : ndarray
-        (T, J) each: sum of (D - G)^2 and of G^2 over each group, in units of
-        (s / 2 pi)^2 sr^-2 (the scale cancels in num / den).
+        (T, J) each: sum of weight (D - G)^2 and of weight G^2 over each group,
+        in units of (s / 2 pi)^2 sr^-2 (the scale cancels in num / den).
     """
     ref = math.log(s / (2 * math.pi))
     g = np.exp(log_g - ref)
     d = np.exp(np.minimum(log_d - ref, 300.0))
-    return np.sum((d - g) ** 2, axis=-1), np.sum(g * g, axis=-1)
-
+    num, den = (d - g) ** 2, g * g
+    if weight is not None:
+        num, den = num * weight, den * weight
+    return np.sum(num, axis=-1), np.sum(den, axis=-1)

@@ -5,7 +5,7 @@ stratified random half-vectors in groups of
 :data:`leanbake.evaluation.groundtruth.GROUP_POINTS`
 (:func:`leanbake.evaluation.groundtruth.evaluation_slopes`).  An
 :class:`Accumulator` keeps, per level, the per-texel, per-group sums of the
-lobe error (:func:`leanbake.evaluation.metrics.group_sums`) of the
+importance-weighted lobe error (:func:`leanbake.evaluation.metrics.group_sums`) of the
 single-Gaussian floor and of every (shininess, technique, encoding), and the
 per-texel moment errors.  :func:`converge` runs the first round and then
 grows the levels behind every coarse figure whose ci95 misses the target
@@ -186,15 +186,16 @@ class Accumulator:
                 for si, s in enumerate(self.shininess):
                     self.say(f"{self.surface.name}: ground truth at s = {s:g}, level {L}")
                     rng = np.random.default_rng([self.seed, L, self.round, bi, si])
-                    x = groundtruth.evaluation_slopes(self.surface.b, lv.sample, lv.weights, B, sig, s,
-                                                      j1 - j0, rng, tex)
+                    x, zsum = groundtruth.evaluation_slopes(self.surface.b, lv.sample, lv.weights, B, sig, s,
+                                                          j1 - j0, rng, tex)
                     T, J, k, _ = x.shape
                     h = shading.direction_of(x)
                     log_g = groundtruth.ground_truth(self.surface.b, lv.sample, lv.weights,
                                                      x.reshape(T, J * k, 2), s, texels=tex).reshape(T, J, k)
                     log_f = shading.log_ndf(h, B[:, None, None], sig[:, None, None], s)
-                    fl, den = group_sums(log_f, log_g, s)
-                    work[(L, bi, si)] = (h, log_g)
+                    pw = groundtruth.point_weights(x, log_g, B, sig, s, zsum)
+                    fl, den = group_sums(log_f, log_g, s, pw)
+                    work[(L, bi, si)] = (h, log_g, pw)
                     self._put(lv.den, si, den, bi, blocks[L])
                     self._put(lv.floor, si, fl, bi, blocks[L])
         self.timings["truth_s"] += time.perf_counter() - t0
@@ -230,9 +231,9 @@ class Accumulator:
                         for bi, (tex, _, _) in enumerate(blocks[L]):
                             center, sigma = technique_lobe(tech, {k: v[tex] for k, v in at_level.items()},
                                                            s, self.surface)
-                            h, log_g = work[(L, bi, si)]
+                            h, log_g, pw = work[(L, bi, si)]
                             log_d = shading.log_ndf(h, center[:, None, None], sigma[:, None, None], s)
-                            self._put(lv.num, key, group_sums(log_d, log_g, s)[0], bi, blocks[L])
+                            self._put(lv.num, key, group_sums(log_d, log_g, s, pw)[0], bi, blocks[L])
                         if lv.sample.texels > n_old[L]:
                             new = np.arange(n_old[L], lv.sample.texels)
                             center, sigma = technique_lobe(tech, {k: v[new] for k, v in at_level.items()},
