@@ -156,3 +156,69 @@ def test_decoded_texels_equal_the_full_encoding(rng):
         for smp, lv, g in zip(samples, full, got):
             r, c = smp.grid()
             np.testing.assert_array_equal(g, lv[r, c])
+
+
+def _weighted_draws(s=1000.0, groups=4000):
+    """The 2 x 2 level of a 16 x 16 map of gentle slopes with one steep texel (slope 6, weight
+    1/64 in its 8 x 8 box footprint): the evaluation points of every texel, their weights and
+    the texels' exact moments."""
+    b = np.random.default_rng(7).normal(0, 0.2, (16, 16, 2))
+    b[5, 6] = (6.0, 0.0)
+    samples = groundtruth.select_texels(16, 16, max_texels=4)
+    wts = groundtruth.footprints(16, 16, samples)
+    smp = samples[3]
+    assert smp.texels == 4 and smp.footprint == 64
+    m = groundtruth.footprint_moments(b, smp, wts[3])
+    B, sig = shading.lean_lobe(m[:, 3:5], m[:, 5:8])
+    x, z = groundtruth.evaluation_slopes(b, smp, wts[3], B, sig, s, groups, np.random.default_rng(3))
+    T, J, k, _ = x.shape
+    log_g = groundtruth.ground_truth(b, smp, wts[3], x.reshape(T, J * k, 2), s).reshape(T, J, k)
+    pw = groundtruth.point_weights(x, log_g, B, sig, s, z)
+    rr, cc = smp.grid()
+    patches = [b[8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(-1, 2) for i, j in zip(rr, cc)]
+    return x, pw, B, shading.total_covariance(sig, s), patches
+
+
+def _close(sums, exact):
+    """The mean over groups of (T, J) weighted sums is within 4 standard errors of ``exact`` (T,)."""
+    mean, se = sums.mean(1), sums.std(1, ddof=1) / math.sqrt(sums.shape[1])
+    assert np.all(np.abs(mean - exact) <= 4 * se + 1e-12), (mean, exact, se)
+
+
+def test_weighted_mode_points_are_unbiased_and_draw_the_rare_steep_texel():
+    x, pw, _, _, patches = _weighted_draws()
+    ke, kw = groundtruth.GROUP_ELLIPSE, groundtruth.GROUP_MODE_WEIGHT
+    km = groundtruth.GROUP_POINTS - ke
+    xm, wm = x[:, :, ke:], pw[:, :, ke:]
+    assert np.all(wm > 0) and np.all(wm <= km / kw + 1e-12)          # defensive: at most 4 / 2
+    for f in (lambda v: np.ones(v.shape[:-1]), lambda v: np.sum(v * v, -1),
+              lambda v: (1 + np.sum(v * v, -1)) ** 4):
+        # the measure's mode part: mass 1/64 at each of the footprint's base slopes
+        exact = np.array([km * np.mean(f(p)) for p in patches])
+        _close(np.sum(wm * f(xm), -1), exact)
+    # the texel whose footprint holds the steep texel draws it in nearly every bound-drawn point,
+    # where drawing by weight alone would find it in 1/64 of the draws
+    steep = [t for t, p in enumerate(patches) if np.any(p[:, 0] == 6.0)]
+    assert len(steep) == 1
+    hit = np.all(xm[steep[0], :, kw:] == (6.0, 0.0), axis=-1)
+    assert hit.mean() > 0.9
+
+
+def test_weighted_ellipse_points_are_unbiased_for_the_uniform_ellipse():
+    s = 1000.0
+    x, pw, B, S, patches = _weighted_draws(s)
+    ke, kp = groundtruth.GROUP_ELLIPSE, groundtruth.GROUP_PEAK
+    xe, we = x[:, :, :ke], pw[:, :, :ke]
+    assert np.all(we >= 0) and np.all(we <= ke / (ke - kp) + 1e-12)
+    d = xe - B[:, None, None]
+    det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+    maha = (S[:, None, None, 2] * d[..., 0] ** 2 - 2 * S[:, None, None, 1] * d[..., 0] * d[..., 1]
+            + S[:, None, None, 0] * d[..., 1] ** 2) / det[:, None, None]
+    area = math.pi * groundtruth.RADIUS ** 2 * np.sqrt(det)
+    # uniform over the ellipse: total mass 1, E[maha] = RADIUS^2 / 2
+    _close(np.sum(we, -1), np.full(4, float(ke)))
+    _close(np.sum(we * maha, -1), np.full(4, ke * groundtruth.RADIUS ** 2 / 2))
+    # a bump of the truth's width at a base slope well inside the ellipse: int f u = (2 pi / s) / |E|
+    p = np.array([pt[np.argmin(np.sum((pt - c) ** 2, -1))] for pt, c in zip(patches, B)])
+    bump = np.exp(-0.5 * s * np.sum((xe - p[:, None, None]) ** 2, -1))
+    _close(np.sum(we * bump, -1), ke * (2 * math.pi / s) / area)

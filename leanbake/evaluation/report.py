@@ -26,11 +26,13 @@ from leanbake.formats import registry
 
 METRICS = {
     "lobe": "relative L2 error ||D - G|| / ||G|| of the specular lobe D (1/sr, with the 1/h.z^4 "
-            "Jacobian) against the ground truth G, over half-vectors drawn at random per texel in groups of "
-            "12: 8 uniform by area over the 3-sigma ellipse of the footprint's exact slope distribution "
-            "(stratified in r^2 and angle), 4 at base-texel slopes of the footprint (stratified by its "
-            "filter weight); per texel a jackknife over the groups; lobe_rmse = RMS over the texels of a "
-            "level (drawn at random), lobe_worst = the largest",
+            "Jacobian) against the ground truth G, with the measure 2/3 uniform by area over the 3-sigma "
+            "ellipse of the footprint's exact slope distribution and 1/3 the footprint's base-texel slopes "
+            "by filter weight; estimated from importance-weighted half-vectors drawn at random per texel in "
+            "groups of 12 (8 for the ellipse: 6 uniform, stratified in r^2 and angle, 2 near base slopes; "
+            "4 base slopes: 2 by filter weight, 2 by weight x (1 + |b|^2)^4; balance-heuristic weights); "
+            "per texel a jackknife over the groups; lobe_rmse = RMS over the texels of a level (drawn at "
+            "random), lobe_worst = the largest",
     "mean": "first-moment error: Mahalanobis distance of the lobe centre from the footprint's exact mean "
             "slope, in units of the true lobe's standard deviation (true S = Sigma + I/s); RMS per level",
     "cov": "second-moment error: ||S' - S||_F / ||S||_F, technique's shading covariance S' vs the "
