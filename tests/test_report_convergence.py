@@ -11,7 +11,7 @@ Two checks against references that do not use leanbake's estimator:
   footprints are the same waves and their reference takes minutes): a Monte
   Carlo estimate re-derived here from the metric's definition, with 10x the
   half-vectors per texel the report ended with, at every texel of the
-  coarse levels.
+  coarse levels; its own ci95 adds in quadrature to the report's.
 
 The metric (leanbake.evaluation.evaluate): per texel
 e^2 = int (D - G)^2 dmu / int G^2 dmu, with mu = 2/3 uniform over the ellipse
@@ -165,12 +165,17 @@ def wave_slopes(n=128):
     return leanref.ref_slopes(h, 4.0)
 
 
-def reference_level(b, level, points, rng, names):
+def reference_level(b, level, points, rng, names, variance=False):
     """RMS over every texel of a box level of the per-texel lobe error, ``points`` random
-    half-vectors per texel (two thirds ellipse, one third base slopes); per technique."""
+    half-vectors per texel (two thirds ellipse, one third base slopes); per technique.
+
+    With ``variance``, per technique (RMS, its sampling variance): per texel the delta-method
+    variance of the ratio of sums, sum over the two strata (ellipse, base slopes) of
+    n_s var_s(num - R den) / (sum den)^2; per level the mean's variance / (4 mean)."""
     f = 2 ** level
     H, W, _ = b.shape
     acc = {n: [] for n in names}
+    var = {n: [] for n in names}
     ke = 2 * points // 3
     km = points - ke
     for i in range(H // f):
@@ -187,8 +192,16 @@ def reference_level(b, level, points, rng, names):
             for n in names:
                 c, cov = technique_lobe(n, patch, np.float16)
                 D = np.exp(log_gauss(x, c, cov + np.eye(2) / S) - math.log(S))
-                acc[n].append(np.sum((D - G) ** 2) / np.sum(G * G))
-    return {n: math.sqrt(np.mean(v)) for n, v in acc.items()}
+                num, den = (D - G) ** 2, G * G
+                R = np.sum(num) / np.sum(den)
+                acc[n].append(R)
+                resid = num - R * den
+                var[n].append((ke * np.var(resid[:ke], ddof=1) + km * np.var(resid[ke:], ddof=1))
+                              / np.sum(den) ** 2)
+    if not variance:
+        return {n: math.sqrt(np.mean(v)) for n, v in acc.items()}
+    return {n: (math.sqrt(np.mean(acc[n])), np.sum(var[n]) / len(var[n]) ** 2 / (4 * np.mean(acc[n])))
+            for n in names}
 
 
 def test_wave_field_figures_lie_within_their_ci95_of_a_10x_denser_reference():
@@ -205,16 +218,22 @@ def test_wave_field_figures_lie_within_their_ci95_of_a_10x_denser_reference():
     for L in coarse:
         points = 10 * ev.convergence["half_vectors_per_texel"][L]
         assert ev.samples[L].texels == ev.samples[L].population     # every texel: only h is sampled
-        for n, v in reference_level(b, L, points, rng, names).items():
+        for n, v in reference_level(b, L, points, rng, names, variance=True).items():
             ref[n].append(v)
     for n in names:
         r = next(r for r in ev.results if r["technique"] == n)
-        want = float(np.mean(ref[n]))
-        assert abs(r["lobe_coarse"] - want) <= r["lobe_coarse_ci95"], (n, r["lobe_coarse"], want,
-                                                                       r["lobe_coarse_ci95"])
+        want = float(np.mean([v for v, _ in ref[n]]))
+        # the reference is a Monte Carlo estimate too: its own ci95 (normal, thousands of points
+        # per texel) adds in quadrature.  It matters since the weighted proposal: LEAN's ci95 here
+        # is 0.0025, and three 10x references with different seeds spread over 0.6305-0.6332
+        # (a 60x one: 0.6317)
+        ref_ci = 1.96 * math.sqrt(sum(v for _, v in ref[n])) / len(ref[n])
+        tol = math.hypot(r["lobe_coarse_ci95"], ref_ci)
+        assert abs(r["lobe_coarse"] - want) <= tol, (n, r["lobe_coarse"], want, r["lobe_coarse_ci95"], ref_ci)
+        assert ref_ci <= r["lobe_coarse_ci95"]      # still a denser reference than the estimate
         assert r["lobe_coarse_ci95"] <= 0.05 * r["lobe_coarse"]
     # the ordering the deterministic pattern got wrong: plain is far worse than Toksvig
-    plain, toksvig, lean = (np.mean(ref[n]) for n in names)
+    plain, toksvig, lean = (np.mean([v for v, _ in ref[n]]) for n in names)
     assert plain > 1.8 * toksvig and lean < 0.72 * toksvig
 
 

@@ -31,15 +31,16 @@ the source, never on a technique:
 * one third *mode points*: slopes of base texels of the footprint, where the
   truth has its peaks (at high s a footprint of a few texels is a set of
   glints that ellipse points alone would miss).  The measure gives base
-  texel t the mass w_t (its filter weight), but the points are drawn from a
-  defensive mixture (:func:`mode_slopes`): :data:`GROUP_MODE_WEIGHT` of them
-  by weight, the rest by w_t c_t, with c_t = :func:`contribution_bound`
-  ``(1 + |b_t|^2)^4``, each part by jittered stratified sampling of its
-  cumulative mass, and every mode point carries the importance weight
-  (balance heuristic over the whole mixture, :func:`mode_point_weights`)
-  that keeps the sums unbiased for the measure.  So a base texel of tiny
-  weight whose lobe is huge (a grazing slope: 1/h.z^4 = (1 + |b|^2)^2) is
-  drawn in proportion to what it can contribute, not to its weight.
+  texel t the mass w_t (its filter weight), but the points are not drawn by
+  weight alone (:func:`mode_points`): the footprint is split by
+  c_t = :func:`contribution_bound` ``(1 + |b_t|^2)^4`` at its weighted mean
+  Z = sum_t w_t c_t; :data:`GROUP_MODE_WEIGHT` points are drawn by weight
+  among the texels with c_t <= Z, the rest by w_t c_t among those above,
+  each part by jittered stratified sampling of its cumulative mass, with
+  the importance weights that keep the sums unbiased for the measure.  So a
+  base texel of tiny weight whose lobe is huge (a grazing slope: 1/h.z^4 =
+  (1 + |b|^2)^2) is drawn in proportion to what it can contribute, not to
+  its weight.
 
 Every group of every texel is drawn afresh (seeded by level, round and
 block, so a run is reproducible), so errors average out over texels and
@@ -67,8 +68,9 @@ GROUP_POINTS = 12
 GROUP_ELLIPSE = 8
 #: Of the GROUP_ELLIPSE ellipse-measure points, these are drawn near base slopes (the rest uniform).
 GROUP_PEAK = 2
-#: Mode points per group drawn by filter weight; the other GROUP_POINTS - GROUP_ELLIPSE -
-#: GROUP_MODE_WEIGHT are drawn by weight x :func:`contribution_bound`.
+#: Mode points per group drawn by filter weight in the low part of the footprint; the other
+#: GROUP_POINTS - GROUP_ELLIPSE - GROUP_MODE_WEIGHT by weight x :func:`contribution_bound` in
+#: the high part (:func:`mode_points`).
 GROUP_MODE_WEIGHT = 2
 
 
@@ -178,15 +180,12 @@ def contribution_bound(b: np.ndarray) -> np.ndarray:
 
 
 def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
-                texels: np.ndarray | None = None, q_bound: np.ndarray | None = None):
-    """Mode points: base slopes at quantiles ``q`` of each texel's cumulative footprint
-    weight (row-major over the footprint), and optionally at quantiles ``q_bound`` of its
-    cumulative weight x :func:`contribution_bound`.
+                texels: np.ndarray | None = None) -> np.ndarray:
+    """Base slopes (T', ..., 2) at quantiles ``q`` of each texel's cumulative footprint
+    weight (row-major over the footprint).
 
     ``q``: (T', ...) in [0, 1); ``texels``: (T',) indices into the sample's
-    texels (all of them in order when None).  With ``q_bound`` (T', ...) also
-    returns, per texel, Z = sum_t w_t c_t over the footprint (c_t =
-    :func:`contribution_bound` of b_t), which :func:`mode_point_weights` needs.
+    texels (all of them in order when None).
 
     Parameters
     ----------
@@ -197,73 +196,107 @@ def mode_slopes(b0: np.ndarray, sample: "LevelSample", weights, q: np.ndarray,
     weights : tuple of ndarray
         The level's (row, column) weights from :func:`footprints`.
     q : ndarray
-        (T', ...) quantiles in [0, 1) of the weight.
+        (T', ...) quantiles in [0, 1).
     texels : ndarray, optional
         (T',) indices into the sample's texels.
-    q_bound : ndarray, optional
-        (T', ...) quantiles in [0, 1) of weight x bound.
 
     Returns
     -------
-    ndarray or tuple
-        (T', ..., 2) base slopes drawn by weight; with ``q_bound`` the tuple
-        (by weight, (T', ..., 2) by weight x bound, (T',) Z).
+    ndarray
+        (T', ..., 2) base slopes.
     """
     ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
     if texels is not None:
         r, c = r[texels], c[texels]
     out = np.empty(q.shape + (2,))
-    if q_bound is not None:
-        out_b = np.empty(q_bound.shape + (2,))
-        z = np.empty(len(r))
-
-    def pick(cum, qq):
-        return np.divmod(np.minimum(np.searchsorted(cum, qq * cum[-1], side="right"), len(cum) - 1),
-                         cidx.shape[1])
-
     for t, (i, j) in enumerate(zip(r, c)):
         w = (rval[i][:, None] * cval[j][None, :]).ravel()
-        fr, fc = pick(np.cumsum(w), q[t])
+        cum = np.cumsum(w)
+        pick = np.minimum(np.searchsorted(cum, q[t] * cum[-1], side="right"), len(w) - 1)
+        fr, fc = np.divmod(pick, cidx.shape[1])
         out[t] = b0[ridx[i][fr], cidx[j][fc]]
-        if q_bound is not None:
-            wc = w * contribution_bound(b0[ridx[i][:, None], cidx[j][None, :]]).ravel()
-            cum = np.cumsum(wc)
-            z[t] = cum[-1]
-            fr, fc = pick(cum, q_bound[t])
-            out_b[t] = b0[ridx[i][fr], cidx[j][fc]]
-    return out if q_bound is None else (out, out_b, z)
+    return out
 
 
-def mode_point_weights(x: np.ndarray, z: np.ndarray, by_weight: int, by_bound: int) -> np.ndarray:
-    """Importance weights (T, ...) of mode points ``x`` (T, ..., 2) drawn ``by_weight`` per set
-    from w_t and ``by_bound`` per set from w_t c_t / Z (:func:`mode_slopes`).
+def mode_points(b0: np.ndarray, sample: "LevelSample", weights, q_low: np.ndarray,
+                q_high: np.ndarray, texels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mode points of each texel, split by :func:`contribution_bound`, and their importance weights.
 
-    The measure gives base texel t the mass w_t.  The set's draws come from
-    the mixture density p_t = (n_w w_t + n_c w_t c_t / Z) / n (n = n_w + n_c
-    points), and every point, whichever part drew it, gets the balance-heuristic
-    weight ``n w_t / (n p_t) = n / (n_w + n_c c_t / Z)``: it depends on the
-    drawn slope only (c_t = :func:`contribution_bound` of b_t), so texels of
-    equal slope need no sum over the footprint.  Then the weighted sum of
-    f(b_t) over the set has expectation n sum_t w_t f(b_t), as n points drawn
-    by weight alone would; the weights are at most n / n_w (defensive).
+    The measure's mode part gives base texel t of the footprint the mass w_t
+    (its filter weight).  Per texel, with c_t = :func:`contribution_bound`
+    of b_t and Z = sum_t w_t c_t, the footprint is split into the *low* part
+    (c_t <= Z) and the *high* part (c_t > Z, never all of it).  The
+    n_l = ``q_low.shape[-1]`` points of a set are drawn by weight in the low
+    part, the n_h = ``q_high.shape[-1]`` points by w_t c_t in the high part,
+    each by jittered stratified sampling of the part's cumulative mass
+    (quantiles ``q_low``, ``q_high``; footprint row-major).  With n = n_l + n_h,
+    the weights are
+
+    * low part: ``n W_l / n_l``, W_l = sum of w_t over the low part;
+    * high part: ``(n / n_h) Z_h / c_t``, Z_h = sum of w_t c_t over the high part;
+
+    so the weighted sum of f(b_t) over a set has expectation
+    ``n sum_t w_t f(b_t)`` for any f, as n points drawn by weight alone
+    would.  Both weights are at most n / n_l and n / n_h (in the high part
+    c_t > Z >= Z_h), so the mixture is defensive.  Where the two parts
+    coincide (every c_t equal: no high part), all n points are drawn by
+    weight with weight 1.  Drawing the parts separately (stratified by the
+    bound) rather than from one mixture of the two keeps the number of
+    points that land on a rare, bright texel fixed: a point drawn by weight
+    never lands there by chance, so the spread between groups does not
+    hide a rare event.
 
     Parameters
     ----------
-    x : ndarray
-        (T, ..., 2) base slopes drawn by :func:`mode_slopes`.
-    z : ndarray
-        (T,) Z = sum_t w_t c_t of each texel's footprint.
-    by_weight, by_bound : int
-        n_w and n_c.
+    b0 : ndarray
+        (H, W, 2) level-0 slopes.
+    sample : LevelSample
+        The level's sampled texels.
+    weights : tuple of ndarray
+        The level's (row, column) weights from :func:`footprints`.
+    q_low, q_high : ndarray
+        (T', ..., n_l) and (T', ..., n_h) quantiles in [0, 1).
+    texels : ndarray, optional
+        (T',) indices into the sample's texels (None: all, in order).
 
     Returns
     -------
-    ndarray
-        (T, ...) float64 weights in (0, n / n_w].
+    slopes : ndarray
+        (T', ..., n, 2) base slopes, the low part's first.
+    point_weights : ndarray
+        (T', ..., n) importance weights, dimensionless.
     """
-    c = contribution_bound(x)
-    zz = z.reshape((len(z),) + (1,) * (c.ndim - 1))
-    return (by_weight + by_bound) / (by_weight + by_bound * c / zz)
+    ridx, rval, cidx, cval, r, c = _texel_support(sample, weights)
+    if texels is not None:
+        r, c = r[texels], c[texels]
+    nl, nh = q_low.shape[-1], q_high.shape[-1]
+    n = nl + nh
+    out = np.empty(q_low.shape[:-1] + (n, 2))
+    pw = np.empty(q_low.shape[:-1] + (n,))
+
+    def pick(cum, qq):
+        return np.minimum(np.searchsorted(cum, qq * cum[-1], side="right"), len(cum) - 1)
+
+    for t, (i, j) in enumerate(zip(r, c)):
+        w = (rval[i][:, None] * cval[j][None, :]).ravel()
+        slopes = b0[ridx[i][:, None], cidx[j][None, :]].reshape(-1, 2)
+        bound = contribution_bound(slopes)
+        wc = w * bound
+        z = wc.sum()
+        high = (bound > z * (1 + 1e-9)) & (w > 0)
+        if not high.any():
+            cum = np.cumsum(w)
+            out[t] = slopes[pick(cum, np.concatenate([q_low[t], q_high[t]], axis=-1))]
+            pw[t] = 1.0
+            continue
+        low = np.where(high, 0.0, w)
+        out[t, ..., :nl, :] = slopes[pick(np.cumsum(low), q_low[t])]
+        pw[t, ..., :nl] = n * low.sum() / nl
+        hc = np.where(high, wc, 0.0)
+        k = pick(np.cumsum(hc), q_high[t])
+        out[t, ..., nl:, :] = slopes[k]
+        pw[t, ..., nl:] = (n / nh) * hc.sum() / bound[k]
+    return out, pw
 
 
 def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndarray,
@@ -276,9 +309,9 @@ def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndar
     :data:`GROUP_ELLIPSE` points of the ellipse measure (first
     GROUP_ELLIPSE - :data:`GROUP_PEAK` stratified uniform points, then
     GROUP_PEAK base slopes stratified by weight plus N(0, I/s) offsets), then
-    the :data:`GROUP_MODE_WEIGHT` mode points stratified by weight and the
-    rest stratified by weight x :func:`contribution_bound`.  Their weights
-    come from :func:`point_weights` once the truth at them is known.
+    the mode points of :func:`mode_points` (:data:`GROUP_MODE_WEIGHT` in its
+    low part).  The ellipse points' weights come from :func:`point_weights`
+    once the truth at them is known.
 
     Parameters
     ----------
@@ -305,8 +338,8 @@ def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndar
     -------
     slopes : ndarray
         (T', groups, GROUP_POINTS, 2) slopes.
-    z : ndarray
-        (T',) Z = sum_t w_t c_t of each footprint (:func:`mode_slopes`).
+    mode_weights : ndarray
+        (T', groups, GROUP_POINTS - GROUP_ELLIPSE) importance weights of the mode points.
     """
     T = len(B)
     ku, kp, kw = GROUP_ELLIPSE - GROUP_PEAK, GROUP_PEAK, GROUP_MODE_WEIGHT
@@ -315,10 +348,9 @@ def evaluation_slopes(b0: np.ndarray, sample: "LevelSample", weights, B: np.ndar
     qp = (np.arange(kp) + rng.random((T, groups, kp))) / kp
     qw = (np.arange(kw) + rng.random((T, groups, kw))) / kw
     qc = (np.arange(kc) + rng.random((T, groups, kc))) / kc
-    by_w, by_c, zsum = mode_slopes(b0, sample, weights, np.concatenate([qp, qw], axis=2), texels, q_bound=qc)
-    peaks = by_w[:, :, :kp] + rng.standard_normal((T, groups, kp, 2)) / math.sqrt(s)
-    x = np.concatenate([ellipse_slopes(B, sigma, s, disc), peaks, by_w[:, :, kp:], by_c], axis=2)
-    return x, zsum
+    peaks = mode_slopes(b0, sample, weights, qp, texels) + rng.standard_normal((T, groups, kp, 2)) / math.sqrt(s)
+    modes, mode_weights = mode_points(b0, sample, weights, qw, qc, texels)
+    return np.concatenate([ellipse_slopes(B, sigma, s, disc), peaks, modes], axis=2), mode_weights
 
 
 def ellipse_point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma: np.ndarray,
@@ -365,13 +397,13 @@ def ellipse_point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma
 
 
 def point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma: np.ndarray, s: float,
-                  z: np.ndarray) -> np.ndarray:
+                  mode_weights: np.ndarray) -> np.ndarray:
     """Importance weights (T, J, GROUP_POINTS) of :func:`evaluation_slopes` points.
 
     A group's weighted sum of f over its points has expectation
     ``GROUP_POINTS int f dmu``, mu the measure of the module docstring, for
-    any f: :func:`ellipse_point_weights` for the ellipse part,
-    :func:`mode_point_weights` for the mode part.
+    any f: :func:`ellipse_point_weights` for the ellipse part, the weights of
+    :func:`mode_points` for the mode part.
 
     Parameters
     ----------
@@ -383,18 +415,18 @@ def point_weights(x: np.ndarray, log_g: np.ndarray, B: np.ndarray, sigma: np.nda
         (T, 2) and (T, 3) exact moments.
     s : float
         Blinn-Phong exponent.
-    z : ndarray
-        (T,) from :func:`evaluation_slopes`.
+    mode_weights : ndarray
+        (T, J, GROUP_POINTS - GROUP_ELLIPSE) from :func:`evaluation_slopes`.
 
     Returns
     -------
     ndarray
         (T, J, GROUP_POINTS) float64, dimensionless.
     """
-    ke, kw = GROUP_ELLIPSE, GROUP_MODE_WEIGHT
+    ke = GROUP_ELLIPSE
     return np.concatenate([
         ellipse_point_weights(x[:, :, :ke], log_g[:, :, :ke], B, sigma, s, ke - GROUP_PEAK, GROUP_PEAK),
-        mode_point_weights(x[:, :, ke:], z, kw, GROUP_POINTS - ke - kw)], axis=2)
+        mode_weights], axis=2)
 
 
 # --------------------------------------------------------------------------

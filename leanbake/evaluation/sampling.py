@@ -186,14 +186,14 @@ class Accumulator:
                 for si, s in enumerate(self.shininess):
                     self.say(f"{self.surface.name}: ground truth at s = {s:g}, level {L}")
                     rng = np.random.default_rng([self.seed, L, self.round, bi, si])
-                    x, zsum = groundtruth.evaluation_slopes(self.surface.b, lv.sample, lv.weights, B, sig, s,
+                    x, mode_w = groundtruth.evaluation_slopes(self.surface.b, lv.sample, lv.weights, B, sig, s,
                                                           j1 - j0, rng, tex)
                     T, J, k, _ = x.shape
                     h = shading.direction_of(x)
                     log_g = groundtruth.ground_truth(self.surface.b, lv.sample, lv.weights,
                                                      x.reshape(T, J * k, 2), s, texels=tex).reshape(T, J, k)
                     log_f = shading.log_ndf(h, B[:, None, None], sig[:, None, None], s)
-                    pw = groundtruth.point_weights(x, log_g, B, sig, s, zsum)
+                    pw = groundtruth.point_weights(x, log_g, B, sig, s, mode_w)
                     fl, den = group_sums(log_f, log_g, s, pw)
                     work[(L, bi, si)] = (h, log_g, pw)
                     self._put(lv.den, si, den, bi, blocks[L])
