@@ -14,8 +14,9 @@ box footprint, and for any size or filter they are consistent with the
 baked moments (``sum_i w_i b_i`` is the level-L B, and so on).
 
 Evaluation points: per texel, independent random *groups* of
-:data:`GROUP_POINTS` half-vectors, drawn from a measure that depends only on
-the source, never on a technique:
+:data:`GROUP_POINTS` importance-weighted half-vectors for a measure mu that
+depends only on the source, never on a technique (and so do the proposals
+they are drawn from; :func:`point_weights`):
 
 * two thirds *ellipse points* ``ht = B + A z``: ``B`` and
   ``A A^T = Sigma + I/s`` are the texel's exact (float64) footprint mean and

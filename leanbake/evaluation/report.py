@@ -30,7 +30,8 @@ METRICS = {
             "ellipse of the footprint's exact slope distribution and 1/3 the footprint's base-texel slopes "
             "by filter weight; estimated from importance-weighted half-vectors drawn at random per texel in "
             "groups of 12 (8 for the ellipse: 6 uniform, stratified in r^2 and angle, 2 near base slopes; "
-            "4 base slopes: 2 by filter weight, 2 by weight x (1 + |b|^2)^4; balance-heuristic weights); "
+            "4 base slopes: 2 by filter weight among the texels with (1 + |b|^2)^4 at most its weighted mean, "
+            "2 by weight x (1 + |b|^2)^4 among the others; importance weights keep the sums unbiased); "
             "per texel a jackknife over the groups; lobe_rmse = RMS over the texels of a level (drawn at "
             "random), lobe_worst = the largest",
     "mean": "first-moment error: Mahalanobis distance of the lobe centre from the footprint's exact mean "
