@@ -170,10 +170,10 @@ def _weighted_draws(s=1000.0, groups=4000):
     assert smp.texels == 4 and smp.footprint == 64
     m = groundtruth.footprint_moments(b, smp, wts[3])
     B, sig = shading.lean_lobe(m[:, 3:5], m[:, 5:8])
-    x, z = groundtruth.evaluation_slopes(b, smp, wts[3], B, sig, s, groups, np.random.default_rng(3))
+    x, mode_w = groundtruth.evaluation_slopes(b, smp, wts[3], B, sig, s, groups, np.random.default_rng(3))
     T, J, k, _ = x.shape
     log_g = groundtruth.ground_truth(b, smp, wts[3], x.reshape(T, J * k, 2), s).reshape(T, J, k)
-    pw = groundtruth.point_weights(x, log_g, B, sig, s, z)
+    pw = groundtruth.point_weights(x, log_g, B, sig, s, mode_w)
     rr, cc = smp.grid()
     patches = [b[8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(-1, 2) for i, j in zip(rr, cc)]
     return x, pw, B, shading.total_covariance(sig, s), patches
