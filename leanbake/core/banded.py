@@ -58,8 +58,10 @@ REDUCER_ERROR = 2.0 ** -47
 CAST_ULPS = 1.0
 EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
 
-#: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).
-BAND_TEXELS = 1 << 20
+#: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).  2^18 keeps the
+#: first and last bands (which the worker threads cannot overlap) short: a 2048² bake is 8%
+#: faster than with 2^20, a 4096² one the same.
+BAND_TEXELS = 1 << 18
 TILE_ROWS = 64
 #: Peak bytes per texel of one band in flight (slopes, values, reducers, sinks),
 #: measured; about three bands are alive at once.
