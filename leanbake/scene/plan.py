@@ -246,30 +246,6 @@ def job_memory(kind: str, size: tuple[int, int], layers: int = 1, *, options: Ba
     return inputs.bake_memory(w, h) + max(0, layers - 1) * w * h * LAYER_BYTES_PER_TEXEL
 
 
-def source_layout(path) -> tuple[int, int]:
-    """(channels, bytes per channel) of an image file as decoded, from its header; (1, 2) if unreadable.
-
-    Parameters
-    ----------
-    path : str or Path
-        A source the scene file names (already checked to be a readable regular file).
-
-    Returns
-    -------
-    tuple of int
-    """
-    import OpenImageIO as oiio
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        oiio.geterror()
-        return 1, 2
-    try:
-        spec = inp.spec()
-        return spec.nchannels, spec.format.size()
-    finally:
-        inp.close()
-
-
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, allow_nan=False).encode()).hexdigest()
 
@@ -304,7 +280,7 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     jobs: list[Job] = []
     left: list[LeftOut] = []
     sha = {str(d.source): sha256_file(d.source) for m in scene.materials for d in m.layers}
-    layout = {src: source_layout(src) for src in sha}
+    layout = {str(d.source): lay for m in scene.materials for d, lay in zip(m.layers, m.layouts)}
     owners: dict[str, str] = {}
 
     def add(job: Job, dep_keys: list[str] = ()) -> Job:
@@ -316,7 +292,7 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
                                "another output = \"...\"")
             owners[f] = job.material
         job.key = _key(job, sha, list(dep_keys))
-        channels, itemsize = layout[job.sources[0]] if job.sources else (1, 2)
+        channels, itemsize = layout.get(job.sources[0], (1, 2)) if job.sources else (1, 2)
         job.memory = job_memory(job.kind, mat.size, len(job.sources),
                                 options=job.layer_options[0] if job.layer_options else None,
                                 channels=channels, itemsize=itemsize)

@@ -232,6 +232,8 @@ class Material:
         The material's own edge mode and mip filter (None: the target's).
     size : tuple of int
         (width, height) of its sources in texels.
+    layouts : tuple of (int, int)
+        Per layer, (channels, bytes per channel) of its source as decoded.
     """
     name: str
     layers: tuple[LayerDecl, ...]
@@ -242,6 +244,7 @@ class Material:
     edge: str | None = None
     mip_filter: str | None = None
     size: tuple[int, int] = (0, 0)
+    layouts: tuple[tuple[int, int], ...] = ()
 
     def options(self, target_options: BakeOptions) -> BakeOptions:
         """``target_options`` with the material's own edge mode and mip filter.
@@ -304,13 +307,15 @@ class Scene:
     shininess: float
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
+def _image_header(path: Path) -> tuple[int, int, int, int] | None:
+    """(width, height, channels, bytes per channel) of an image file, from its header; None if unreadable."""
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         oiio.geterror()
         return None
     try:
-        return inp.spec().width, inp.spec().height
+        spec = inp.spec()
+        return spec.width, spec.height, spec.nchannels, spec.format.size()
     finally:
         inp.close()
 
@@ -430,17 +435,19 @@ def _material(ck: _Checker, name: str, value, base_dir: Path, tolerance: float) 
         allowed = OPTION_FIELDS[key].metadata["choices"]
         if key in t and t[key] not in allowed:
             raise ck.error(where + (key,), f"{t[key]!r}; expected one of {', '.join(allowed)}")
-    sizes = [(d, _image_size(d.source)) for d in decls]
-    for d, size in sizes:
-        if size is None:
-            raise ck.error(where + ("layers", decls.index(d), "source"), f"{d.source}: cannot read image header")
+    headers = [_image_header(d.source) for d in decls]
+    for i, (d, head) in enumerate(zip(decls, headers)):
+        if head is None:
+            raise ck.error(where + ("layers", i, "source"), f"{d.source}: cannot read image header")
+    sizes = [(d, head[:2]) for d, head in zip(decls, headers)]
     if len({s for _, s in sizes}) > 1:
         desc = ", ".join(f"{d.name} is {s[0]}x{s[1]}" for d, s in sizes)
         raise ck.error(where + ("layers",), f"layers of different sizes: {desc}")
     tol = float(t.get("tolerance", tolerance))
     if not tol >= 0:
         raise ck.error(where + ("tolerance",), f"{tol}; must be >= 0")
-    return Material(name, decls, mode, output, weights, tol, t.get("edge"), t.get("mip_filter"), sizes[0][1])
+    return Material(name, decls, mode, output, weights, tol, t.get("edge"), t.get("mip_filter"), sizes[0][1],
+                    tuple(head[2:] for head in headers))
 
 
 _TOML_AT = re.compile(r"\s*\(at line (\d+), column (\d+)\)$|\s*\(at end of document\)$")
