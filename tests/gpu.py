@@ -39,7 +39,7 @@ FOV_DEG = 60.0
 
 
 def unavailable(reason: str):
-    """Skip (locally) or fail (CI: LEANBAKE_REQUIRE_GPU=1) a test that cannot reach a GPU or tool."""
+    """Skip (locally) or fail (CI: LEANBAKE_REQUIRE_GPU=1) a test that cannot reach a GPU, a tool or an extra."""
     if REQUIRE:
         pytest.fail(f"LEANBAKE_REQUIRE_GPU=1 but {reason}", pytrace=False)
     pytest.skip(reason)

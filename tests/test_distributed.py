@@ -19,13 +19,20 @@ import time
 import numpy as np
 import pytest
 
+import gpu
+
 from conftest import height_png, run_cli
 from leanbake import fileio
 from leanbake.scene import plan as plan_mod
 from test_build import snapshot
 from test_scene import SCENE, make_sources
 
-distributed = pytest.importorskip("distributed", reason="the dask extra: pip install 'leanbake[dask]'")
+try:
+    import distributed
+except ImportError:  # fails on CI (LEANBAKE_REQUIRE_GPU=1) instead of skipping
+    if gpu.REQUIRE:
+        pytest.fail("LEANBAKE_REQUIRE_GPU=1 but the dask extra is missing", pytrace=False)
+    pytest.skip("the dask extra: pip install 'leanbake[dask]'", allow_module_level=True)
 
 TIMEOUT = 120  # seconds: any build here that takes longer has hung
 STAGED = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp\.(exr|dds|json)$")

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+import gpu
 
 import unreal_stub
 from conftest import height_png, run_cli
@@ -96,9 +97,7 @@ def _mcs() -> str:
     mcs = shutil.which("mcs")
     if mcs is None:
         msg = "mcs not on PATH (apt-get install mono-mcs; .ci/run installs it)"
-        if os.environ.get("CI"):
-            pytest.fail(msg)
-        pytest.skip(msg)
+        gpu.unavailable(msg)  # fails on CI (LEANBAKE_REQUIRE_GPU=1) instead of skipping
     return mcs
 
 

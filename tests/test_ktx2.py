@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import gpu
+
 import ktx2ref
 from conftest import height_png, run_cli
 from leanbake.formats import ktx2
@@ -82,9 +84,7 @@ def _need_ktx_parse():
     if shutil.which("node") and (KTX_PARSE / "dist" / "index.mjs").is_file():
         return
     msg = "node and the npm package ktx-parse (installed by `make test` when npm exists) are needed"
-    if os.environ.get("CI"):
-        pytest.fail(msg)  # on CI the third-party check must run
-    pytest.skip(msg)
+    gpu.unavailable(msg)  # on CI (LEANBAKE_REQUIRE_GPU=1) the third-party check must run
 
 
 @pytest.mark.parametrize("vk", [91, 92, 97, 109])
