@@ -169,12 +169,12 @@ def test_hostile_bakes_decode_within_max_error(tmp_path, map_name, fmt):
 
 
 def test_refusal_uses_the_banded_memory_model(tmp_path, monkeypatch):
-    """A box bake is refused only when the banded pipeline's own need (the map, the EXR levels
-    kept, a few bands) exceeds the memory available, in one line before any pixel is read;
+    """A box bake is refused only when the banded pipeline's own need (the map, what the EXR
+    writers hold, a few bands) exceeds the memory available, in one line before any pixel is read;
     the in-memory float64 estimate (the tent filter) is far larger."""
     path = write_image(tmp_path / "big.png", np.zeros((64, 32), np.uint16))
     banded_need = pipeline.memory_need(BakeOptions())(32, 64, 1, 2)
-    assert banded_need == banded.memory_need(32, 64, 1, 2, exr_itemsize=2)
+    assert banded_need == banded.memory_need(32, 64, 1, 2, writer_bytes=2 * 64 * 32 * 4 * 2)
     monkeypatch.setattr(inputs, "available_memory", lambda: banded_need - 1)
     with pytest.raises(BadInput,
                        match=r"big\.png: a 32x64 bake needs about .* GiB of memory; .* available"):
@@ -186,10 +186,14 @@ def test_refusal_uses_the_banded_memory_model(tmp_path, monkeypatch):
 
 def test_memory_model_of_a_16k_bake_fits_4_gib():
     """The estimate the refusal uses for 16384^2 (16-bit height, EXR half + DDS): under 4 GiB,
-    dominated by the map (0.5 GiB) and the EXR levels 1.. kept for two textures (1.33 GiB);
-    docs/benchmarks.md gives the measured peak next to it."""
+    dominated by the map (0.5 GiB): uncompressed EXR and DDS are written in place, while ZIP
+    EXR keeps levels 1.. for two textures (1.33 GiB more); docs/benchmarks.md gives the
+    measured peaks next to it."""
     need = pipeline.memory_need(BakeOptions())(16384, 16384, 1, 2)
-    assert need < 4 * 2**30
+    assert need < 1.5 * 2**30
+    zipped = pipeline.memory_need(BakeOptions(exr_compression="zip:1"))(16384, 16384, 1, 2)
+    assert abs((zipped - need) - 2 * 16384 * 16384 * 8 / 3) < 2**26  # the two chains' levels 1..
+    assert zipped < 4 * 2**30
     assert need < 16384 * 16384 * inputs.BAKE_BYTES_PER_TEXEL / 10
 
 

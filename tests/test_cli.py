@@ -20,7 +20,7 @@ import pytest
 from conftest import height_png, normal_png, run_cli, write_image
 from leanbake.core import pipeline
 from leanbake.formats import dds
-from leanbake.formats import exr
+from leanbake.formats import exr, exr_raw
 from leanbake.options import BakeOptions
 from leanbake.errors import OutputError
 from leanref import decode_manifest
@@ -279,7 +279,7 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
     pipeline.bake(heights, out, BakeOptions(height_scale=2.0))
     before = files_of(out)
     calls = []
-    writer = {"exr": exr.ExrStreamWriter, "dds": dds.DdsStreamWriter}[target]
+    writer = {"exr": exr_raw.RawExrStream, "dds": dds.DdsStreamWriter}[target]
     real = writer.write_rows
 
     def dying(self, *a, **kw):

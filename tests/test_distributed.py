@@ -397,6 +397,7 @@ def test_job_memory_comes_from_the_pipeline_a_bake_takes(tmp_path, monkeypatch):
     """Each lean job declares the memory model of the pipeline its bake really runs: the banded
     one (far below the in-memory bound) for box-filter bakes, the in-memory one otherwise."""
     from leanbake.core import banded, inputs, pipeline
+    from leanbake.formats import exr
     s = mixed_scene(tmp_path, 64, '["default", "godot", "unity", "unreal"]')
     jobs = [j for j in plan_mod.make_plan(s).jobs if j.kind == "lean"]
 
@@ -415,7 +416,8 @@ def test_job_memory_comes_from_the_pipeline_a_bake_takes(tmp_path, monkeypatch):
         assert pipeline.takes_banded_path(opts) == banded_path, j.id
         seen.add(banded_path)
         # 64 x 64 one-channel 16-bit PNGs (see make_sources)
-        expect = (banded.memory_need(64, 64, 1, 2, exr_itemsize=2 if "exr" in opts.formats else 0)
+        held = exr.kept_bytes(64, 64, 4, opts.exr_type, opts.exr_compression) if "exr" in opts.formats else 0
+        expect = (banded.memory_need(64, 64, 1, 2, writer_bytes=held)
                   if banded_path else inputs.in_memory_need(64, 64, 1, 2))
         assert j.memory == expect, j.id
     assert seen == {True, False}  # both paths are among the targets

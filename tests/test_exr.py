@@ -11,7 +11,7 @@ import pytest
 from conftest import height_png
 from leanbake.core import pipeline
 from leanbake.formats import dds
-from leanbake.formats import exr
+from leanbake.formats import exr, exr_raw
 from leanbake.options import BakeOptions
 from leanref import level_sizes, read_dds_raw, read_exr0_openexr, read_exr_levels_oiio
 
@@ -93,3 +93,79 @@ def test_exr_roundtrip_is_exact(tmp_path, rng):
         assert len(back) == len(levels)
         assert all(np.array_equal(a, b) for a, b in zip(levels, back))
         assert np.array_equal(read_exr0_openexr(path)[1], levels[0])
+
+
+RAW_SHAPES = [(15, 17), (64, 4), (1, 9), (9, 1), (1, 1), (100, 37), (130, 65), (64, 128)]
+
+
+def _write_in_pieces(writer, levels, rng):
+    """Every level's rows in ragged pieces, the levels interleaved (as the banded pipeline does)."""
+    at = [0] * len(levels)
+    while any(a < lv.shape[0] for a, lv in zip(at, levels)):
+        k = int(rng.choice([i for i, lv in enumerate(levels) if at[i] < lv.shape[0]]))
+        n = int(rng.integers(1, 80))
+        piece = levels[k][at[k]:at[k] + n]
+        writer.write_rows(k, at[k], piece)
+        at[k] += piece.shape[0]
+
+
+@pytest.mark.parametrize("w, h", RAW_SHAPES)
+@pytest.mark.parametrize("names, pixel", [(("R", "G", "B", "A"), "half"), (("Y",), "float")])
+def test_uncompressed_writer_gives_the_bytes_of_openimageio(tmp_path, rng, w, h, names, pixel):
+    """The direct uncompressed writer: byte for byte the file OpenImageIO writes for the same chain
+    (partial edge tiles, 1 and 4 channels, half and float), whatever the order of the pieces, its
+    sha256 that of the file, and every level read back by OpenImageIO and by the OpenEXR bindings."""
+    import hashlib
+    dt = exr.PIXEL_TYPES[pixel][1]
+    levels = [rng.standard_normal((lh, lw, len(names))).astype(dt) for lw, lh in level_sizes(w, h)]
+    attrs = {"leanbake:semantics": "a,b"}
+    ref = exr.ExrStreamWriter(tmp_path / "oiio.exr", w, h, len(levels), names, pixel, "clamp", attrs, "none")
+    for k, lv in enumerate(levels):
+        ref.write_rows(k, 0, lv)
+    ref.close()
+    ours = exr.open_stream(tmp_path / "ours.exr", w, h, len(levels), names, pixel, "clamp", attrs, "none")
+    assert isinstance(ours, exr_raw.RawExrStream)
+    _write_in_pieces(ours, levels, rng)
+    digest = ours.sha256()
+    ours.close()
+    data = (tmp_path / "ours.exr").read_bytes()
+    assert data == (tmp_path / "oiio.exr").read_bytes()
+    assert digest == hashlib.sha256(data).hexdigest()
+    back = read_exr_levels_oiio(tmp_path / "ours.exr")
+    assert all(np.array_equal(a, b) for a, b in zip(levels, back)) and len(back) == len(levels)
+    with OpenEXR.File(str(tmp_path / "ours.exr")) as f:
+        part = f.parts[0]
+        assert part.header["tiles"].mode == OpenEXR.MIPMAP_LEVELS
+        if names == ("Y",):
+            assert np.array_equal(np.array(part.channels["Y"].pixels), levels[0][..., 0])
+
+
+@pytest.mark.parametrize("w, h", [(100, 37), (1, 9), (64, 64)])
+def test_uncompressed_single_level_is_one_level(tmp_path, rng, w, h):
+    """One level of a larger image is a ONE_LEVEL file (a MIPMAP file would lack levels), read back
+    by both readers; OpenImageIO's own ONE_LEVEL file differs only by its ``openexr:levelmode`` hint."""
+    level = rng.standard_normal((h, w, 1)).astype(np.float32)
+    ours = exr.open_stream(tmp_path / "one.exr", w, h, 1, ("Y",), "float", compression="none")
+    _write_in_pieces(ours, [level], rng)
+    ours.close()
+    with OpenEXR.File(str(tmp_path / "one.exr")) as f:
+        part = f.parts[0]
+        assert part.header["tiles"].mode == OpenEXR.ONE_LEVEL
+        assert np.array_equal(np.array(part.channels["Y"].pixels), level[..., 0])
+    back = read_exr_levels_oiio(tmp_path / "one.exr")
+    assert len(back) == 1 and np.array_equal(back[0], level)
+
+
+def test_uncompressed_writer_refuses_bad_rows_and_incomplete_levels(tmp_path):
+    """Rows out of order, of the wrong shape or type, or a level left short: one OutputError line."""
+    from leanbake.errors import OutputError
+    w = exr.open_stream(tmp_path / "x.exr", 8, 8, 4, ("R", "G", "B", "A"), "half", compression="none")
+    with pytest.raises(OutputError, match="out of order"):
+        w.write_rows(0, 4, np.zeros((4, 8, 4), np.float16))
+    with pytest.raises(OutputError, match="do not fit"):
+        w.write_rows(0, 0, np.zeros((4, 8, 4), np.float32))
+    w.write_rows(0, 0, np.zeros((8, 8, 4), np.float16))
+    with pytest.raises(OutputError, match="level 1 incomplete"):
+        w.close()
+    with pytest.raises(ValueError, match="neither one level nor the whole chain"):
+        exr.open_stream(tmp_path / "y.exr", 8, 8, 2, ("R",), "half", compression="none")

@@ -311,8 +311,8 @@ def bench_stages(workdir: Path) -> None:
         times = []
         for _ in range(3):
             t = time.perf_counter()
-            w = exr.ExrStreamWriter(path, level0[0].shape[1], level0[0].shape[0], len(level0),
-                                    ("R", "G", "B", "A"), "half", compression=comp)
+            w = exr.open_stream(path, level0[0].shape[1], level0[0].shape[0], len(level0),
+                                ("R", "G", "B", "A"), "half", compression=comp)
             for r0 in range(0, level0[0].shape[0], 256):
                 w.write_rows(0, r0, level0[0][r0:r0 + 256])
             for k, lv in enumerate(level0[1:], start=1):

@@ -23,9 +23,10 @@ t / (sqrt(1 + t) (1 + sqrt(1 + t))), t = |b|^2, which keeps float32's relative
 precision for nearly flat maps; every stored value is
 ``base + sign * internal`` per channel (:data:`SIGNS`, :func:`bases`).
 
-Peak memory: the decoded map, the EXR levels 1 and down (a third of level 0
-in the EXR pixel type, kept until level 0 is written), and a few bands
-(:func:`memory_need`).  DDS levels are written in place, at their offsets.
+Peak memory: the decoded map, a few bands, and what the writers hold
+(:func:`memory_need`): DDS and uncompressed EXR levels are written in place,
+at their offsets; a ZIP EXR keeps levels 1 and down (a third of level 0) until
+level 0 is written.
 """
 
 from __future__ import annotations
@@ -104,30 +105,13 @@ def band_rows(width: int) -> int:
     return max(TILE_ROWS, (BAND_TEXELS // max(1, width)) // TILE_ROWS * TILE_ROWS)
 
 
-def exr_pending_bytes(width: int, height: int, itemsize: int) -> int:
-    """Bytes of the EXR levels 1 and down that one 4-channel texture keeps until level 0 is written.
-
-    Parameters
-    ----------
-    width, height : int
-        Level-0 size in texels.
-    itemsize : int
-        Bytes per EXR channel (2 half, 4 float; 0 when no EXR is written).
-
-    Returns
-    -------
-    int
-        Bytes.
-    """
-    return sum(w * h for w, h in maths.level_sizes(width, height)[1:]) * 4 * itemsize
-
-
 def memory_need(width: int, height: int, channels: int, itemsize: int, *,
-                exr_itemsize: int = 0, roles: int = 2) -> int:
+                writer_bytes: int = 0, roles: int = 2) -> int:
     """Peak bytes of a banded bake of a ``width`` x ``height`` map.
 
     ``channels`` x ``itemsize``: the decoded map's bytes per texel (kept);
-    ``exr_itemsize``: 2 (half) or 4 (float) when EXR files are written, else 0.
+    ``writer_bytes``: what each texture's stream writer holds
+    (:func:`leanbake.formats.exr.kept_bytes`; DDS writes in place, 0).
     The map is refused only when this exceeds the memory available.
 
     Parameters
@@ -138,8 +122,8 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
         Channels of the decoded map.
     itemsize : int
         Bytes per stored channel of the decoded map.
-    exr_itemsize : int
-        Bytes per EXR channel, 0 without EXR output.
+    writer_bytes : int
+        Bytes held by one texture's writer.
     roles : int
         Textures written per container (2 for the LEAN pair).
 
@@ -151,7 +135,7 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
     rows = min(height, band_rows(width))
     in_flight = min(BANDS_IN_FLIGHT, -(-height // rows))   # a map of one band has one in flight
     return (width * height * channels * itemsize
-            + roles * exr_pending_bytes(width, height, exr_itemsize)
+            + roles * writer_bytes
             + in_flight * rows * width * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
 
 

@@ -25,7 +25,7 @@ from leanbake import shaders as shaders_mod
 from leanbake.core.encoding import ENCODINGS, EncodedTexture, encode_levels
 from leanbake.errors import BadInput, LeanbakeError, OutputError
 from leanbake.fileio import OutputSet, base_name_problem, ensure_dir, sha256_file
-from leanbake.formats import manifest, registry
+from leanbake.formats import exr, manifest, registry
 from leanbake.options import BakeOptions
 from leanbake.progress import Progress
 
@@ -88,8 +88,8 @@ def memory_need(options: BakeOptions) -> inputs.MemoryNeed:
     """The peak-memory estimate of a bake with ``options``, for the refusal check.
 
     The box filter runs the banded pipeline (:func:`banded.memory_need`: the
-    decoded map, the EXR levels kept until level 0 is written, a few bands);
-    the tent filter the in-memory float64 one.
+    decoded map, a few bands, what the EXR writers hold); the tent filter the
+    in-memory float64 one.
 
     Parameters
     ----------
@@ -103,10 +103,10 @@ def memory_need(options: BakeOptions) -> inputs.MemoryNeed:
     """
     if options.mip_filter != "box":
         return inputs.in_memory_need
-    itemsize = {"half": 2, "float": 4}[options.exr_type] if "exr" in options.formats else 0
-
     def need(w: int, h: int, c: int, channel_bytes: int) -> int:
-        return banded.memory_need(w, h, c, channel_bytes, exr_itemsize=itemsize)
+        held = exr.kept_bytes(w, h, 4, options.exr_type, options.exr_compression) \
+            if "exr" in options.formats else 0
+        return banded.memory_need(w, h, c, channel_bytes, writer_bytes=held)
     return need
 
 

@@ -633,14 +633,14 @@ def open_precision_map(out, path, width: int, height: int, levels: int):
     Returns
     -------
     leanbake.formats.exr.ExrStreamWriter
-        Takes (n, w, 1) float32 s_max rows per level (``write_rows``), ``close``, ``abort``.
+        (:func:`leanbake.formats.exr.open_stream`, ZIP): takes (n, w, 1) float32 s_max rows per level (``write_rows``), ``close``, ``abort``.
     """
     from leanbake.formats import exr
 
     check_precision_map_path(path)
     tmp = out.stage(path)
-    return exr.ExrStreamWriter(tmp, width, height, levels, ("Y",), "float",
-                               attributes={"leanbake:semantics": "texel_safe_shininess"})
+    return exr.open_stream(tmp, width, height, levels, ("Y",), "float",
+                           attributes={"leanbake:semantics": "texel_safe_shininess"})
 
 
 def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: float = DEFAULT_TAU

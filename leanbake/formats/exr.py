@@ -1,7 +1,10 @@
-"""OpenEXR container: tiled MIPMAP_LEVELS, ROUND_DOWN, ZIP, written through OpenImageIO.
+"""OpenEXR container: tiled 64x64, MIPMAP_LEVELS, ROUND_DOWN, lossless.
 
 Levels are (h, w, C) numpy arrays, largest first, of dtype float16 (stored as
 EXR HALF) or float32 (EXR FLOAT), holding raw values (never biased).
+Uncompressed files (the default) are written directly, tile rows in place
+(:mod:`leanbake.formats.exr_raw`, the same bytes as OpenImageIO's writer); ZIP
+goes through OpenImageIO.  :func:`open_stream` picks the writer.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import OpenImageIO as oiio
 
+from leanbake.formats import exr_raw
 from leanbake.formats.dds import MAX_LEVELS, MAX_SIDE  # one limit for every container
 from leanbake.errors import BadInput, OutputError
 from leanbake.fileio import write_probe
@@ -23,6 +27,11 @@ COMPRESSIONS = ("none", "zip:1", "zip")
 PIXEL_TYPES = {"half": (oiio.HALF, np.float16), "float": (oiio.FLOAT, np.float32)}
 
 
+#: Header facts of every leanbake EXR: a plain texture of data, not colour.
+TEXTURE_FORMAT = "Plain Texture"
+COLOR_SPACE = "data"
+
+
 def _spec(shape: tuple[int, int, int], channel_names: tuple[str, ...], pixel_type: str,
           wrap: str, compression: str = "zip") -> oiio.ImageSpec:
     h, w, c = shape
@@ -31,9 +40,9 @@ def _spec(shape: tuple[int, int, int], channel_names: tuple[str, ...], pixel_typ
     spec.tile_width = spec.tile_height = TILE
     spec.attribute("compression", compression)
     spec.attribute("openexr:roundingmode", 0)  # ROUND_DOWN
-    spec.attribute("textureformat", "Plain Texture")
+    spec.attribute("textureformat", TEXTURE_FORMAT)
     spec.attribute("wrapmodes", f"{wrap},{wrap}")
-    spec.attribute("oiio:ColorSpace", "data")
+    spec.attribute("oiio:ColorSpace", COLOR_SPACE)   # stored as colorInteropID
     # An empty DateTime stops OpenImageIO from stamping the write time
     # (capDate), so identical inputs give byte-identical files.
     spec.attribute("DateTime", "")
@@ -60,10 +69,10 @@ def _write_failure(path: str, what: str, oiio_error: str) -> OutputError:
 def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...],
               pixel_type: str = "half", wrap: str = "periodic", attributes: dict | None = None,
               compression: str = "zip") -> None:
-    """Write a mip chain as one tiled, ZIP-compressed, MIPMAP_LEVELS EXR file.
+    """Write a mip chain as one tiled MIPMAP_LEVELS EXR file (:func:`open_stream`).
 
     ``levels``: (h, w, C) arrays, largest first, each half the size (rounded
-    down) of the one before.  ``pixel_type``: half | float.  ``wrap``: the
+    down) of the one before; one level of a larger image is written ONE_LEVEL.  ``pixel_type``: half | float.  ``wrap``: the
     wrap mode recorded for texture samplers (periodic | clamp).  ``attributes``:
     extra string attributes for the header (e.g. ``leanbake:semantics``).
     Each level is written in bands of :data:`BAND_TILE_ROWS` tile rows, so a
@@ -92,39 +101,86 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     None
         OutputError on a failed write.
     """
-    dtype = PIXEL_TYPES[pixel_type][1]
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise OutputError(f"{path}: cannot create an EXR writer: {oiio_error()}")
-    failure = None
+    first = levels[0]
+    writer = open_stream(path, first.shape[1], first.shape[0], len(levels), channel_names, pixel_type,
+                         wrap=wrap, attributes=attributes, compression=compression)
     try:
-        for i, level in enumerate(levels):
-            spec = _spec(level.shape, channel_names, pixel_type, wrap, compression)
-            if len(levels) == 1 and max(level.shape[:2]) > 1:
-                # a lone level of a larger image is no mip chain (a MIPMAP file would lack levels)
-                spec.attribute("openexr:levelmode", 0)
-            for key, value in (attributes or {}).items():
-                spec.attribute(key, str(value))
-            mode = "Create" if i == 0 else "AppendMIPLevel"
-            if not out.open(path, spec, mode):
-                failure = (f"EXR level {i}", out.geterror())
-                break
-            h, w = level.shape[:2]
-            band = TILE * BAND_TILE_ROWS
-            for y in range(0, h, band):
-                rows = np.ascontiguousarray(level[y:y + band], dtype=dtype)
-                if not out.write_tiles(0, w, y, min(h, y + band), 0, 1, rows):
-                    failure = (f"EXR level {i}", out.geterror())
-                    break
-            if failure:
-                break
-    finally:
-        if not out.close() and failure is None:
-            failure = ("EXR", out.geterror())
-    if failure:
-        raise _write_failure(path, *failure)
+        for k, level in enumerate(levels):
+            writer.write_rows(k, 0, np.ascontiguousarray(level, dtype=PIXEL_TYPES[pixel_type][1]))
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
 
 
+def kept_bytes(width: int, height: int, channels: int, pixel_type: str, compression: str) -> int:
+    """The most bytes one :func:`open_stream` writer of a ``width`` x ``height`` chain holds.
+
+    Uncompressed: one tile row (64 scanlines) per level in flight, at most twice
+    level 0's.  Through OpenImageIO: levels 1 and down, a third of level 0.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    channels : int
+        Channels per texel.
+    pixel_type : {"half", "float"}
+        The stored sample type.
+    compression : str
+        One of :data:`COMPRESSIONS`.
+
+    Returns
+    -------
+    int
+        Bytes.
+    """
+    texel = channels * np.dtype(PIXEL_TYPES[pixel_type][1]).itemsize
+    if compression == "none":
+        return 2 * TILE * width * texel
+    return sum(max(1, width >> k) * max(1, height >> k)
+               for k in range(1, max(width, height).bit_length())) * texel
+
+
+def open_stream(path, width: int, height: int, levels: int, channel_names: tuple[str, ...],
+                pixel_type: str = "half", wrap: str = "periodic", attributes: dict | None = None,
+                compression: str = "zip"):
+    """A band-by-band writer of one tiled EXR: ``write_rows(level, r0, rows)``, ``close()``, ``abort()``.
+
+    ``compression`` "none": :class:`leanbake.formats.exr_raw.RawExrStream`
+    (every level written in place as its rows arrive, each level's rows in
+    order, any interleaving; ``sha256()`` while open).  Otherwise
+    :class:`ExrStreamWriter` through OpenImageIO (level 0 in order, the
+    smaller levels kept until :meth:`ExrStreamWriter.close`).  ``levels`` is 1
+    (ONE_LEVEL, or a 1x1 chain) or the whole ROUND_DOWN chain.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    width, height : int
+        Level-0 size in texels.
+    levels : int
+        Mip levels written.
+    channel_names, pixel_type, wrap, attributes, compression
+        As for :func:`write_exr`.
+
+    Returns
+    -------
+    RawExrStream or ExrStreamWriter
+    """
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"EXR compression {compression!r}; expected one of {COMPRESSIONS}")
+    if compression != "none":
+        return ExrStreamWriter(path, width, height, levels, channel_names, pixel_type, wrap, attributes,
+                               compression)
+    sizes = [(max(1, width >> k), max(1, height >> k)) for k in range(levels)]
+    if levels not in (1, max(width, height).bit_length()):
+        raise ValueError(f"EXR: {levels} levels of {width}x{height} is neither one level nor the whole chain")
+    mode = "one" if levels == 1 and (width, height) != (1, 1) else "mipmap"
+    strings = {"colorInteropID": COLOR_SPACE, "textureformat": TEXTURE_FORMAT, "wrapmodes": f"{wrap},{wrap}"}
+    strings.update({k: str(v) for k, v in (attributes or {}).items()})
+    return exr_raw.RawExrStream(path, sizes, tuple(channel_names), pixel_type, mode, strings)
 
 
 class ExrStreamWriter:
@@ -168,6 +224,9 @@ class ExrStreamWriter:
         names, pixel_type, wrap, compression = self._args
         w, h = self.sizes[level]
         spec = _spec((h, w, len(names)), names, pixel_type, wrap, compression)
+        if len(self.sizes) == 1 and max(w, h) > 1:
+            # a lone level of a larger image is no mip chain (a MIPMAP file would lack levels)
+            spec.attribute("openexr:levelmode", 0)
         for key, value in self._attributes.items():
             spec.attribute(key, str(value))
         if not self._out.open(self.path, spec, mode):

@@ -324,10 +324,10 @@ def _exr_write(path, levels, pf: PixelFormat, semantics, wrap: str, exr_compress
 
 
 def _exr_stream(path, width, height, levels, pf: PixelFormat, semantics, wrap: str,
-                exr_compression: str = "zip") -> exr.ExrStreamWriter:
-    return exr.ExrStreamWriter(path, width, height, levels, RGBA, pf.name, wrap=wrap,
-                               attributes={"leanbake:semantics": ",".join(semantics)},
-                               compression=exr_compression)
+                exr_compression: str = "zip"):
+    return exr.open_stream(path, width, height, levels, RGBA, pf.name, wrap=wrap,
+                           attributes={"leanbake:semantics": ",".join(semantics)},
+                           compression=exr_compression)
 
 
 def _exr_header(path) -> tuple[str, int, int, int]:
