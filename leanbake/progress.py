@@ -1,11 +1,14 @@
 """Progress on stderr: one line per step, or a single updating line on a terminal.
 
-Quiet (``--quiet``) prints nothing.  Machine-readable results never go here;
-they go to stdout with ``--json``.
+Quiet (``--quiet``) prints nothing.  With ``--json`` every line is one JSON
+object (:class:`Progress` ``json_lines``): ``{"elapsed_s", "item", "total",
+"step"}`` for a step, ``{"elapsed_s", "message"}`` for a line that stays.
+Results never go here; they go to stdout (as JSON with ``--json``).
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -25,16 +28,19 @@ class Progress:
         Where lines go (default stderr); on a terminal each step overwrites the last.
     total : int, optional
         Items in all.
+    json_lines : bool
+        One JSON object per line (``--json``), never an updating line.
     """
 
-    def __init__(self, quiet: bool = False, stream=None, total: int | None = None) -> None:
-        self.quiet = quiet
+    def __init__(self, quiet: bool = False, stream=None, total: int | None = None,
+                 json_lines: bool = False) -> None:
+        self.quiet, self.json_lines = quiet, json_lines
         self.stream = stream if stream is not None else sys.stderr
         self.total = total
         self.done = 0
         self.start = time.monotonic()
         self._lock = threading.Lock()
-        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._tty = not json_lines and bool(getattr(self.stream, "isatty", lambda: False)())
 
     def _prefix(self) -> str:
         count = f"[{min(self.done + 1, self.total)}/{self.total}] " if self.total else ""
@@ -55,6 +61,13 @@ class Progress:
         if self.quiet:
             return
         with self._lock:
+            if self.json_lines:
+                record = {"elapsed_s": round(time.monotonic() - self.start, 3)}
+                if self.total:
+                    record.update(item=min(self.done + 1, self.total), total=self.total)
+                self.stream.write(json.dumps({**record, "step": text}) + "\n")
+                self.stream.flush()
+                return
             line = self._prefix() + text
             if self._tty:
                 self.stream.write("\r\x1b[K" + line[:200])
@@ -94,6 +107,8 @@ class Progress:
         if self.quiet:
             return
         with self._lock:
+            if self.json_lines:
+                text = json.dumps({"elapsed_s": round(time.monotonic() - self.start, 3), "message": text})
             self.stream.write(("\r\x1b[K" if self._tty else "") + text + "\n")
             self.stream.flush()
 

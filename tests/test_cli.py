@@ -87,6 +87,21 @@ def test_json_summary(heights, tmp_path, rng):
         assert set(r["precision"]) == {"exr", "dds"}
 
 
+def test_json_progress_is_one_json_object_per_stderr_line(heights, tmp_path, rng):
+    """--json without --quiet: every stderr line is a JSON object, steps with elapsed seconds and
+    [item, total], the closing summary as a message; stdout stays the one result document."""
+    nmap = normal_png(tmp_path / "pebbles.png", np.broadcast_to([0.0, 0.0, 1.0], (8, 8, 3)))
+    p = run_cli("bake", heights, nmap, "-o", tmp_path / "out", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["ok"] is True
+    lines = [json.loads(line) for line in p.stderr.splitlines()]
+    steps = [r for r in lines if "step" in r]
+    assert steps and all(r["total"] == 2 and 1 <= r["item"] <= 2 for r in steps)
+    assert [r["elapsed_s"] for r in lines] == sorted(r["elapsed_s"] for r in lines)
+    assert any("reading" in r["step"] and r["item"] == 2 for r in steps)
+    assert all(set(r) in ({"elapsed_s", "item", "total", "step"}, {"elapsed_s", "message"}) for r in lines)
+
+
 def test_quiet_is_silent(heights, tmp_path):
     """--quiet: nothing at all on stderr or stdout."""
     p = run_cli("bake", heights, "-o", tmp_path / "out", "--quiet")

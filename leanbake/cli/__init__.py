@@ -116,7 +116,7 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
     if dupes:
         raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
                             "bake them into different directories or use --name")
-    progress = Progress(quiet=quiet, total=len(inputs))
+    progress = Progress(quiet=quiet, total=len(inputs), json_lines=as_json)
     with command_lock(outdir, no_lock):
         results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks, build_record)
                    for path, n in zip(inputs, names)]

@@ -182,7 +182,7 @@ def mix(a, b, outdir, name, report, report_weights, shininess, build_record, no_
         rep = layers_mod.report(lay, options, weights=weights, shininess=shininess)
         result = {"ok": True, "approximation": rep}
     else:
-        progress = Progress(quiet=quiet)
+        progress = Progress(quiet=quiet, json_lines=as_json)
         build = None if build_record is None else manifest.parse_build_record(build_record)
         with command_lock(outdir, no_lock):
             doc = layers_mod.mix(lay, outdir, options, name=name, shininess=shininess,
@@ -223,7 +223,7 @@ def combine(inputs, weights, outdir, name, build_record, no_lock, quiet, as_json
     check_names(name, kwargs)
     lay, options, _extra = build_layers(inputs, kwargs)
     w = parse_weights(weights, len(inputs))
-    progress = Progress(quiet=quiet)
+    progress = Progress(quiet=quiet, json_lines=as_json)
     build = None if build_record is None else manifest.parse_build_record(build_record)
     with command_lock(outdir, no_lock):
         doc = layers_mod.combine(lay, w, outdir, options, name=name, progress=progress, build=build)

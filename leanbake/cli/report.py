@@ -149,7 +149,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
     options, extra = resolve_options(kwargs)
     svals = _shininess(shininess, extra)
     surfaces = load_surfaces(inputs, options, height_scales, layer_pairs, layer_weights)
-    progress = Progress(quiet=quiet, total=len(surfaces))
+    progress = Progress(quiet=quiet, total=len(surfaces), json_lines=as_json)
     doc = report_mod.run(surfaces, svals, options, points=points, max_points=max_points, ci_target=ci_target,
                          max_rounds=max_rounds, max_texels=max_texels, footprint_budget=footprint_budget,
                          shade_pixels=shade_pixels, repeats=repeats, gpu_timing=gpu_timing,
@@ -191,7 +191,7 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     options, extra = resolve_options(kwargs)
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
                    else {"shininess": precision.DEFAULT_SHININESS})[0]
-    progress = Progress(quiet=quiet)
+    progress = Progress(quiet=quiet, json_lines=as_json)
     progress.step(f"reading {input_path}")
     src = pipeline.load_source(input_path, options, ".")
     surface = techniques.Surface(pipeline.default_name(input_path), src.slopes.b)

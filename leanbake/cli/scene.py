@@ -87,7 +87,7 @@ def build(scene, outdir, jobs, prune, no_wait, shaders, scheduler, worker_timeou
         raise click.UsageError("-j and --scheduler exclude each other (the cluster's workers set the parallelism)")
     if worker_timeout is not None and scheduler is None:
         raise click.UsageError("--worker-timeout needs --scheduler")
-    progress = Progress(quiet=quiet)
+    progress = Progress(quiet=quiet, json_lines=as_json)
     res = build_mod.build(scene, outdir, jobs=jobs, prune=prune, progress=progress,
                           wait=not no_wait, on_wait=lock_wait_message, shaders=_langs(shaders),
                           scheduler=scheduler, worker_timeout=worker_timeout)

@@ -236,7 +236,8 @@ quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress on 
 build_record_option = click.option(
     "--build-record", metavar="key=SHA256,scene=S,material=M,target=T",
     help="Store this build record in the manifest, as a scene build does (`leanbake plan --jobs` writes it).")
-json_option = click.option("--json", "as_json", is_flag=True, help="Machine-readable result on stdout.")
+json_option = click.option("--json", "as_json", is_flag=True,
+                           help="Machine-readable result on stdout, progress as JSON lines on stderr.")
 
 
 def option_flag(name: str) -> str:
