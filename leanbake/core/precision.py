@@ -586,6 +586,11 @@ def check_precision_map_path(path) -> None:
         raise BadInput(f"--precision-map {path}: must be an .exr file")
 
 
+#: The precision map is written uncompressed: in place, band by band, with no level held in
+#: memory (:func:`leanbake.formats.exr.kept_bytes`: two tile rows) and at the EXR writer's speed.
+PRECISION_MAP_COMPRESSION = "none"
+
+
 def write_precision_map(out, path, texel_levels: dict[str, list[np.ndarray]], all_levels: bool = False) -> None:
     """Stage an EXR of s_max per texel (float, channel ``Y``; +inf where unbounded).
 
@@ -612,7 +617,7 @@ def write_precision_map(out, path, texel_levels: dict[str, list[np.ndarray]], al
     levels = levels if all_levels else levels[:1]
     tmp = out.stage(path)
     exr.write_exr(tmp, [lv.astype(np.float32)[..., None] for lv in levels], ("Y",), "float",
-                  attributes={"leanbake:semantics": "texel_safe_shininess"})
+                  attributes={"leanbake:semantics": "texel_safe_shininess"}, compression=PRECISION_MAP_COMPRESSION)
 
 
 def open_precision_map(out, path, width: int, height: int, levels: int):
@@ -632,15 +637,16 @@ def open_precision_map(out, path, width: int, height: int, levels: int):
 
     Returns
     -------
-    leanbake.formats.exr.ExrStreamWriter
-        (:func:`leanbake.formats.exr.open_stream`, ZIP): takes (n, w, 1) float32 s_max rows per level (``write_rows``), ``close``, ``abort``.
+    object
+        :func:`leanbake.formats.exr.open_stream` (uncompressed: written in place): takes (n, w, 1) float32 s_max rows per level (``write_rows``), ``close``, ``abort``.
     """
     from leanbake.formats import exr
 
     check_precision_map_path(path)
     tmp = out.stage(path)
     return exr.open_stream(tmp, width, height, levels, ("Y",), "float",
-                           attributes={"leanbake:semantics": "texel_safe_shininess"})
+                           attributes={"leanbake:semantics": "texel_safe_shininess"},
+                           compression=PRECISION_MAP_COMPRESSION)
 
 
 def texel_records(roles: dict[str, list[np.ndarray]], pixel_formats: dict, tau: float = DEFAULT_TAU
