@@ -217,3 +217,23 @@ def test_half_rounding_by_bits_is_numpys():
     rng = np.random.default_rng(2)
     x = (rng.standard_normal(1 << 18) * 10.0 ** rng.uniform(-12, 4.7, 1 << 18)).astype(np.float32)
     check(x[np.abs(x) < 65520])
+
+
+def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatch, rng):
+    """Up to 4096² the write pass takes the statistics pass's level-0 values instead of
+    recomputing them: every output file is byte-identical to a bake that recomputes them
+    (several bands, a ragged last one), and the memory model counts the kept values."""
+    path = write_image(tmp_path / "h.png", (rng.random((2100, 300)) * 65535).astype(np.uint16))
+    opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"))
+    assert banded.keeps_values(300, 2100) and len(banded._bands(2100, 300)) > 2
+    pipeline.bake(path, tmp_path / "kept", opts)
+    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
+    pipeline.bake(path, tmp_path / "recomputed", opts)
+    files = sorted(p.name for p in (tmp_path / "kept").iterdir() if not p.name.startswith("."))
+    assert len(files) == 5
+    for name in files:
+        assert (tmp_path / "kept" / name).read_bytes() == (tmp_path / "recomputed" / name).read_bytes(), name
+    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 1 << 24)
+    kept_need = banded.memory_need(300, 1100, 1, 2)
+    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
+    assert kept_need - banded.memory_need(300, 1100, 1, 2) == 300 * 1100 * 32

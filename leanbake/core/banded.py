@@ -70,6 +70,12 @@ BAND_BYTES_PER_TEXEL = 160
 BANDS_IN_FLIGHT = 3
 #: Interpreter, numpy and OpenImageIO, measured.
 FIXED_BYTES = 160 << 20
+#: Maps of at most this many texels (4096²) keep the statistics pass's level-0 values
+#: (:data:`KEPT_BYTES_PER_TEXEL`, 512 MiB at 4096² in float32) for the write pass, which
+#: then neither recomputes slopes nor values: its feeding thread does a third of the work.
+KEEP_VALUES_TEXELS = 1 << 24
+#: Two roles x 4 channels of the working type (float32; float64 maps keep nothing).
+KEPT_BYTES_PER_TEXEL = 32
 
 
 def bases(options) -> dict[str, np.ndarray]:
@@ -105,13 +111,30 @@ def band_rows(width: int) -> int:
     return max(TILE_ROWS, (BAND_TEXELS // max(1, width)) // TILE_ROWS * TILE_ROWS)
 
 
+def keeps_values(width: int, height: int) -> bool:
+    """Whether a map of this size keeps the statistics pass's values for the write pass.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+
+    Returns
+    -------
+    bool
+        True up to :data:`KEEP_VALUES_TEXELS` texels.
+    """
+    return width * height <= KEEP_VALUES_TEXELS
+
+
 def memory_need(width: int, height: int, channels: int, itemsize: int, *,
                 writer_bytes: int = 0, roles: int = 2) -> int:
     """Peak bytes of a banded bake of a ``width`` x ``height`` map.
 
     ``channels`` x ``itemsize``: the decoded map's bytes per texel (kept);
     ``writer_bytes``: what each texture's stream writer holds
-    (:func:`leanbake.formats.exr.kept_bytes`; DDS writes in place, 0).
+    (:func:`leanbake.formats.exr.kept_bytes`; DDS writes in place, 0); and up to
+    4096² the level-0 values kept between the passes (:func:`keeps_values`).
     The map is refused only when this exceeds the memory available.
 
     Parameters
@@ -134,7 +157,8 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
     """
     rows = min(height, band_rows(width))
     in_flight = min(BANDS_IN_FLIGHT, -(-height // rows))   # a map of one band has one in flight
-    return (width * height * channels * itemsize
+    kept = width * height * KEPT_BYTES_PER_TEXEL if keeps_values(width, height) else 0
+    return (width * height * channels * itemsize + kept
             + roles * writer_bytes
             + in_flight * rows * width * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
 
@@ -714,6 +738,9 @@ class Stats:
         level 0 (which bound every level); None until gathered.
     dtype : numpy dtype
         The working type the pass ran in.
+    kept : dict
+        (r0, r1) -> role -> (4, n, W) level-0 internal values of that band, kept by a
+        float32 pass for the write pass (:func:`keeps_values`), which takes them out.
     """
     texels: int
     clamped: int
@@ -721,6 +748,7 @@ class Stats:
     lo: dict[str, np.ndarray] | None
     hi: dict[str, np.ndarray] | None
     dtype: np.dtype
+    kept: dict = field(default_factory=dict, repr=False)
 
     @property
     def complete(self) -> bool:
@@ -825,8 +853,10 @@ class SlopeBands:
         return np.moveaxis(self.b[r0:r1], -1, 0).copy(), 0, 0
 
 
-def statistics(bands, options, dtype=np.float32) -> Stats:
+def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
     """The statistics pass over ``bands`` (:class:`ImageBands`), two bands at a time on two threads.
+
+    With ``keep`` the values of every band are kept in :attr:`Stats.kept`.
 
     Parameters
     ----------
@@ -836,6 +866,8 @@ def statistics(bands, options, dtype=np.float32) -> Stats:
         The bake's options.
     dtype : numpy dtype
         Working type, float32 or float64.
+    keep : bool
+        Keep every band's values for the write pass.
 
     Returns
     -------
@@ -843,19 +875,21 @@ def statistics(bands, options, dtype=np.float32) -> Stats:
         Counts and internal extremes of every role channel.
     """
     h, w = bands.shape
+    band_list = _bands(h, w)
 
     def one(band):
         b, clamped, invalid = bands(*band)
         vals = band_values(b, dtype)
         del b
         return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
-                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()})
+                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}, vals if keep else None)
 
     with workers.thread_pool() as pool:  # the process's thread budget
-        parts = list(pool.map(one, _bands(h, w)))
+        parts = list(pool.map(one, band_list))
     lo = {r: np.min([p[2][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
     hi = {r: np.max([p[3][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
-    return Stats(h * w, sum(p[0] for p in parts), sum(p[1] for p in parts), lo, hi, np.dtype(dtype))
+    kept = {band: p[4] for band, p in zip(band_list, parts)} if keep else {}
+    return Stats(h * w, sum(p[0] for p in parts), sum(p[1] for p in parts), lo, hi, np.dtype(dtype), kept)
 
 
 def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, base,
@@ -1027,9 +1061,10 @@ def plan(bands, options, encodings) -> Stats:
     if all(e.name == "half" for e in encodings):
         h, w = bands.shape
         return Stats(h * w, 0, 0, None, None, np.dtype(np.float32))
-    stats = statistics(bands, options, np.float32)
+    stats = statistics(bands, options, np.float32, keep=keeps_values(*bands.shape[::-1]))
     check_range(stats, encodings, options)
     if not float32_is_enough(stats, encodings, options):
+        stats.kept.clear()
         stats = statistics(bands, options, np.float64)
     return stats
 
@@ -1211,9 +1246,11 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
                 _map_rows([p for p, sink in zip(parts, sinks) if sink.keep_worst], texel_map)
 
         for i, (r0, r1) in enumerate(band_list):
-            b, clamped, invalid = bands(r0, r1)
-            rows0 = band_values(b, stats.dtype)
-            del b
+            rows0 = stats.kept.pop((r0, r1), None)   # the statistics pass's, when it kept them
+            if rows0 is None:
+                b, clamped, invalid = bands(r0, r1)
+                rows0 = band_values(b, stats.dtype)
+                del b
             if gather:
                 stats.clamped += clamped
                 stats.invalid += invalid
