@@ -30,6 +30,7 @@ from leanbake.core.pipeline import lean_roles, load_source
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.core.precision import format_shininess, lean_precision, texel_precision
 from leanbake.evaluation import evaluate
+from leanbake.evaluation.report import pm
 from leanbake.options import BakeOptions
 
 SAMPLES_DIR = Path(__file__).resolve().parent.parent / "sample_assets"
@@ -65,19 +66,12 @@ def mean_ci(values: list) -> tuple[float, float] | None:
 
 
 def fmt(mc: tuple[float, float] | None, percent: bool = False) -> str:
-    """``m ± c``: c to two significant digits and m to the same place, at most 4 significant digits."""
+    """``m ± c`` by the report's one rounding rule (:func:`leanbake.evaluation.report.pm`)."""
     if mc is None:
         return "-"
-    m, c = (100 * mc[0], 100 * mc[1]) if percent else mc
-    unit = "%" if percent else ""
-    if m == 0 and c == 0:
-        return f"0{unit}"
-    digits = 1 - math.floor(math.log10(c)) if c > 0 else 99
-    if m != 0:
-        digits = min(digits, 3 - math.floor(math.log10(abs(m))))
-    digits = max(0, digits)
-    cs = f"{c:.{digits}f}" if round(c, digits) > 0 else f"{c:.1g}"
-    return f"{m:.{digits}f}{unit} ± {cs}{unit}"
+    if percent:
+        return pm(100 * mc[0], 100 * mc[1]).replace(" ± ", "% ± ") + "%"
+    return pm(*mc)
 
 
 def check_rows(name: str, b: np.ndarray, replicates: int) -> list[str]:
