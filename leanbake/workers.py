@@ -128,6 +128,73 @@ class _Inline(Executor):
         return fut
 
 
+class SerialChain:
+    """Calls of one function on a pool that run one at a time, in the order submitted.
+
+    Each call starts as soon as the one before it has finished and a pool
+    thread is free, so several chains share a pool without a barrier between
+    rounds (the banded pipeline's sinks: each writes its file's rows in order,
+    the sinks run side by side).  After a call fails, the later ones fail with
+    the same exception without running; :meth:`stop` makes calls not yet
+    started fail with :class:`ChainStopped`.
+
+    Parameters
+    ----------
+    pool : concurrent.futures.Executor
+        From :func:`thread_pool` (inline pools run each call at once).
+    fn : callable
+        Called with each submitted argument tuple.
+    """
+
+    def __init__(self, pool: Executor, fn) -> None:
+        self.pool, self.fn, self.last, self.stopped = pool, fn, None, False
+
+    def submit(self, *args) -> Future:
+        """Queue ``fn(*args)`` after the calls submitted before.
+
+        Returns
+        -------
+        concurrent.futures.Future
+            Its result or exception.
+        """
+        out: Future = Future()
+
+        def start(before: Future | None = None) -> None:
+            if before is not None and before.exception() is not None:
+                out.set_exception(before.exception())
+                return
+            if self.stopped:
+                out.set_exception(ChainStopped())
+                return
+            try:
+                running = self.pool.submit(self.fn, *args)
+            except RuntimeError as e:   # the pool is shutting down
+                out.set_exception(e)
+                return
+            running.add_done_callback(lambda f: out.set_exception(f.exception()) if f.exception() is not None
+                                      else out.set_result(f.result()))
+
+        before, self.last = self.last, out
+        if before is None:
+            start()
+        else:
+            before.add_done_callback(start)
+        return out
+
+    def stop(self) -> None:
+        """Calls not yet started fail with :class:`ChainStopped` instead of running.
+
+        Returns
+        -------
+        None
+        """
+        self.stopped = True
+
+
+class ChainStopped(Exception):
+    """A :class:`SerialChain` call that did not run because the chain was stopped."""
+
+
 def thread_pool() -> Executor:
     """An executor for a job's parallel parts, sized by :func:`thread_budget`.
 

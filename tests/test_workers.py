@@ -68,3 +68,66 @@ def test_thread_budget_never_changes_the_bytes(tmp_path, rng):
         assert p.returncode == 0, p.stderr
         outs[n] = {f.name: f.read_bytes() for f in sorted(out.iterdir())}
     assert len(outs["1"]) >= 5 and outs["1"] == outs["3"]
+
+
+@pytest.mark.parametrize("threads", ["1", "2", "3"])
+def test_serial_chains_keep_each_chains_order_and_share_the_pool(threads, monkeypatch):
+    """Calls of one chain run one at a time in the order submitted; calls of different chains
+    overlap on a pool of several threads (no barrier between rounds); with a budget of 1 every
+    call runs at once, inline."""
+    import time as _time
+    monkeypatch.setenv(workers.THREADS_ENV, threads)
+    log, lock = [], threading.Lock()
+    active = {"now": 0, "most": 0}
+
+    def call(chain, k):
+        with lock:
+            active["now"] += 1
+            active["most"] = max(active["most"], active["now"])
+            log.append((chain, k, "start"))
+        _time.sleep(0.005 * (1 + (chain + k) % 3))
+        with lock:
+            active["now"] -= 1
+            log.append((chain, k, "end"))
+        return chain, k
+
+    with workers.thread_pool() as pool:
+        chains = [workers.SerialChain(pool, call) for _ in range(3)]
+        futures = [[c.submit(i, k) for i, c in enumerate(chains)] for k in range(6)]
+        assert [[f.result() for f in row] for row in futures] == [[(i, k) for i in range(3)] for k in range(6)]
+    for i in range(3):
+        events = [(k, what) for c, k, what in log if c == i]
+        assert events == [(k, what) for k in range(6) for what in ("start", "end")]  # one at a time, in order
+    assert active["most"] == min(int(threads), 3)
+
+
+def test_a_failed_call_fails_the_later_calls_of_its_chain_and_stop_skips_the_rest(monkeypatch):
+    """After a call raises, the chain's later calls fail with that exception without running;
+    stop() makes calls not yet started fail with ChainStopped; other chains go on."""
+    monkeypatch.setenv(workers.THREADS_ENV, "2")
+    ran = []
+
+    def call(k):
+        ran.append(k)
+        if k == 1:
+            raise ValueError("bad band")
+        return k
+
+    with workers.thread_pool() as pool:
+        chain, other = workers.SerialChain(pool, call), workers.SerialChain(pool, lambda k: k)
+        futures = [chain.submit(k) for k in range(4)]
+        assert other.submit(7).result() == 7
+        assert futures[0].result() == 0
+        for f in futures[1:]:
+            with pytest.raises(ValueError, match="bad band"):
+                f.result()
+    assert ran == [0, 1]
+    with workers.thread_pool() as pool:
+        gate = threading.Event()
+        chain = workers.SerialChain(pool, lambda k: gate.wait(5) and k)
+        first, second = chain.submit(0), chain.submit(1)
+        chain.stop()
+        gate.set()
+        assert first.result() == 0
+        with pytest.raises(workers.ChainStopped):
+            second.result()

@@ -64,8 +64,10 @@ EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
 #: faster than with 2^20, a 4096² one the same.
 BAND_TEXELS = 1 << 18
 TILE_ROWS = 64
+#: Bands the sinks may have queued or in hand while the next one is made (:func:`run`).
+SINK_BANDS_AHEAD = 2
 #: Peak bytes per texel of one band in flight (slopes, values, reducers, sinks),
-#: measured; about three bands are alive at once.
+#: measured; about three bands are alive at once (SINK_BANDS_AHEAD + the one being made).
 BAND_BYTES_PER_TEXEL = 160
 BANDS_IN_FLIGHT = 3
 #: Interpreter, numpy and OpenImageIO, measured.
@@ -1238,12 +1240,22 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
 
     band_list = _bands(h, w)
     with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
-        pending = []
+        # each sink takes its bands in order, the sinks side by side with no barrier between
+        # bands; at most SINK_BANDS_AHEAD bands are queued or being written
+        chains = [workers.SerialChain(pool, sink) for sink in sinks]
+        queued: list[list] = []
 
-        def drain():
-            parts = [f.result() for f in pending]
-            if texel_map is not None:
-                _map_rows([p for p, sink in zip(parts, sinks) if sink.keep_worst], texel_map)
+        def drain(keep: int) -> None:
+            while len(queued) > keep:
+                try:
+                    parts = [f.result() for f in queued[0]]
+                except BaseException:
+                    for c in chains:
+                        c.stop()
+                    raise
+                del queued[0]
+                if texel_map is not None:
+                    _map_rows([p for p, sink in zip(parts, sinks) if sink.keep_worst], texel_map)
 
         for i, (r0, r1) in enumerate(band_list):
             rows0 = stats.kept.pop((r0, r1), None)   # the statistics pass's, when it kept them
@@ -1270,8 +1282,8 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
                         emit(c, *out)
 
             emit(0, r0, rows0)
-            drain()
-            pending = [pool.submit(sink, items) for sink in sinks]
+            drain(SINK_BANDS_AHEAD - 1)
+            queued.append([c.submit(items) for c in chains])
             if collectors:
                 for level, row, rows in items:
                     for r, c in collectors.items():
@@ -1279,7 +1291,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
             every = max(1, len(band_list) // 8)
             if progress is not None and len(band_list) > 1 and (i + 1) % every == 0:
                 progress(f"band {i + 1}/{len(band_list)}")
-        drain()
+        drain(0)
     if gather:
         check_range(stats, [t.encoding for t in targets], options)
         if not float32_is_enough(stats, [t.encoding for t in targets], options):  # proven impossible
