@@ -209,6 +209,26 @@ def test_truncated_png(tmp_path, rng):
     bake_fails(tmp_path, cut, "cannot read pixels")
 
 
+@pytest.mark.parametrize("cut", [0.1, 0.5, 0.97])
+@pytest.mark.parametrize("damage", ["truncated", "crc"])
+def test_map_damaged_midway_fails_in_one_line_while_decoded_beside_the_statistics(tmp_path, rng, cut, damage):
+    """A one-channel map of many bands is decoded as the statistics pass reads it, on its threads:
+    a file cut short, or with a corrupt byte in its pixel data (libpng's CRC error), still ends in
+    one line naming the file and the reason (libpng's own message caught), exit 1, nothing written."""
+    full = height_png(tmp_path / "full.png", rng.random((1200, 700))).read_bytes()
+    bad = tmp_path / "bad.png"
+    at = int(len(full) * cut)
+    if damage == "truncated":
+        bad.write_bytes(full[:at])
+    else:
+        bad.write_bytes(full[:at] + bytes([full[at] ^ 0x55]) + full[at + 1:])
+    p = run_cli("bake", bad, "-o", tmp_path / "out", "--format", "exr,dds")
+    assert_one_line_error(p, str(bad), "cannot read pixels")
+    assert "libpng" not in p.stderr
+    assert not (tmp_path / "out").exists() or not any(n for n in (tmp_path / "out").iterdir()
+                                                      if not n.name.startswith("."))
+
+
 def _png(width, height):
     """A PNG whose IHDR declares ``width`` x ``height`` (CRCs valid), 16-bit grey."""
     def chunk(kind, data):

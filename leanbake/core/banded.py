@@ -877,7 +877,10 @@ def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
         Counts and internal extremes of every role channel.
     """
     h, w = bands.shape
+    # the first band last: with wrapped edges it reads the bottom row, so a map still being
+    # decoded (inputs.SourceImage.decoding) is read top to bottom
     band_list = _bands(h, w)
+    band_list = band_list[1:] + band_list[:1]
 
     def one(band):
         b, clamped, invalid = bands(*band)

@@ -23,7 +23,8 @@ import contextlib
 import os
 import sys
 import tempfile
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Callable
 
@@ -62,12 +63,59 @@ class SourceImage:
         The file's channel names.
     alpha_channel : int
         Index of the alpha channel, -1 for none.
+    decoder : _RowDecoder, optional
+        While rows are still being decoded (:func:`read_image` with ``progressive``):
+        every accessor here waits for the rows it reads.
     """
     path: str
     raw: np.ndarray
     pixel_type: str
     channel_names: tuple[str, ...]
     alpha_channel: int = -1
+    decoder: "_RowDecoder | None" = field(default=None, repr=False, compare=False)
+
+    def decoded(self, rows: int | None = None) -> np.ndarray:
+        """``raw`` once its first ``rows`` rows (None: all) are decoded.
+
+        Parameters
+        ----------
+        rows : int, optional
+            Rows needed from the top.
+
+        Returns
+        -------
+        ndarray
+            (H, W, C) ``raw``; BadInput when the file cannot be decoded that far.
+        """
+        if self.decoder is not None:
+            self.decoder.upto(self.raw.shape[0] if rows is None else rows)
+        return self.raw
+
+    @contextlib.contextmanager
+    def decoding(self):
+        """The span in which rows are decoded on demand: C libraries' messages on file descriptor 2
+        are caught for the one-line error (as in :func:`read_image`), and every row is decoded
+        by the end.  A no-op for an image read whole.
+
+        Returns
+        -------
+        context manager
+            BadInput (with libpng's reason) when the file cannot be decoded.
+        """
+        if self.decoder is None:
+            yield
+            return
+        notes: list[str] = []
+        try:
+            with _library_messages(notes):
+                yield
+                self.decoded()
+        except BadInput as e:
+            if notes and notes[-1] not in str(e):
+                raise BadInput(f"{e} ({notes[-1]})") from None
+            raise
+        finally:
+            self.decoder.close()
 
     @cached_property
     def pixels(self) -> np.ndarray:
@@ -78,7 +126,7 @@ class SourceImage:
         ndarray
             (H, W, C) float64; unorm types scaled to [0, 1].
         """
-        return to_float64(self.raw)
+        return to_float64(self.decoded())
 
     @property
     def colour_index(self) -> list[int]:
@@ -117,6 +165,9 @@ class SourceImage:
         ndarray
             (n, W, C') float64, unorm types scaled to [0, 1].
         """
+        if self.decoder is not None:
+            self.decoded(index.stop if isinstance(index, slice) and index.stop is not None and index.stop >= 0
+                         else int(np.max(np.arange(self.raw.shape[0])[index])) + 1)
         rows = self.raw[index]
         return to_float64(rows if self.alpha_channel < 0 else rows[..., self.colour_index])
 
@@ -319,7 +370,7 @@ def check_memory(path: str, w: int, h: int, need: int | None = None) -> None:
                        f"{have / 2**30:.1f} GiB is available")
 
 
-def read_image(path: str, memory_need: MemoryNeed = in_memory_need) -> SourceImage:
+def read_image(path: str, memory_need: MemoryNeed = in_memory_need, progressive: bool = False) -> SourceImage:
     """Read an image with OpenImageIO and check it is something we can bake.
 
     Fails with BadInput for a missing, unreadable, truncated, zero-size,
@@ -333,6 +384,12 @@ def read_image(path: str, memory_need: MemoryNeed = in_memory_need) -> SourceIma
         A regular file (FIFOs and devices are refused).
     memory_need : MemoryNeed
         ``need(width, height, channels, bytes per channel) -> bytes`` of the bake.
+    progressive : bool
+        For a one-channel image of integer pixels (which cannot hold NaN, and whose
+        kind is known without its pixels): check the header and
+        return at once, the rows decoded as they are asked for, inside
+        :meth:`SourceImage.decoding` (the banded pipeline's statistics pass runs
+        beside the decoding).  Decoding errors then surface there, as one line.
 
     Returns
     -------
@@ -342,7 +399,7 @@ def read_image(path: str, memory_need: MemoryNeed = in_memory_need) -> SourceIma
     notes: list[str] = []
     try:
         with _library_messages(notes):
-            return _read_image(str(path), memory_need)
+            return _read_image(str(path), memory_need, progressive)
     except BadInput as e:
         if notes and notes[-1] not in str(e):
             raise BadInput(f"{e} ({notes[-1]})") from None
@@ -369,12 +426,13 @@ def _check_single_image(path: str, inp, spec) -> None:
     inp.geterror()  # seeking past the last image is not an error
 
 
-def _read_image(path: str, memory_need: MemoryNeed) -> SourceImage:
+def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -> SourceImage:
     require_regular_file(path)  # a FIFO or device would block or never end
     inp = oiio.ImageInput.open(path, _open_config())
     if inp is None:
         msg = oiio.geterror().strip().splitlines()
         raise BadInput(f"{path}: cannot read image: {msg[-1] if msg else 'unknown format'}")
+    handed_over = False
     try:
         spec = inp.spec()
         _check_single_image(path, inp, spec)
@@ -394,6 +452,12 @@ def _read_image(path: str, memory_need: MemoryNeed) -> SourceImage:
         # Unsigned integers are kept native and scaled in float64 when used
         # (exact c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
         native = pixel_type in INTEGER_TYPES or pixel_type == "half"
+        if progressive and pixel_type in INTEGER_TYPES and c == 1:  # kind detection reads no pixels
+            raw = np.empty((h, w, c), _INTEGER_DTYPES[pixel_type])
+            img = SourceImage(path, raw, pixel_type, tuple(spec.channelnames), spec.alpha_channel,
+                              _RowDecoder(path, inp, raw))
+            handed_over = True
+            return img
         data = inp.read_image(0, 0, 0, c, oiio.UNKNOWN if native else
                               oiio.FLOAT if pixel_type != "double" else oiio.DOUBLE)
         if data is None:
@@ -404,12 +468,71 @@ def _read_image(path: str, memory_need: MemoryNeed) -> SourceImage:
             raise BadInput(f"{path}: cannot read pixels: {err.splitlines()[-1]}")
         raw = np.asarray(data).reshape(h, w, c)
     finally:
-        inp.close()
+        if not handed_over:
+            inp.close()
     if raw.dtype.kind == "f":
         bad = sum(int(np.count_nonzero(~np.isfinite(raw[r:r + 256]))) for r in range(0, h, 256))
         if bad:
             raise BadInput(f"{path}: {bad} pixel values are NaN or Inf")
     return SourceImage(path, raw, pixel_type, tuple(spec.channelnames), spec.alpha_channel)
+
+
+_INTEGER_DTYPES = {"uint8": np.dtype(np.uint8), "uint16": np.dtype(np.uint16), "uint32": np.dtype(np.uint32),
+                   "uint": np.dtype(np.uint32)}
+
+
+class _RowDecoder:
+    """Rows of an open image decoded in order, on demand, by whichever thread needs them first.
+
+    Parameters
+    ----------
+    path : str
+        The file (for messages).
+    inp : OpenImageIO.ImageInput
+        Open on the image, positioned at subimage 0; closed when every row is in.
+    raw : ndarray
+        (H, W, C) receiving the rows, in the file's type.
+    """
+
+    def __init__(self, path: str, inp, raw: np.ndarray) -> None:
+        self.path, self.inp, self.raw = path, inp, raw
+        self.next = 0
+        self.chunk = max(64, (1 << 18) // max(1, raw.shape[1]))
+        self.error: str | None = None
+        self.lock = threading.Lock()
+
+    def upto(self, rows: int) -> None:
+        """Decode until the first ``rows`` rows are in (BadInput when the file cannot be read).
+
+        OpenImageIO releases the interpreter while it decodes, so threads that need
+        no new rows go on meanwhile.
+        """
+        if self.next >= rows and self.error is None:
+            return
+        h, w, c = self.raw.shape
+        with self.lock:
+            while self.next < rows or self.error is not None:
+                if self.error is not None:
+                    raise BadInput(self.error)
+                if self.inp is None:
+                    raise BadInput(f"{self.path}: closed after {self.next} of {h} rows were decoded")
+                y0, y1 = self.next, min(h, max(rows, self.next + self.chunk))
+                data = self.inp.read_scanlines(0, 0, y0, y1, 0, 0, c, oiio.UNKNOWN)
+                err = self.inp.geterror().strip()
+                if data is None or err:
+                    msg = err.splitlines()
+                    self.error = f"{self.path}: cannot read pixels: {msg[-1] if msg else 'truncated or corrupt'}"
+                    continue
+                self.raw[y0:y1] = np.asarray(data).reshape(y1 - y0, w, c)
+                self.next = y1
+            if self.next == h:
+                self.close()
+
+    def close(self) -> None:
+        """Close the file (safe to call twice; rows not yet decoded stay undecoded)."""
+        inp, self.inp = self.inp, None
+        if inp is not None:
+            inp.close()
 
 
 def detect_kind(img: SourceImage, requested: str = "auto") -> str:
@@ -446,7 +569,7 @@ def detect_kind(img: SourceImage, requested: str = "auto") -> str:
     if c == 1:
         return "height"
     if c >= 3:  # compared in the file's type, on views: no copy of the image
-        p, (r, g, b) = img.raw, img.colour_index[:3]
+        p, (r, g, b) = img.decoded(), img.colour_index[:3]
         if np.array_equal(p[..., r], p[..., g]) and np.array_equal(p[..., r], p[..., b]):
             return "height"
     return "normal"

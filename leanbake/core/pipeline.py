@@ -115,7 +115,9 @@ def load_source(path, options: BakeOptions, base_dir, *, slopes: bool = True) ->
 
     ``base_dir``: the manifest's directory, which the recorded path is relative to.
     ``slopes=False`` (a bake): the memory check is the bake's own
-    (:func:`memory_need`), and slopes and clamping are left to the bake.
+    (:func:`memory_need`), slopes and clamping are left to the bake, and a
+    one-channel integer map is decoded as the bake reads it
+    (:meth:`leanbake.core.inputs.SourceImage.decoding`).
 
     Parameters
     ----------
@@ -133,7 +135,8 @@ def load_source(path, options: BakeOptions, base_dir, *, slopes: bool = True) ->
     Source
         The decoded input and its manifest record.
     """
-    img = inputs.read_image(path, inputs.in_memory_need if slopes else memory_need(options))
+    # a bake (no slopes now) decodes a one-channel map's rows beside its statistics pass
+    img = inputs.read_image(path, inputs.in_memory_need if slopes else memory_need(options), progressive=not slopes)
     kind = inputs.detect_kind(img, options.kind)
     h, w, c = img.shape
     record = {"path": manifest.relpath(path, base_dir), "sha256": sha256_file(path), "kind": kind,
@@ -507,7 +510,8 @@ def _banded_textures(out, outdir, name, src, options, progress, tau, precision_m
     written_pf = list(options.pixel_formats().values())
     bands = banded.ImageBands(src.image, src.kind, options)
     progress.step(f"{name}: statistics {w}x{h}")
-    stats = banded.plan(bands, options, [ENCODINGS[pf.encoding] for pf in written_pf])
+    with src.image.decoding():   # a progressively read map: its rows are decoded as this pass reads them
+        stats = banded.plan(bands, options, [ENCODINGS[pf.encoding] for pf in written_pf])
     if stats.complete:  # else the write pass counts, and the check runs before anything is committed
         inputs.check_clamp_counts(src.path, stats.texels, stats.clamped, stats.invalid, options.max_clamped)
     levels = len(maths.level_sizes(w, h))
