@@ -25,7 +25,8 @@ def test_build_incremental_parallel_and_manifest(tmp_path):
     p = run_cli("build", s, "-o", out, "-j", 2, "--json", check=True)
     res = json.loads(p.stdout)
     assert len(res["built"]) == 9 and res["up_to_date"] == [] and res["jobs"] == 2
-    assert "[9/9]" in p.stderr  # one overall progress count
+    progress = [json.loads(line) for line in p.stderr.splitlines()]  # --json: JSON lines on stderr
+    assert any(r.get("item") == 9 and r.get("total") == 9 for r in progress)  # one overall progress count
     doc = json.loads((out / build_mod.SCENE_MANIFEST).read_text())
     jsonschema.validate(doc, build_mod.scene_schema())
     assert {o["id"] for o in doc["outputs"]} == {b["id"] for b in res["built"]}
