@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from conftest import write_image
 from leanbake.core import pipeline
@@ -194,15 +195,19 @@ def test_memory_model_of_a_16k_bake_fits_4_gib():
 
 
 def test_half_rounding_by_bits_is_numpys():
-    """banded._to_half (integer operations on float32 bits) gives numpy's float16 for every finite
-    |x| < 65520: all patterns of the subnormal range (sampled), around every boundary, and random."""
+    """banded._to_half (float32 magic-number rounding) gives numpy's float16 for every finite
+    |x| < 65520: all patterns of the subnormal range (sampled), around every boundary, and random;
+    the error d is numpy's q - x to the bit, and the same without ``out``."""
     def check(x):
         out = np.empty(x.shape, np.float16)
         d = np.empty(x.shape, np.float32)
         banded._to_half(x, out, d)
         q = x.astype(np.float16)
         np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
-        np.testing.assert_array_equal(d, q.astype(np.float32) - x)
+        np.testing.assert_array_equal(d.view(np.uint32), (q.astype(np.float32) - x).view(np.uint32))
+        d2 = np.empty(x.shape, np.float32)
+        banded._to_half(x, None, d2)
+        np.testing.assert_array_equal(d2.view(np.uint32), d.view(np.uint32))
 
     for lo, hi, step in ((0, 0x38800000, 97), (0x38800000 - 8192, 0x38800000 + 8192, 1),
                          (0x33000000 - 512, 0x33000000 + 512, 1), (0x477FE000 - 4096, 0x477FF000, 1),
@@ -213,3 +218,29 @@ def test_half_rounding_by_bits_is_numpys():
     rng = np.random.default_rng(2)
     x = (rng.standard_normal(1 << 18) * 10.0 ** rng.uniform(-12, 4.7, 1 << 18)).astype(np.float32)
     check(x[np.abs(x) < 65520])
+
+
+_HALF_FINITE = st.floats(-65519.99609375, 65519.99609375, width=32, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_HALF_FINITE, min_size=1, max_size=64),
+       st.lists(st.integers(0, 0x477FEFFF) | st.integers(0x38000000, 0x38FFFFFF)
+                | st.integers(0x32FFFF00, 0x33800100), min_size=0, max_size=64),
+       st.booleans())
+def test_half_rounding_property(values, patterns, strided):
+    """Property: for any finite float32 |x| < 65520 (drawn as values and as bit patterns, dense
+    around half's subnormal boundary and its smallest subnormal), _to_half's bits are numpy's
+    ``astype(np.float16)`` (the independent reference), with -0, ties and subnormals, written
+    through a strided ``out`` as the quantizer does, and d = q - x to the bit."""
+    bits = np.array(patterns, np.uint32)
+    bits = np.concatenate([bits, bits | np.uint32(0x80000000)])
+    x = np.concatenate([np.array(values, np.float32), bits.view(np.float32)])
+    x = x[np.abs(x) < 65520]
+    out = np.empty((x.size, 4), np.float16)[:, 2] if strided else np.empty(x.size, np.float16)
+    d = np.empty(x.size, np.float32)
+    banded._to_half(x, out, d)
+    with np.errstate(under="ignore"):
+        q = x.astype(np.float16)
+    np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
+    np.testing.assert_array_equal(d.view(np.uint32), (q.astype(np.float32) - x).view(np.uint32))

@@ -339,37 +339,45 @@ CHUNK_TEXELS = 1 << 15  # quantize in cache-sized pieces (measured: 2^15 beats 2
 
 
 _U32 = np.uint32
+_F32 = np.float32
 
 
 def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
-    """float32 ``x`` rounded to half (to nearest, ties to even) by integer operations on its bits.
+    """float32 ``x`` rounded to half (to nearest, ties to even) by float32 "magic number" adds.
 
     The same bits as ``x.astype(np.float16)`` for every finite |x| < 65520
     (larger values are refused before, :func:`check_range`), several times
-    faster where values fall in half's subnormal range, where numpy's
-    conversion takes a slow path.  ``out`` (float16, any strides) receives
-    the half texels (None: only ``d``), ``d`` (float32) the error q - x.
+    faster: numpy's conversion is a scalar loop here, and takes a slow path
+    where values fall in half's subnormal range.  ``x``: float32, contiguous.
+    ``out`` (float16, any strides, the shape of ``x``) receives the half
+    texels (None: only ``d``); ``d`` (float32) the error q - x.
+
+    With e the exponent of |x| and E = max(e, -14), M = 2^(E + 13): the exact
+    sum |x| + M lies in [M, 2M], where float32's spacing is 2^(E - 10), so the
+    float32 sum rounds |x| to a multiple of 2^(E - 10), to nearest with ties to
+    even, which is half's rounding (11 significant bits for |x| >= 2^-14, a
+    multiple of 2^-24 below); subtracting M is exact.  The sign is put back by
+    its bit (a tiny negative x rounds to -0, as numpy's does).  The half bits are
+    read off the sum: its significand field is |q| / 2^(E - 10) (< 2^12) and its
+    exponent field E + 140, so half = significand + (E + 14) << 10.
     """
     b = x.view(_U32)
-    a = b & _U32(0x7FFFFFFF)
-    r = a >> _U32(13)
-    r &= _U32(1)
-    r += _U32(0xFFF)
-    r += a
-    r &= _U32(0xFFFFE000)          # |x| rounded to 11 significant bits (normal half range)
-    sub = a < _U32(0x38800000)     # |x| < 2^-14: half subnormals, multiples of 2^-24
-    s = a.view(np.float32) + np.float32(0.5)
-    sign = b & _U32(0x80000000)
+    a = b & _U32(0x7FFFFFFF)                        # |x|
+    sign = b ^ a
+    m = np.maximum(a.view(_F32), _F32(2.0 ** -14)).view(_U32)
+    m &= _U32(0x7F800000)                           # 2^E
+    m += _U32(13 << 23)                             # M = 2^(E + 13)
+    s = np.add(a.view(_F32), m.view(_F32)).view(_U32)
+    q = np.subtract(s.view(_F32), m.view(_F32), out=a.view(_F32)).view(_U32)   # |q|
+    q |= sign
+    np.subtract(q.view(_F32), x, out=d)
     if out is not None:
-        h = r >> _U32(13)
-        h -= _U32(0x1C000)         # exponent bias 127 -> 15
-        np.copyto(h, s.view(_U32) - _U32(0x3F000000), where=sub)
-        h |= sign >> _U32(16)
-        np.copyto(out.view(np.uint16), h, casting="unsafe")
-    s -= np.float32(0.5)
-    np.copyto(r, s.view(_U32), where=sub)
-    r |= sign
-    np.subtract(r.view(np.float32), x, out=d)
+        h = np.right_shift(s, _U32(13), out=m)      # (E + 140) << 10: the significand is < 2^13
+        s &= _U32(0x1FFF)
+        h += s
+        sign >>= _U32(16)
+        sign -= _U32(126 << 10)
+        np.add(h, sign, out=out.view(np.uint16), casting="unsafe")   # modulo 2^16
 
 
 class _Quantizer:
