@@ -244,3 +244,25 @@ def test_half_rounding_property(values, patterns, strided):
         q = x.astype(np.float16)
     np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
     np.testing.assert_array_equal(d.view(np.uint32), (q.astype(np.float32) - x).view(np.uint32))
+
+
+def test_band_extremes_are_the_whole_band_reductions():
+    """banded.band_extremes (chunk by chunk, no band-sized value planes) gives the bits of the
+    whole band's min and max of band_values, in both working types, also where the extreme is
+    a zero of either sign (flat bands, -0 and +0 mixed, which fall back to the whole band)."""
+    rng = np.random.default_rng(5)
+    mixed = rng.standard_normal((2, 64, 512))
+    mixed[mixed < 0] = 0.0
+    mixed[0, ::3] = -0.0
+    flat = np.zeros((2, 70, 333))
+    flat[0] = -0.0
+    cases = [rng.standard_normal((2, 64, 1000)) * 3, np.abs(rng.standard_normal((2, 130, 700))),
+             flat, mixed, rng.standard_normal((2, 3, 1))]
+    for dt in (np.float32, np.float64):
+        for b in cases:
+            lo, hi = banded.band_extremes(b, dt)
+            for role, v in banded.band_values(b, dt).items():
+                flat_v = v.reshape(4, -1)
+                assert lo[role].dtype == dt and hi[role].dtype == dt
+                np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
+                np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))

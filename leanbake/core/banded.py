@@ -183,22 +183,76 @@ def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
     step = max(1, CHUNK_TEXELS // max(1, w))   # temporaries stay in cache: twice as fast as whole bands
     for r in range(0, n, step):
         sl = slice(r, r + step)
-        bx, by = l2[0, sl], l2[1, sl]
-        bx[...] = b[0, sl]
-        by[...] = b[1, sl]
-        xx = np.multiply(bx, bx, out=l2[2, sl])
-        yy = np.multiply(by, by, out=l2[3, sl])
-        t = xx + yy
-        s = t + 1
-        np.sqrt(s, out=s)
-        np.multiply(bx, by, out=l1[3, sl])
-        inv = np.divide(1, s, out=l1[2, sl])  # l1[2] is reused for Z below
-        np.multiply(bx, inv, out=l1[0, sl])
-        np.multiply(by, inv, out=l1[1, sl])
-        s1 = s + 1
-        s1 *= s
-        np.divide(t, s1, out=l1[2, sl])
+        _values_into(b[:, sl], l1[:, sl], l2[:, sl])
     return {"lean1": l1, "lean2": l2}
+
+
+def _values_into(b: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> None:
+    """:func:`band_values` of slope planes ``b`` (2, m, W) float64 into ``l1``, ``l2`` (4, m, W) of
+    the working type (each plane contiguous)."""
+    bx, by = l2[0], l2[1]
+    bx[...] = b[0]
+    by[...] = b[1]
+    xx = np.multiply(bx, bx, out=l2[2])
+    yy = np.multiply(by, by, out=l2[3])
+    t = xx + yy
+    s = t + 1
+    np.sqrt(s, out=s)
+    np.multiply(bx, by, out=l1[3])
+    inv = np.divide(1, s, out=l1[2])  # l1[2] is reused for Z below
+    np.multiply(bx, inv, out=l1[0])
+    np.multiply(by, inv, out=l1[1])
+    s1 = s + 1
+    s1 *= s
+    np.divide(t, s1, out=l1[2])
+
+
+#: Channels whose zeros may carry either sign (B.x, B.y, N.x, N.y, M.xy); M.xx, M.yy and Z are
+#: squares or quotients of them, whose zeros are all +0.
+_SIGNED_ZEROS = {"lean1": (0, 1, 3), "lean2": (0, 1)}
+
+
+def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(lo, hi): role -> (4,) minimum and maximum over the band of :func:`band_values` ``(b, dtype)``,
+    in ``dtype``, the same numbers (and bits) as reducing those planes whole.
+
+    Made chunk by chunk, so no band-sized value planes are allocated (fresh planes cost a
+    page fault per 4 KiB).  A minimum or maximum is one of the values, so chunking cannot
+    change it, except for which zero is picked when +0 and -0 both occur; so when an
+    extreme of a channel that may hold -0 (:data:`_SIGNED_ZEROS`) is zero, or one is NaN,
+    the band is reduced whole as before.
+
+    Parameters
+    ----------
+    b : ndarray
+        (2, n, W) float64 texel-space slope planes (b.x, b.y).
+    dtype : numpy dtype
+        The working type, float32 or float64.
+
+    Returns
+    -------
+    lo, hi : dict
+        ``lean1``/``lean2`` -> (4,) extremes in ``dtype``.
+    """
+    n, w = b.shape[1:]
+    step = max(1, CHUNK_TEXELS // max(1, w))
+    planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
+    parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
+    for r in range(0, n, step):
+        m = min(step, n - r)
+        v = {role: a[:, :m] for role, a in planes.items()}
+        _values_into(b[:, r:r + m], v["lean1"], v["lean2"])
+        for role, a in v.items():
+            parts[role].append((a.min(axis=(1, 2)), a.max(axis=(1, 2))))
+    lo = {r: np.minimum.reduce([p[0] for p in ps]) for r, ps in parts.items()}
+    hi = {r: np.maximum.reduce([p[1] for p in ps]) for r, ps in parts.items()}
+    exact = all(np.all(np.isfinite(lo[r])) and np.all(np.isfinite(hi[r]))
+                and not any(lo[r][k] == 0 or hi[r][k] == 0 for k in ks) for r, ks in _SIGNED_ZEROS.items())
+    if not exact:
+        vals = band_values(b, dtype)
+        lo = {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()}
+        hi = {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}
+    return lo, hi
 
 
 # --------------------------------------------------------------------------
@@ -342,7 +396,7 @@ _U32 = np.uint32
 _F32 = np.float32
 
 
-def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
+def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray, work: np.ndarray | None = None) -> None:
     """float32 ``x`` rounded to half (to nearest, ties to even) by float32 "magic number" adds.
 
     The same bits as ``x.astype(np.float16)`` for every finite |x| < 65520
@@ -350,7 +404,8 @@ def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
     faster: numpy's conversion is a scalar loop here, and takes a slow path
     where values fall in half's subnormal range.  ``x``: float32, contiguous.
     ``out`` (float16, any strides, the shape of ``x``) receives the half
-    texels (None: only ``d``); ``d`` (float32) the error q - x.
+    texels (None: only ``d``); ``d`` (float32) the error q - x.  ``work``:
+    scratch, (3,) + x.shape uint32 (None: allocated here).
 
     With e the exponent of |x| and E = max(e, -14), M = 2^(E + 13): the exact
     sum |x| + M lies in [M, 2M], where float32's spacing is 2^(E - 10), so the
@@ -361,16 +416,19 @@ def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
     read off the sum: its significand field is |q| / 2^(E - 10) (< 2^12) and its
     exponent field E + 140, so half = significand + (E + 14) << 10.
     """
+    if work is None:
+        work = np.empty((3,) + x.shape, _U32)
+    a, sign, m = work[0], work[1], work[2]
     b = x.view(_U32)
-    a = b & _U32(0x7FFFFFFF)                        # |x|
-    sign = b ^ a
-    m = np.maximum(a.view(_F32), _F32(2.0 ** -14)).view(_U32)
+    np.bitwise_and(b, _U32(0x7FFFFFFF), out=a)      # |x|
+    np.bitwise_xor(b, a, out=sign)
+    np.maximum(a.view(_F32), _F32(2.0 ** -14), out=m.view(_F32))
     m &= _U32(0x7F800000)                           # 2^E
     m += _U32(13 << 23)                             # M = 2^(E + 13)
-    s = np.add(a.view(_F32), m.view(_F32)).view(_U32)
-    q = np.subtract(s.view(_F32), m.view(_F32), out=a.view(_F32)).view(_U32)   # |q|
+    s = np.add(a.view(_F32), m.view(_F32), out=a.view(_F32)).view(_U32)   # |x| + M, rounded
+    q = np.subtract(s.view(_F32), m.view(_F32), out=d).view(_U32)         # |q|, exact
     q |= sign
-    np.subtract(q.view(_F32), x, out=d)
+    np.subtract(d, x, out=d)
     if out is not None:
         h = np.right_shift(s, _U32(13), out=m)      # (E + 140) << 10: the significand is < 2^13
         s &= _U32(0x1FFF)
@@ -403,33 +461,41 @@ class _Quantizer:
         out = np.empty((n, w, 4), self.dtype)
         step = max(1, CHUNK_TEXELS // max(1, w))
         d_buf = np.empty((4, min(step, n), w), rows.dtype)
+        work = _scratch(min(step, n), w, rows.dtype)
         for r in range(0, n, step):
             m = min(step, n - r)
-            self.chunk(rows, out, r, m, d_buf[:, :m])
+            self.chunk(rows, out, r, m, d_buf[:, :m], work=work)
         return out
 
     def chunk(self, rows: np.ndarray, out: np.ndarray | None, r: int, m: int, d: np.ndarray,
-              channels=range(4)) -> None:
+              channels=range(4), work: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Rows r .. r + m of internal planes ``rows`` (4, n, w) into ``out`` (n, w, 4).
 
         ``d`` (4, m, w), in the type of ``rows``, receives the rounding error
         stored - exact of each of ``channels`` in stored units.  With ``out``
         None only ``d`` is computed (the same numbers; the target's error is
-        left alone), else the target's largest error is updated.
+        left alone), else the target's largest error is updated.  ``work``:
+        scratch from :func:`_scratch` for at least m rows of width w (None:
+        allocated here), so that a sink allocates it once per band.
         """
-        a, c = self.a.astype(rows.dtype), self.c.astype(rows.dtype)
+        dt = rows.dtype
+        a, c = self.a.astype(dt), self.c.astype(dt)
         err = self.target.error
-        x_buf = np.empty(d.shape[1:], rows.dtype)
+        x_buf, h_buf = _scratch(m, rows.shape[2], dt) if work is None else work
+        x_buf, h_buf = x_buf[:m], h_buf[:, :m]
+        half32 = self.enc.name == "half" and dt == np.float32
         for k in channels:
             src = rows[k, r:r + m]
             dk = d[k]
             if a[k] == 1 and c[k] == 0:
                 x = src
+            elif a[k] == -1:   # N.z = 1 - Z: c - src is src * -1 + c exactly (-src is exact)
+                x = np.subtract(c[k], src, out=x_buf)
             else:
                 x = np.multiply(src, a[k], out=x_buf)
                 x += c[k]
-            if self.enc.name == "half" and x.dtype == np.float32:
-                _to_half(x, None if out is None else out[r:r + m, :, k], dk)
+            if half32:
+                _to_half(x, None if out is None else out[r:r + m, :, k], dk, h_buf)
                 continue
             if self.enc.is_float:
                 q = x.astype(self.dtype)
@@ -443,8 +509,40 @@ class _Quantizer:
                     out[r:r + m, :, k] = dk
             dk -= x
         if out is not None:
+            if tuple(channels) == (0, 1, 2, 3):   # one reduction per direction for the four planes
+                hi, lo = d.max(axis=(1, 2)), d.min(axis=(1, 2))
+            else:
+                hi = {k: d[k].max() for k in channels}
+                lo = {k: d[k].min() for k in channels}
             for k in channels:
-                err[k] = max(err[k], float(d[k].max()), -float(d[k].min()))
+                err[k] = max(err[k], float(hi[k]), -float(lo[k]))
+
+
+def _scratch(m: int, w: int, dtype, pool: _Buffers | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Scratch of :meth:`_Quantizer.chunk` for m rows of width w: (m, w) ``dtype`` and (3, m, w) uint32
+    (from ``pool`` when given)."""
+    if pool is None:
+        return np.empty((m, w), dtype), np.empty((3, m, w), _U32)
+    return pool.get("x", (m, w), dtype), pool.get("h", (3, m, w), _U32)
+
+
+class _Buffers:
+    """Named scratch arrays kept from one call to the next (one owner at a time, never shared
+    between threads): each name's bytes grow to the largest shape asked for, and arrays of any
+    smaller shape are contiguous views of them.  Fresh arrays of a band's size cost a page fault
+    per 4 KiB on first touch; a sink asks for the same few chunk-sized arrays at every level of
+    every band."""
+
+    def __init__(self) -> None:
+        self._raw: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        need = int(np.prod(shape)) * dtype.itemsize
+        raw = self._raw.get(name)
+        if raw is None or raw.size < need:
+            raw = self._raw[name] = np.empty(need, np.uint8)
+        return raw[:need].view(dtype).reshape(shape)
 
 
 # --------------------------------------------------------------------------
@@ -870,10 +968,8 @@ def statistics(bands, options, dtype=np.float32) -> Stats:
 
     def one(band):
         b, clamped, invalid = bands(*band)
-        vals = band_values(b, dtype)
-        del b
-        return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
-                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()})
+        lo, hi = band_extremes(b, dtype)
+        return clamped, invalid, lo, hi
 
     with workers.thread_pool() as pool:  # the process's thread budget
         parts = list(pool.map(one, _bands(h, w)))
@@ -1106,6 +1202,7 @@ class _Sink:
                  keep_worst: bool = False) -> None:
         self.q, self.t, self.criterion, self.q1, self.hist = q, t, criterion, q1, hist
         self.keep_worst = keep_worst
+        self.buffers = _Buffers()   # a sink runs once per band, never twice at once (run drains first)
 
     def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
         worst_rows = []
@@ -1114,15 +1211,16 @@ class _Sink:
             own = rows[t.role]
             n, w = own.shape[1:]
             step = max(1, CHUNK_TEXELS // max(1, w))
-            d = np.empty((4, min(step, n), w), own.dtype)
-            d1 = np.empty((4, min(step, n), w), own.dtype) if crit is not None else None
+            d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
+            d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
+            work = _scratch(min(step, n), w, own.dtype, self.buffers)
             out = np.empty((n, w, 4), q.dtype)
             keep = np.empty((n, w), own.dtype) if self.keep_worst else None
             for r in range(0, n, step):
                 m = min(step, n - r)
-                q.chunk(own, out, r, m, d[:, :m])
+                q.chunk(own, out, r, m, d[:, :m], work=work)
                 if crit is not None:
-                    self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,))
+                    self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,), work=work)
                     worst = crit.worst(level, rows["lean1"][:, r:r + m], own[:, r:r + m], d1[:, :m], d[:, :m])
                     self.hist.add(worst)
                     if keep is not None:
