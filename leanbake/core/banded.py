@@ -159,7 +159,7 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
 # Level-0 values of a band
 # --------------------------------------------------------------------------
 
-def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
+def band_values(b: np.ndarray, dtype, buffers: _Buffers | None = None) -> dict[str, np.ndarray]:
     """Internal level-0 values of slope planes ``b`` (2, n, W) float64: role -> (4, n, W) planes in ``dtype``.
 
     lean1 = (N.x, N.y, Z = 1 - N.z, M.xy), lean2 = (B.x, B.y, M.xx, M.yy), without
@@ -171,14 +171,18 @@ def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
         (2, n, W) float64 texel-space slope planes (b.x, b.y).
     dtype : numpy dtype
         The working type, float32 or float64.
+    buffers : _Buffers, optional
+        Where the planes are made (overwriting what a previous call left there); new arrays if None.
 
     Returns
     -------
     dict
         ``lean1``/``lean2`` -> (4, n, W) internal planes in ``dtype``.
     """
-    l1 = np.empty((4,) + b.shape[1:], dtype)
-    l2 = np.empty((4,) + b.shape[1:], dtype)
+    get = (lambda name, shape: np.empty(shape, dtype)) if buffers is None else \
+        (lambda name, shape: buffers.get(name, shape, dtype))
+    l1 = get("lean1", (4,) + b.shape[1:])
+    l2 = get("lean2", (4,) + b.shape[1:])
     n, w = b.shape[1:]
     step = max(1, CHUNK_TEXELS // max(1, w))   # temporaries stay in cache: twice as fast as whole bands
     for r in range(0, n, step):
@@ -1324,6 +1328,10 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
     collectors = {r: _Collect(sizes, SIGNS[r], base[r]) for r in LEAN_LAYOUT} if collect else None
 
     band_list = _bands(h, w)
+    # level-0 planes of two bands alternate between two sets of buffers: band i's sinks read its
+    # planes until drain() in band i + 1, and band i + 2 overwrites them (fresh band-sized arrays
+    # cost a page fault per 4 KiB)
+    planes = [_Buffers(), _Buffers()]
     with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
         pending = []
 
@@ -1334,7 +1342,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
 
         for i, (r0, r1) in enumerate(band_list):
             b, clamped, invalid = bands(r0, r1)
-            rows0 = band_values(b, stats.dtype)
+            rows0 = band_values(b, stats.dtype, planes[i % 2])
             del b
             if gather:
                 stats.clamped += clamped
