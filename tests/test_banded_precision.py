@@ -11,8 +11,11 @@ bake stays within its manifest's ``max_error`` of the independent reference
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from conftest import write_image
 from leanbake.core import pipeline
@@ -198,15 +201,19 @@ def test_memory_model_of_a_16k_bake_fits_4_gib():
 
 
 def test_half_rounding_by_bits_is_numpys():
-    """banded._to_half (integer operations on float32 bits) gives numpy's float16 for every finite
-    |x| < 65520: all patterns of the subnormal range (sampled), around every boundary, and random."""
+    """banded._to_half (float32 magic-number rounding) gives numpy's float16 for every finite
+    |x| < 65520: all patterns of the subnormal range (sampled), around every boundary, and random;
+    the error d is numpy's q - x to the bit, and the same without ``out``."""
     def check(x):
         out = np.empty(x.shape, np.float16)
         d = np.empty(x.shape, np.float32)
         banded._to_half(x, out, d)
         q = x.astype(np.float16)
         np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
-        np.testing.assert_array_equal(d, q.astype(np.float32) - x)
+        np.testing.assert_array_equal(d.view(np.uint32), (q.astype(np.float32) - x).view(np.uint32))
+        d2 = np.empty(x.shape, np.float32)
+        banded._to_half(x, None, d2)
+        np.testing.assert_array_equal(d2.view(np.uint32), d.view(np.uint32))
 
     for lo, hi, step in ((0, 0x38800000, 97), (0x38800000 - 8192, 0x38800000 + 8192, 1),
                          (0x33000000 - 512, 0x33000000 + 512, 1), (0x477FE000 - 4096, 0x477FF000, 1),
@@ -228,6 +235,15 @@ def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatc
     assert banded.keeps_values(300, 2100) and len(banded._bands(2100, 300)) > 2
     pipeline.bake(path, tmp_path / "kept", opts)
     monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
+    # slow sinks: the band being made runs as far ahead of the sinks as the pipeline lets it, so a
+    # plane buffer reused too early (fewer sets than bands in flight) would show in the bytes
+    real_call = banded._Sink.__call__
+
+    def slow(self, items):
+        time.sleep(0.15)
+        return real_call(self, items)
+    monkeypatch.setattr(banded._Sink, "__call__", slow)
+    monkeypatch.setenv("LEANBAKE_THREADS", "2")
     pipeline.bake(path, tmp_path / "recomputed", opts)
     files = sorted(p.name for p in (tmp_path / "kept").iterdir() if not p.name.startswith("."))
     assert len(files) == 5
@@ -237,3 +253,51 @@ def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatc
     kept_need = banded.memory_need(300, 1100, 1, 2)
     monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
     assert kept_need - banded.memory_need(300, 1100, 1, 2) == 300 * 1100 * 32
+
+
+_HALF_FINITE = st.floats(-65519.99609375, 65519.99609375, width=32, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_HALF_FINITE, min_size=1, max_size=64),
+       st.lists(st.integers(0, 0x477FEFFF) | st.integers(0x38000000, 0x38FFFFFF)
+                | st.integers(0x32FFFF00, 0x33800100), min_size=0, max_size=64),
+       st.booleans())
+def test_half_rounding_property(values, patterns, strided):
+    """Property: for any finite float32 |x| < 65520 (drawn as values and as bit patterns, dense
+    around half's subnormal boundary and its smallest subnormal), _to_half's bits are numpy's
+    ``astype(np.float16)`` (the independent reference), with -0, ties and subnormals, written
+    through a strided ``out`` as the quantizer does, and d = q - x to the bit."""
+    bits = np.array(patterns, np.uint32)
+    bits = np.concatenate([bits, bits | np.uint32(0x80000000)])
+    x = np.concatenate([np.array(values, np.float32), bits.view(np.float32)])
+    x = x[np.abs(x) < 65520]
+    out = np.empty((x.size, 4), np.float16)[:, 2] if strided else np.empty(x.size, np.float16)
+    d = np.empty(x.size, np.float32)
+    banded._to_half(x, out, d)
+    with np.errstate(under="ignore"):
+        q = x.astype(np.float16)
+    np.testing.assert_array_equal(out.view(np.uint16), q.view(np.uint16))
+    np.testing.assert_array_equal(d.view(np.uint32), (q.astype(np.float32) - x).view(np.uint32))
+
+
+def test_band_extremes_are_the_whole_band_reductions():
+    """banded.band_extremes (chunk by chunk, no band-sized value planes) gives the bits of the
+    whole band's min and max of band_values, in both working types, also where the extreme is
+    a zero of either sign (flat bands, -0 and +0 mixed, which fall back to the whole band)."""
+    rng = np.random.default_rng(5)
+    mixed = rng.standard_normal((2, 64, 512))
+    mixed[mixed < 0] = 0.0
+    mixed[0, ::3] = -0.0
+    flat = np.zeros((2, 70, 333))
+    flat[0] = -0.0
+    cases = [rng.standard_normal((2, 64, 1000)) * 3, np.abs(rng.standard_normal((2, 130, 700))),
+             flat, mixed, rng.standard_normal((2, 3, 1))]
+    for dt in (np.float32, np.float64):
+        for b in cases:
+            lo, hi = banded.band_extremes(b, dt)
+            for role, v in banded.band_values(b, dt).items():
+                flat_v = v.reshape(4, -1)
+                assert lo[role].dtype == dt and hi[role].dtype == dt
+                np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
+                np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))

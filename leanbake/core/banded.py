@@ -169,7 +169,7 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
 # Level-0 values of a band
 # --------------------------------------------------------------------------
 
-def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
+def band_values(b: np.ndarray, dtype, buffers: _Buffers | None = None) -> dict[str, np.ndarray]:
     """Internal level-0 values of slope planes ``b`` (2, n, W) float64: role -> (4, n, W) planes in ``dtype``.
 
     lean1 = (N.x, N.y, Z = 1 - N.z, M.xy), lean2 = (B.x, B.y, M.xx, M.yy), without
@@ -181,34 +181,92 @@ def band_values(b: np.ndarray, dtype) -> dict[str, np.ndarray]:
         (2, n, W) float64 texel-space slope planes (b.x, b.y).
     dtype : numpy dtype
         The working type, float32 or float64.
+    buffers : _Buffers, optional
+        Where the planes are made (overwriting what a previous call left there); new arrays if None.
 
     Returns
     -------
     dict
         ``lean1``/``lean2`` -> (4, n, W) internal planes in ``dtype``.
     """
-    l1 = np.empty((4,) + b.shape[1:], dtype)
-    l2 = np.empty((4,) + b.shape[1:], dtype)
+    get = (lambda name, shape: np.empty(shape, dtype)) if buffers is None else \
+        (lambda name, shape: buffers.get(name, shape, dtype))
+    l1 = get("lean1", (4,) + b.shape[1:])
+    l2 = get("lean2", (4,) + b.shape[1:])
     n, w = b.shape[1:]
     step = max(1, CHUNK_TEXELS // max(1, w))   # temporaries stay in cache: twice as fast as whole bands
     for r in range(0, n, step):
         sl = slice(r, r + step)
-        bx, by = l2[0, sl], l2[1, sl]
-        bx[...] = b[0, sl]
-        by[...] = b[1, sl]
-        xx = np.multiply(bx, bx, out=l2[2, sl])
-        yy = np.multiply(by, by, out=l2[3, sl])
-        t = xx + yy
-        s = t + 1
-        np.sqrt(s, out=s)
-        np.multiply(bx, by, out=l1[3, sl])
-        inv = np.divide(1, s, out=l1[2, sl])  # l1[2] is reused for Z below
-        np.multiply(bx, inv, out=l1[0, sl])
-        np.multiply(by, inv, out=l1[1, sl])
-        s1 = s + 1
-        s1 *= s
-        np.divide(t, s1, out=l1[2, sl])
+        _values_into(b[:, sl], l1[:, sl], l2[:, sl])
     return {"lean1": l1, "lean2": l2}
+
+
+def _values_into(b: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> None:
+    """:func:`band_values` of slope planes ``b`` (2, m, W) float64 into ``l1``, ``l2`` (4, m, W) of
+    the working type (each plane contiguous)."""
+    bx, by = l2[0], l2[1]
+    bx[...] = b[0]
+    by[...] = b[1]
+    xx = np.multiply(bx, bx, out=l2[2])
+    yy = np.multiply(by, by, out=l2[3])
+    t = xx + yy
+    s = t + 1
+    np.sqrt(s, out=s)
+    np.multiply(bx, by, out=l1[3])
+    inv = np.divide(1, s, out=l1[2])  # l1[2] is reused for Z below
+    np.multiply(bx, inv, out=l1[0])
+    np.multiply(by, inv, out=l1[1])
+    s1 = s + 1
+    s1 *= s
+    np.divide(t, s1, out=l1[2])
+
+
+#: Channels whose zeros may carry either sign (B.x, B.y, N.x, N.y, M.xy); M.xx, M.yy and Z are
+#: squares or quotients of them, whose zeros are all +0.
+_SIGNED_ZEROS = {"lean1": (0, 1, 3), "lean2": (0, 1)}
+
+
+def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(lo, hi): role -> (4,) minimum and maximum over the band of :func:`band_values` ``(b, dtype)``,
+    in ``dtype``, the same numbers (and bits) as reducing those planes whole.
+
+    Made chunk by chunk, so no band-sized value planes are allocated (fresh planes cost a
+    page fault per 4 KiB).  A minimum or maximum is one of the values, so chunking cannot
+    change it, except for which zero is picked when +0 and -0 both occur; so when an
+    extreme of a channel that may hold -0 (:data:`_SIGNED_ZEROS`) is zero, or one is NaN,
+    the band is reduced whole as before.
+
+    Parameters
+    ----------
+    b : ndarray
+        (2, n, W) float64 texel-space slope planes (b.x, b.y).
+    dtype : numpy dtype
+        The working type, float32 or float64.
+
+    Returns
+    -------
+    lo, hi : dict
+        ``lean1``/``lean2`` -> (4,) extremes in ``dtype``.
+    """
+    n, w = b.shape[1:]
+    step = max(1, CHUNK_TEXELS // max(1, w))
+    planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
+    parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
+    for r in range(0, n, step):
+        m = min(step, n - r)
+        v = {role: a[:, :m] for role, a in planes.items()}
+        _values_into(b[:, r:r + m], v["lean1"], v["lean2"])
+        for role, a in v.items():
+            parts[role].append((a.min(axis=(1, 2)), a.max(axis=(1, 2))))
+    lo = {r: np.minimum.reduce([p[0] for p in ps]) for r, ps in parts.items()}
+    hi = {r: np.maximum.reduce([p[1] for p in ps]) for r, ps in parts.items()}
+    exact = all(np.all(np.isfinite(lo[r])) and np.all(np.isfinite(hi[r]))
+                and not any(lo[r][k] == 0 or hi[r][k] == 0 for k in ks) for r, ks in _SIGNED_ZEROS.items())
+    if not exact:
+        vals = band_values(b, dtype)
+        lo = {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()}
+        hi = {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}
+    return lo, hi
 
 
 # --------------------------------------------------------------------------
@@ -349,37 +407,49 @@ CHUNK_TEXELS = 1 << 15  # quantize in cache-sized pieces (measured: 2^15 beats 2
 
 
 _U32 = np.uint32
+_F32 = np.float32
 
 
-def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray) -> None:
-    """float32 ``x`` rounded to half (to nearest, ties to even) by integer operations on its bits.
+def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray, work: np.ndarray | None = None) -> None:
+    """float32 ``x`` rounded to half (to nearest, ties to even) by float32 "magic number" adds.
 
     The same bits as ``x.astype(np.float16)`` for every finite |x| < 65520
     (larger values are refused before, :func:`check_range`), several times
-    faster where values fall in half's subnormal range, where numpy's
-    conversion takes a slow path.  ``out`` (float16, any strides) receives
-    the half texels (None: only ``d``), ``d`` (float32) the error q - x.
+    faster: numpy's conversion is a scalar loop here, and takes a slow path
+    where values fall in half's subnormal range.  ``x``: float32, contiguous.
+    ``out`` (float16, any strides, the shape of ``x``) receives the half
+    texels (None: only ``d``); ``d`` (float32) the error q - x.  ``work``:
+    scratch, (3,) + x.shape uint32 (None: allocated here).
+
+    With e the exponent of |x| and E = max(e, -14), M = 2^(E + 13): the exact
+    sum |x| + M lies in [M, 2M], where float32's spacing is 2^(E - 10), so the
+    float32 sum rounds |x| to a multiple of 2^(E - 10), to nearest with ties to
+    even, which is half's rounding (11 significant bits for |x| >= 2^-14, a
+    multiple of 2^-24 below); subtracting M is exact.  The sign is put back by
+    its bit (a tiny negative x rounds to -0, as numpy's does).  The half bits are
+    read off the sum: its significand field is |q| / 2^(E - 10) (< 2^12) and its
+    exponent field E + 140, so half = significand + (E + 14) << 10.
     """
+    if work is None:
+        work = np.empty((3,) + x.shape, _U32)
+    a, sign, m = work[0], work[1], work[2]
     b = x.view(_U32)
-    a = b & _U32(0x7FFFFFFF)
-    r = a >> _U32(13)
-    r &= _U32(1)
-    r += _U32(0xFFF)
-    r += a
-    r &= _U32(0xFFFFE000)          # |x| rounded to 11 significant bits (normal half range)
-    sub = a < _U32(0x38800000)     # |x| < 2^-14: half subnormals, multiples of 2^-24
-    s = a.view(np.float32) + np.float32(0.5)
-    sign = b & _U32(0x80000000)
+    np.bitwise_and(b, _U32(0x7FFFFFFF), out=a)      # |x|
+    np.bitwise_xor(b, a, out=sign)
+    np.maximum(a.view(_F32), _F32(2.0 ** -14), out=m.view(_F32))
+    m &= _U32(0x7F800000)                           # 2^E
+    m += _U32(13 << 23)                             # M = 2^(E + 13)
+    s = np.add(a.view(_F32), m.view(_F32), out=a.view(_F32)).view(_U32)   # |x| + M, rounded
+    q = np.subtract(s.view(_F32), m.view(_F32), out=d).view(_U32)         # |q|, exact
+    q |= sign
+    np.subtract(d, x, out=d)
     if out is not None:
-        h = r >> _U32(13)
-        h -= _U32(0x1C000)         # exponent bias 127 -> 15
-        np.copyto(h, s.view(_U32) - _U32(0x3F000000), where=sub)
-        h |= sign >> _U32(16)
-        np.copyto(out.view(np.uint16), h, casting="unsafe")
-    s -= np.float32(0.5)
-    np.copyto(r, s.view(_U32), where=sub)
-    r |= sign
-    np.subtract(r.view(np.float32), x, out=d)
+        h = np.right_shift(s, _U32(13), out=m)      # (E + 140) << 10: the significand is < 2^13
+        s &= _U32(0x1FFF)
+        h += s
+        sign >>= _U32(16)
+        sign -= _U32(126 << 10)
+        np.add(h, sign, out=out.view(np.uint16), casting="unsafe")   # modulo 2^16
 
 
 class _Quantizer:
@@ -405,33 +475,41 @@ class _Quantizer:
         out = np.empty((n, w, 4), self.dtype)
         step = max(1, CHUNK_TEXELS // max(1, w))
         d_buf = np.empty((4, min(step, n), w), rows.dtype)
+        work = _scratch(min(step, n), w, rows.dtype)
         for r in range(0, n, step):
             m = min(step, n - r)
-            self.chunk(rows, out, r, m, d_buf[:, :m])
+            self.chunk(rows, out, r, m, d_buf[:, :m], work=work)
         return out
 
     def chunk(self, rows: np.ndarray, out: np.ndarray | None, r: int, m: int, d: np.ndarray,
-              channels=range(4)) -> None:
+              channels=range(4), work: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Rows r .. r + m of internal planes ``rows`` (4, n, w) into ``out`` (n, w, 4).
 
         ``d`` (4, m, w), in the type of ``rows``, receives the rounding error
         stored - exact of each of ``channels`` in stored units.  With ``out``
         None only ``d`` is computed (the same numbers; the target's error is
-        left alone), else the target's largest error is updated.
+        left alone), else the target's largest error is updated.  ``work``:
+        scratch from :func:`_scratch` for at least m rows of width w (None:
+        allocated here), so that a sink allocates it once per band.
         """
-        a, c = self.a.astype(rows.dtype), self.c.astype(rows.dtype)
+        dt = rows.dtype
+        a, c = self.a.astype(dt), self.c.astype(dt)
         err = self.target.error
-        x_buf = np.empty(d.shape[1:], rows.dtype)
+        x_buf, h_buf = _scratch(m, rows.shape[2], dt) if work is None else work
+        x_buf, h_buf = x_buf[:m], h_buf[:, :m]
+        half32 = self.enc.name == "half" and dt == np.float32
         for k in channels:
             src = rows[k, r:r + m]
             dk = d[k]
             if a[k] == 1 and c[k] == 0:
                 x = src
+            elif a[k] == -1:   # N.z = 1 - Z: c - src is src * -1 + c exactly (-src is exact)
+                x = np.subtract(c[k], src, out=x_buf)
             else:
                 x = np.multiply(src, a[k], out=x_buf)
                 x += c[k]
-            if self.enc.name == "half" and x.dtype == np.float32:
-                _to_half(x, None if out is None else out[r:r + m, :, k], dk)
+            if half32:
+                _to_half(x, None if out is None else out[r:r + m, :, k], dk, h_buf)
                 continue
             if self.enc.is_float:
                 q = x.astype(self.dtype)
@@ -445,8 +523,40 @@ class _Quantizer:
                     out[r:r + m, :, k] = dk
             dk -= x
         if out is not None:
+            if tuple(channels) == (0, 1, 2, 3):   # one reduction per direction for the four planes
+                hi, lo = d.max(axis=(1, 2)), d.min(axis=(1, 2))
+            else:
+                hi = {k: d[k].max() for k in channels}
+                lo = {k: d[k].min() for k in channels}
             for k in channels:
-                err[k] = max(err[k], float(d[k].max()), -float(d[k].min()))
+                err[k] = max(err[k], float(hi[k]), -float(lo[k]))
+
+
+def _scratch(m: int, w: int, dtype, pool: _Buffers | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Scratch of :meth:`_Quantizer.chunk` for m rows of width w: (m, w) ``dtype`` and (3, m, w) uint32
+    (from ``pool`` when given)."""
+    if pool is None:
+        return np.empty((m, w), dtype), np.empty((3, m, w), _U32)
+    return pool.get("x", (m, w), dtype), pool.get("h", (3, m, w), _U32)
+
+
+class _Buffers:
+    """Named scratch arrays kept from one call to the next (one owner at a time, never shared
+    between threads): each name's bytes grow to the largest shape asked for, and arrays of any
+    smaller shape are contiguous views of them.  Fresh arrays of a band's size cost a page fault
+    per 4 KiB on first touch; a sink asks for the same few chunk-sized arrays at every level of
+    every band."""
+
+    def __init__(self) -> None:
+        self._raw: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        need = int(np.prod(shape)) * dtype.itemsize
+        raw = self._raw.get(name)
+        if raw is None or raw.size < need:
+            raw = self._raw[name] = np.empty(need, np.uint8)
+        return raw[:need].view(dtype).reshape(shape)
 
 
 # --------------------------------------------------------------------------
@@ -884,10 +994,13 @@ def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
 
     def one(band):
         b, clamped, invalid = bands(*band)
+        if not keep:
+            lo, hi = band_extremes(b, dtype)
+            return clamped, invalid, lo, hi, None
         vals = band_values(b, dtype)
         del b
         return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
-                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}, vals if keep else None)
+                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}, vals)
 
     with workers.thread_pool() as pool:  # the process's thread budget
         parts = list(pool.map(one, band_list))
@@ -1122,6 +1235,7 @@ class _Sink:
                  keep_worst: bool = False) -> None:
         self.q, self.t, self.criterion, self.q1, self.hist = q, t, criterion, q1, hist
         self.keep_worst = keep_worst
+        self.buffers = _Buffers()   # a sink runs once per band, never twice at once (run drains first)
 
     def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
         worst_rows = []
@@ -1130,15 +1244,16 @@ class _Sink:
             own = rows[t.role]
             n, w = own.shape[1:]
             step = max(1, CHUNK_TEXELS // max(1, w))
-            d = np.empty((4, min(step, n), w), own.dtype)
-            d1 = np.empty((4, min(step, n), w), own.dtype) if crit is not None else None
+            d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
+            d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
+            work = _scratch(min(step, n), w, own.dtype, self.buffers)
             out = np.empty((n, w, 4), q.dtype)
             keep = np.empty((n, w), own.dtype) if self.keep_worst else None
             for r in range(0, n, step):
                 m = min(step, n - r)
-                q.chunk(own, out, r, m, d[:, :m])
+                q.chunk(own, out, r, m, d[:, :m], work=work)
                 if crit is not None:
-                    self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,))
+                    self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,), work=work)
                     worst = crit.worst(level, rows["lean1"][:, r:r + m], own[:, r:r + m], d1[:, :m], d[:, :m])
                     self.hist.add(worst)
                     if keep is not None:
@@ -1242,6 +1357,10 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
     collectors = {r: _Collect(sizes, SIGNS[r], base[r]) for r in LEAN_LAYOUT} if collect else None
 
     band_list = _bands(h, w)
+    # level-0 planes rotate through SINK_BANDS_AHEAD + 1 sets of buffers: band i's sinks read its
+    # planes until drain() in band i + SINK_BANDS_AHEAD has waited for them, and only band
+    # i + SINK_BANDS_AHEAD + 1 overwrites them (fresh band-sized arrays cost a page fault per 4 KiB)
+    planes = [_Buffers() for _ in range(SINK_BANDS_AHEAD + 1)]
     with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
         # each sink takes its bands in order, the sinks side by side with no barrier between
         # bands; at most SINK_BANDS_AHEAD bands are queued or being written
@@ -1264,7 +1383,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
             rows0 = stats.kept.pop((r0, r1), None)   # the statistics pass's, when it kept them
             if rows0 is None:
                 b, clamped, invalid = bands(r0, r1)
-                rows0 = band_values(b, stats.dtype)
+                rows0 = band_values(b, stats.dtype, planes[i % len(planes)])
                 del b
             if gather:
                 stats.clamped += clamped
