@@ -32,12 +32,14 @@ OpenImageIO's ``threads`` and ``exr_threads`` attributes.  With a budget of 1,
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import ctypes.util
 import os
 import signal
 import sys
+import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from multiprocessing import get_context
 from multiprocessing.connection import wait as wait_ready
@@ -135,8 +137,8 @@ class SerialChain:
     thread is free, so several chains share a pool without a barrier between
     rounds (the banded pipeline's sinks: each writes its file's rows in order,
     the sinks run side by side).  After a call fails, the later ones fail with
-    the same exception without running; :meth:`stop` makes calls not yet
-    started fail with :class:`ChainStopped`.
+    the same exception without running; :meth:`stop`, or a pool shut down
+    first, makes calls not yet started fail with :class:`ChainStopped`.
 
     Parameters
     ----------
@@ -159,6 +161,14 @@ class SerialChain:
         """
         out: Future = Future()
 
+        def finish(f: Future) -> None:
+            if f.cancelled():          # the pool shut down before it ran
+                out.set_exception(ChainStopped())
+            elif f.exception() is not None:
+                out.set_exception(f.exception())
+            else:
+                out.set_result(f.result())
+
         def start(before: Future | None = None) -> None:
             if before is not None and before.exception() is not None:
                 out.set_exception(before.exception())
@@ -168,11 +178,10 @@ class SerialChain:
                 return
             try:
                 running = self.pool.submit(self.fn, *args)
-            except RuntimeError as e:   # the pool is shutting down
-                out.set_exception(e)
+            except RuntimeError:   # the pool is shutting down
+                out.set_exception(ChainStopped())
                 return
-            running.add_done_callback(lambda f: out.set_exception(f.exception()) if f.exception() is not None
-                                      else out.set_result(f.result()))
+            running.add_done_callback(finish)
 
         before, self.last = self.last, out
         if before is None:
@@ -193,6 +202,124 @@ class SerialChain:
 
 class ChainStopped(Exception):
     """A :class:`SerialChain` call that did not run because the chain was stopped."""
+
+
+class HelpingPool(Executor):
+    """A thread pool whose caller is its last thread: ``threads - 1`` pool threads, and the
+    caller runs queued calls while it waits (:meth:`wait`).
+
+    So a loop that makes work and waits for it (the banded write pass: each band's values
+    on the caller, the sinks on the pool) keeps exactly ``threads`` threads computing: one
+    more would oversubscribe the cores, and on CPython a thread preempted while it holds
+    the interpreter lock stalls the others.  With ``threads`` 1 every call runs in
+    :meth:`wait`.  Use as a context manager; leaving it cancels calls not yet started and
+    joins the pool threads.
+
+    Parameters
+    ----------
+    threads : int
+        Computing threads in all, the caller included (>= 1).
+    """
+
+    def __init__(self, threads: int) -> None:
+        self._tasks: collections.deque = collections.deque()
+        self._cv = threading.Condition()
+        self._closed = False
+        self._threads = [threading.Thread(target=self._work, name=f"leanbake-pool-{k}", daemon=True)
+                         for k in range(max(1, threads) - 1)]
+        for t in self._threads:
+            t.start()
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        """Queue ``fn(*args, **kwargs)``.
+
+        Returns
+        -------
+        concurrent.futures.Future
+            RuntimeError once the pool is shut down.
+        """
+        fut: Future = Future()
+        with self._cv:
+            if self._closed:
+                raise RuntimeError("cannot schedule new futures after shutdown")
+            self._tasks.append((fut, fn, args, kwargs))
+            self._cv.notify()
+        return fut
+
+    def _run(self, task, caller: bool) -> None:
+        fut, fn, args, kwargs = task
+        if fut.set_running_or_notify_cancel():
+            try:
+                result = fn(*args, **kwargs)
+            except BaseException as e:  # noqa: BLE001 - delivered by result(); the caller's interrupt goes on
+                fut.set_exception(e)
+                if caller and not isinstance(e, Exception):
+                    raise
+            else:
+                fut.set_result(result)
+        with self._cv:
+            self._cv.notify_all()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._tasks and not self._closed:
+                    self._cv.wait()
+                if not self._tasks:
+                    return
+                task = self._tasks.popleft()
+            self._run(task, caller=False)
+
+    def wait(self, futures) -> None:
+        """Run queued calls in this thread until every one of ``futures`` is done.
+
+        Parameters
+        ----------
+        futures : iterable of Future
+            Futures of this pool's calls (or of calls they lead to).
+
+        Returns
+        -------
+        None
+        """
+        futures = list(futures)
+        while True:
+            with self._cv:
+                if all(f.done() for f in futures):
+                    return
+                task = self._tasks.popleft() if self._tasks else None
+                if task is None:
+                    self._cv.wait(0.05)   # a call ends (notify_all), or look again
+            if task is not None:
+                self._run(task, caller=True)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = True) -> None:
+        """Cancel the calls not yet started, then (``wait``) join the pool threads.
+
+        Returns
+        -------
+        None
+        """
+        with self._cv:
+            self._closed = True
+            if cancel_futures:
+                for fut, *_ in self._tasks:
+                    fut.cancel()
+                self._tasks.clear()
+            self._cv.notify_all()
+        if wait:
+            for t in self._threads:
+                t.join()
+
+
+def helping_pool() -> HelpingPool:
+    """A :class:`HelpingPool` of the process's thread budget (:func:`thread_budget`), caller included.
+
+    Returns
+    -------
+    HelpingPool
+    """
+    return HelpingPool(thread_budget())
 
 
 def thread_pool() -> Executor:

@@ -131,3 +131,66 @@ def test_a_failed_call_fails_the_later_calls_of_its_chain_and_stop_skips_the_res
         assert first.result() == 0
         with pytest.raises(workers.ChainStopped):
             second.result()
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_helping_pool_computes_on_its_threads_and_the_waiting_caller(threads):
+    """A HelpingPool of N threads has N - 1 pool threads; the caller runs queued calls while it
+    waits, so calls run on N threads in all (the caller among them), never more at once."""
+    import time as _time
+    lock, seen, active = threading.Lock(), set(), {"now": 0, "most": 0}
+
+    def call(k):
+        with lock:
+            seen.add(threading.get_ident())
+            active["now"] += 1
+            active["most"] = max(active["most"], active["now"])
+        _time.sleep(0.01)
+        with lock:
+            active["now"] -= 1
+        return k
+
+    with workers.HelpingPool(threads) as pool:
+        futures = [pool.submit(call, k) for k in range(24)]
+        pool.wait(futures)
+        assert [f.result() for f in futures] == list(range(24))
+    assert len(seen) == threads and threading.get_ident() in seen
+    assert active["most"] == threads
+
+
+def test_helping_pool_shutdown_cancels_waiting_calls_and_chains_end_quietly(capsys):
+    """Leaving the pool cancels calls not yet started: a SerialChain's later calls then fail with
+    ChainStopped (no callback errors on stderr), and the pool threads are joined."""
+    gate, started = threading.Event(), threading.Event()
+
+    def held(k):
+        started.set()
+        return gate.wait(5) and k
+
+    with workers.HelpingPool(2) as pool:
+        chain = workers.SerialChain(pool, held)
+        first = chain.submit(0)
+        assert started.wait(5)    # running on the pool thread
+        blocked = [pool.submit(lambda: 1) for _ in range(3)]   # behind the running call
+        later = chain.submit(1)
+        pool.shutdown(wait=False)
+        gate.set()
+    assert first.result() == 0
+    assert all(f.cancelled() for f in blocked)
+    with pytest.raises(workers.ChainStopped):
+        later.result(timeout=5)
+    assert capsys.readouterr().err == ""
+    assert not any(t.name.startswith("leanbake-pool") for t in threading.enumerate())
+
+
+def test_an_interrupt_in_a_call_the_caller_runs_reaches_the_caller():
+    """KeyboardInterrupt raised in a call the waiting caller runs goes on to the caller (an
+    interrupted bake stops), and the call's future holds it."""
+    def interrupted():
+        raise KeyboardInterrupt
+
+    with workers.HelpingPool(1) as pool:
+        fut = pool.submit(interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            pool.wait([fut])
+    assert isinstance(fut.exception(), KeyboardInterrupt)

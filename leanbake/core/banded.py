@@ -1361,7 +1361,9 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
     # planes until drain() in band i + SINK_BANDS_AHEAD has waited for them, and only band
     # i + SINK_BANDS_AHEAD + 1 overwrites them (fresh band-sized arrays cost a page fault per 4 KiB)
     planes = [_Buffers() for _ in range(SINK_BANDS_AHEAD + 1)]
-    with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
+    # the process's thread budget, this thread included: it makes each band, then runs sinks
+    # while it waits for the bands before (no more computing threads than cores)
+    with workers.helping_pool() as pool:
         # each sink takes its bands in order, the sinks side by side with no barrier between
         # bands; at most SINK_BANDS_AHEAD bands are queued or being written
         chains = [workers.SerialChain(pool, sink) for sink in sinks]
@@ -1370,6 +1372,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
         def drain(keep: int) -> None:
             while len(queued) > keep:
                 try:
+                    pool.wait(queued[0])
                     parts = [f.result() for f in queued[0]]
                 except BaseException:
                     for c in chains:
