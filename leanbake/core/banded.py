@@ -280,6 +280,10 @@ class _Nested:
         self.rx, self.ry = src_size[0] // size[0], src_size[1] // size[1]
         self.pending: dict[str, np.ndarray] | None = None
         self.out_row = 0
+        # outputs alternate between two kept sets of buffers: at most one push per band, and the
+        # rows of a push are read (by the sinks of a float64 pipeline) until the next band's drain
+        self.buffers = (_Buffers(), _Buffers())
+        self.pushes = 0
 
     def push(self, rows: dict[str, np.ndarray]) -> tuple[int, dict[str, np.ndarray]] | None:
         if self.pending is not None:
@@ -291,13 +295,17 @@ class _Nested:
             self.pending = {r: a[:, m * self.ry:].copy() for r, a in rows.items()}
         if m == 0:
             return None
-        out = {r: self._reduce(a[:, :m * self.ry]) for r, a in rows.items()}
+        buffers = self.buffers[self.pushes % 2]
+        self.pushes += 1
+        out = {r: self._reduce(a[:, :m * self.ry], buffers, r) for r, a in rows.items()}
         r0, self.out_row = self.out_row, self.out_row + m
         return r0, out
 
-    def _reduce(self, a: np.ndarray) -> np.ndarray:
+    def _reduce(self, a: np.ndarray, buffers: _Buffers | None = None, name: str = "") -> np.ndarray:
         if (self.rx, self.ry) == (2, 2):  # the order of maths.downsample's fast path
-            out = np.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], dtype=np.float64)
+            shape = (a.shape[0], a.shape[1] // 2, a.shape[2] // 2)
+            out = None if buffers is None else buffers.get(name, shape, np.float64)
+            out = np.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], out=out, dtype=np.float64)
             out += a[:, 1::2, 0::2]
             out += a[:, 1::2, 1::2]
             out *= 0.25
@@ -1238,6 +1246,15 @@ class _Sink:
         return worst_rows
 
 
+def _cast(a: np.ndarray, dtype, buffers: _Buffers, name: str) -> np.ndarray:
+    """``a.astype(dtype, copy=False)``, into ``buffers`` when a copy is needed (the same rounding)."""
+    if a.dtype == dtype:
+        return a
+    out = buffers.get(name, a.shape, dtype)
+    np.copyto(out, a, casting="same_kind")
+    return out
+
+
 def _map_rows(parts: list[list[tuple[int, int, np.ndarray]]], texel_map) -> None:
     """Write s_max per texel, safe in every encoding (the largest 1 / s_max of them), to ``texel_map``."""
     for pieces in zip(*parts):
@@ -1332,6 +1349,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
     # planes until drain() in band i + 1, and band i + 2 overwrites them (fresh band-sized arrays
     # cost a page fault per 4 KiB)
     planes = [_Buffers(), _Buffers()]
+    casts = [_Buffers(), _Buffers()]   # levels 1.. in the working type, alternating likewise
     with workers.thread_pool() as pool:  # the process's thread budget (inline when it is 1)
         pending = []
 
@@ -1356,7 +1374,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
             def emit(level, row, rows):
                 # levels 1.. are float64 sums: quantized in the working type (CAST_ULPS)
                 items.append((level, row, rows if level == 0 else
-                              {r: a.astype(stats.dtype, copy=False) for r, a in rows.items()}))
+                              {r: _cast(a, stats.dtype, casts[i % 2], f"{r}{level}") for r, a in rows.items()}))
                 for c in children[level]:
                     out = reducers[c].push(rows)
                     if out is not None:
