@@ -624,7 +624,10 @@ class TexelHistogram:
         if self._keys:
             keys = np.concatenate(self._keys, dtype=np.intp)   # bincount counts intp without a copy
             self._keys = []
-            self.counts += np.bincount(keys, minlength=_HIST_BINS)
+            # up to the largest key only (< _HIST_BINS): a fresh 2 MiB of bins per band, zeroed and
+            # added, cost twice the bincount itself
+            counts = np.bincount(keys)
+            self.counts[:counts.size] += counts
 
     def summary(self) -> dict:
         """``{"min", "p001", "p01", "p50"}`` as :func:`leanbake.core.precision.texel_summary` defines them.
