@@ -226,21 +226,23 @@ def test_half_rounding_by_bits_is_numpys():
     check(x[np.abs(x) < 65520])
 
 
-def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatch, rng):
+@pytest.mark.parametrize("exr_type", ["half", "float"])
+def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatch, rng, exr_type):
     """Up to 4096² the write pass takes the statistics pass's level-0 values instead of
     recomputing them: every output file is byte-identical to a bake that recomputes them
-    (several bands, a ragged last one), and the memory model counts the kept values."""
-    path = write_image(tmp_path / "h.png", (rng.random((2100, 300)) * 65535).astype(np.uint16))
-    opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"))
-    assert banded.keeps_values(300, 2100) and len(banded._bands(2100, 300)) > 2
+    (several bands, a ragged last one; float32 and, for EXR float, float64 working types), and
+    the memory model counts the kept values.  The recomputing bake runs with slowed sinks, so
+    the band being made runs as far ahead of the sinks as the pipeline lets it: a band buffer
+    (level-0 planes, reducer outputs, working-type copies) reused too early would show in the bytes."""
+    path = write_image(tmp_path / "h.png", (rng.random((4500, 300)) * 65535).astype(np.uint16))
+    opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"), exr_type=exr_type)
+    assert banded.keeps_values(300, 4500) and len(banded._bands(4500, 300)) > banded.BUFFER_SETS + 1
     pipeline.bake(path, tmp_path / "kept", opts)
     monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
-    # slow sinks: the band being made runs as far ahead of the sinks as the pipeline lets it, so a
-    # plane buffer reused too early (fewer sets than bands in flight) would show in the bytes
     real_call = banded._Sink.__call__
 
     def slow(self, items):
-        time.sleep(0.15)
+        time.sleep(0.1)
         return real_call(self, items)
     monkeypatch.setattr(banded._Sink, "__call__", slow)
     monkeypatch.setenv("LEANBAKE_THREADS", "2")

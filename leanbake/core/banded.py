@@ -66,6 +66,10 @@ BAND_TEXELS = 1 << 18
 TILE_ROWS = 64
 #: Bands the sinks may have queued or in hand while the next one is made (:func:`run`).
 SINK_BANDS_AHEAD = 2
+#: Sets of band buffers that rotate (level-0 planes, reducer outputs, working-type copies):
+#: band i's are read by its sinks until drain() in band i + SINK_BANDS_AHEAD has waited for
+#: them, so only band i + SINK_BANDS_AHEAD + 1 may reuse them.
+BUFFER_SETS = SINK_BANDS_AHEAD + 1
 #: Peak bytes per texel of one band in flight (slopes, values, reducers, sinks),
 #: measured; about three bands are alive at once (SINK_BANDS_AHEAD + the one being made).
 BAND_BYTES_PER_TEXEL = 160
@@ -290,6 +294,10 @@ class _Nested:
         self.rx, self.ry = src_size[0] // size[0], src_size[1] // size[1]
         self.pending: dict[str, np.ndarray] | None = None
         self.out_row = 0
+        # outputs rotate through BUFFER_SETS kept sets of buffers: at most one push per band, and
+        # the rows of a push are read (by the sinks of a float64 pipeline) until that band is drained
+        self.buffers = tuple(_Buffers() for _ in range(BUFFER_SETS))
+        self.pushes = 0
 
     def push(self, rows: dict[str, np.ndarray]) -> tuple[int, dict[str, np.ndarray]] | None:
         if self.pending is not None:
@@ -301,13 +309,17 @@ class _Nested:
             self.pending = {r: a[:, m * self.ry:].copy() for r, a in rows.items()}
         if m == 0:
             return None
-        out = {r: self._reduce(a[:, :m * self.ry]) for r, a in rows.items()}
+        buffers = self.buffers[self.pushes % BUFFER_SETS]
+        self.pushes += 1
+        out = {r: self._reduce(a[:, :m * self.ry], buffers, r) for r, a in rows.items()}
         r0, self.out_row = self.out_row, self.out_row + m
         return r0, out
 
-    def _reduce(self, a: np.ndarray) -> np.ndarray:
+    def _reduce(self, a: np.ndarray, buffers: _Buffers | None = None, name: str = "") -> np.ndarray:
         if (self.rx, self.ry) == (2, 2):  # the order of maths.downsample's fast path
-            out = np.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], dtype=np.float64)
+            shape = (a.shape[0], a.shape[1] // 2, a.shape[2] // 2)
+            out = None if buffers is None else buffers.get(name, shape, np.float64)
+            out = np.add(a[:, 0::2, 0::2], a[:, 0::2, 1::2], out=out, dtype=np.float64)
             out += a[:, 1::2, 0::2]
             out += a[:, 1::2, 1::2]
             out *= 0.25
@@ -626,7 +638,10 @@ class TexelHistogram:
         if self._keys:
             keys = np.concatenate(self._keys, dtype=np.intp)   # bincount counts intp without a copy
             self._keys = []
-            self.counts += np.bincount(keys, minlength=_HIST_BINS)
+            # up to the largest key only (< _HIST_BINS): a fresh 2 MiB of bins per band, zeroed and
+            # added, cost twice the bincount itself
+            counts = np.bincount(keys)
+            self.counts[:counts.size] += counts
 
     def summary(self) -> dict:
         """``{"min", "p001", "p01", "p50"}`` as :func:`leanbake.core.precision.texel_summary` defines them.
@@ -1235,7 +1250,7 @@ class _Sink:
                  keep_worst: bool = False) -> None:
         self.q, self.t, self.criterion, self.q1, self.hist = q, t, criterion, q1, hist
         self.keep_worst = keep_worst
-        self.buffers = _Buffers()   # a sink runs once per band, never twice at once (run drains first)
+        self.buffers = _Buffers()   # a sink's bands run one at a time, in order (a SerialChain)
 
     def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
         worst_rows = []
@@ -1265,6 +1280,15 @@ class _Sink:
         if self.hist is not None:
             self.hist.flush()
         return worst_rows
+
+
+def _cast(a: np.ndarray, dtype, buffers: _Buffers, name: str) -> np.ndarray:
+    """``a.astype(dtype, copy=False)``, into ``buffers`` when a copy is needed (the same rounding)."""
+    if a.dtype == dtype:
+        return a
+    out = buffers.get(name, a.shape, dtype)
+    np.copyto(out, a, casting="same_kind")
+    return out
 
 
 def _map_rows(parts: list[list[tuple[int, int, np.ndarray]]], texel_map) -> None:
@@ -1357,10 +1381,10 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
     collectors = {r: _Collect(sizes, SIGNS[r], base[r]) for r in LEAN_LAYOUT} if collect else None
 
     band_list = _bands(h, w)
-    # level-0 planes rotate through SINK_BANDS_AHEAD + 1 sets of buffers: band i's sinks read its
-    # planes until drain() in band i + SINK_BANDS_AHEAD has waited for them, and only band
-    # i + SINK_BANDS_AHEAD + 1 overwrites them (fresh band-sized arrays cost a page fault per 4 KiB)
-    planes = [_Buffers() for _ in range(SINK_BANDS_AHEAD + 1)]
+    # level-0 planes and the working-type copies of levels 1.. rotate through BUFFER_SETS sets
+    # of buffers (fresh band-sized arrays cost a page fault per 4 KiB)
+    planes = [_Buffers() for _ in range(BUFFER_SETS)]
+    casts = [_Buffers() for _ in range(BUFFER_SETS)]
     # the process's thread budget, this thread included: it makes each band, then runs sinks
     # while it waits for the bands before (no more computing threads than cores)
     with workers.helping_pool() as pool:
@@ -1400,7 +1424,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
             def emit(level, row, rows):
                 # levels 1.. are float64 sums: quantized in the working type (CAST_ULPS)
                 items.append((level, row, rows if level == 0 else
-                              {r: a.astype(stats.dtype, copy=False) for r, a in rows.items()}))
+                              {r: _cast(a, stats.dtype, casts[i % BUFFER_SETS], f"{r}{level}") for r, a in rows.items()}))
                 for c in children[level]:
                     out = reducers[c].push(rows)
                     if out is not None:
