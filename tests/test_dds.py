@@ -254,6 +254,7 @@ def test_stream_writer_hashes_the_bytes_of_the_file(tmp_path, order):
     elif order == "reversed":
         rows.reverse()
     path = tmp_path / "s.dds"
+    path.write_bytes(b"stale" * 4000)   # a longer file there before: cut to size
     w = dds.DdsStreamWriter(path, 37, 20, len(levels), 11)
     for k, r0, part in rows:
         w.write_rows(k, r0, part)

@@ -123,6 +123,7 @@ def test_uncompressed_writer_gives_the_bytes_of_openimageio(tmp_path, rng, w, h,
     for k, lv in enumerate(levels):
         ref.write_rows(k, 0, lv)
     ref.close()
+    (tmp_path / "ours.exr").write_bytes(b"stale" * 40000)   # a longer file there before: cut to size
     ours = exr.open_stream(tmp_path / "ours.exr", w, h, len(levels), names, pixel, "clamp", attrs, "none")
     assert isinstance(ours, exr_raw.RawExrStream)
     _write_in_pieces(ours, levels, rng)

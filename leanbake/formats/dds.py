@@ -168,7 +168,7 @@ class DdsStreamWriter:
     Parameters
     ----------
     path : str or Path
-        The file to create (mode 0600, truncated).
+        The file to write (mode 0600 when created), cut or grown to the file's size.
     width, height : int
         Base-level size, 1..MAX_SIDE texels.
     levels : int
@@ -197,7 +197,9 @@ class DdsStreamWriter:
         # that continues the hashed prefix (level 0 arrives in order); the rest is read back
         self._sha, self._hashed = hashlib.sha256(header), len(header)
         try:
-            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+            # no O_TRUNC: truncating the staged file to zero makes ext4 flush it on close
+            # (auto_da_alloc); the exact size is set below and every byte is written
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
             os.pwrite(self._fd, header, 0)
             os.ftruncate(self._fd, off)
         except OSError as e:

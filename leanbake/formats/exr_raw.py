@@ -106,7 +106,7 @@ class RawExrStream:
     Parameters
     ----------
     path : str or Path
-        The file to create (mode 0600, truncated).
+        The file to write (mode 0600 when created), cut or grown to the file's size.
     sizes : list of (int, int)
         (width, height) of each level written, largest first (ROUND_DOWN chain).
     channel_names : tuple of str
@@ -150,7 +150,9 @@ class RawExrStream:
         self._sha, self._hashed = hashlib.sha256(head), len(head)
         self._fd = None
         try:
-            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+            # no O_TRUNC (as the DDS writer): ext4 flushes a file truncated to zero when it is
+            # closed; ftruncate sets the exact size and every byte is written
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
             self._pwrite(head, 0)
             os.ftruncate(self._fd, self.size)
         except OSError as e:
