@@ -297,9 +297,13 @@ def test_band_extremes_are_the_whole_band_reductions():
              flat, mixed, rng.standard_normal((2, 3, 1))]
     for dt in (np.float32, np.float64):
         for b in cases:
-            lo, hi = banded.band_extremes(b, dt)
-            for role, v in banded.band_values(b, dt).items():
-                flat_v = v.reshape(4, -1)
-                assert lo[role].dtype == dt and hi[role].dtype == dt
-                np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
-                np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))
+            kept = {r: np.empty((4,) + b.shape[1:], dt) for r in banded.LEAN_LAYOUT}
+            for planes in (None, kept):   # chunk scratch only, or the band's planes kept
+                lo, hi = banded.band_extremes(b, dt, planes)
+                for role, v in banded.band_values(b, dt).items():
+                    flat_v = v.reshape(4, -1)
+                    assert lo[role].dtype == dt and hi[role].dtype == dt
+                    np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
+                    np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))
+                    if planes is not None:
+                        np.testing.assert_array_equal(planes[role].view(np.uint8), v.view(np.uint8))

@@ -230,7 +230,8 @@ def _values_into(b: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> None:
 _SIGNED_ZEROS = {"lean1": (0, 1, 3), "lean2": (0, 1)}
 
 
-def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def band_extremes(b: np.ndarray, dtype, planes: dict[str, np.ndarray] | None = None
+                  ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(lo, hi): role -> (4,) minimum and maximum over the band of :func:`band_values` ``(b, dtype)``,
     in ``dtype``, the same numbers (and bits) as reducing those planes whole.
 
@@ -246,6 +247,10 @@ def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str
         (2, n, W) float64 texel-space slope planes (b.x, b.y).
     dtype : numpy dtype
         The working type, float32 or float64.
+    planes : dict, optional
+        ``lean1``/``lean2`` -> (4, n, W) arrays of ``dtype`` that receive the band's
+        values, the numbers of :func:`band_values` (the statistics pass keeps them,
+        :func:`keeps_values`); None: chunk-sized scratch only.
 
     Returns
     -------
@@ -254,11 +259,13 @@ def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str
     """
     n, w = b.shape[1:]
     step = max(1, CHUNK_TEXELS // max(1, w))
-    planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
+    kept = planes is not None
+    if not kept:
+        planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
     parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
     for r in range(0, n, step):
         m = min(step, n - r)
-        v = {role: a[:, :m] for role, a in planes.items()}
+        v = {role: a[:, r:r + m] if kept else a[:, :m] for role, a in planes.items()}
         _values_into(b[:, r:r + m], v["lean1"], v["lean2"])
         for role, a in v.items():
             parts[role].append((a.min(axis=(1, 2)), a.max(axis=(1, 2))))
@@ -267,7 +274,7 @@ def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str
     exact = all(np.all(np.isfinite(lo[r])) and np.all(np.isfinite(hi[r]))
                 and not any(lo[r][k] == 0 or hi[r][k] == 0 for k in ks) for r, ks in _SIGNED_ZEROS.items())
     if not exact:
-        vals = band_values(b, dtype)
+        vals = planes if kept else band_values(b, dtype)
         lo = {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()}
         hi = {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}
     return lo, hi
@@ -1009,13 +1016,9 @@ def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
 
     def one(band):
         b, clamped, invalid = bands(*band)
-        if not keep:
-            lo, hi = band_extremes(b, dtype)
-            return clamped, invalid, lo, hi, None
-        vals = band_values(b, dtype)
-        del b
-        return (clamped, invalid, {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()},
-                {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}, vals)
+        vals = {r: np.empty((4,) + b.shape[1:], dtype) for r in LEAN_LAYOUT} if keep else None
+        lo, hi = band_extremes(b, dtype, vals)   # the values into the kept planes, chunk by chunk
+        return clamped, invalid, lo, hi, vals
 
     with workers.thread_pool() as pool:  # the process's thread budget
         parts = list(pool.map(one, band_list))
