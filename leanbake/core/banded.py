@@ -8,25 +8,35 @@ height map).  Everything else is made one band of rows at a time:
    the working type; per channel the extremes (every mip level is a convex
    combination of level 0, so these are the extremes of the chain), and the
    clamped and invalid texel counts.  The encodings' scales and offsets
-   follow (:meth:`Encoding.range_for`), before any texel is written.
+   follow (:meth:`Encoding.range_for`), before any texel is written.  Two
+   threads take bands; a one-channel map is still being decoded meanwhile
+   (:meth:`leanbake.core.inputs.SourceImage.decoding`).  Up to 4096² the
+   values are kept for the write pass (:func:`keeps_values`).
 2. **Working type.**  float32 when the proven error of the float32 pipeline
    (:func:`pipeline_error`, derived in ``docs/numerics.md``) is at most 1/8 of
    the quantization step of every channel in every encoding evaluated;
    otherwise float64 (always for EXR float output).
 3. **Write pass.**  Level-0 rows of each band go to the sinks (quantize,
-   measure the actual error, write); reducers build levels 1 and down from
-   the rows as they arrive, in float64, with exactly the weights of
-   :func:`leanbake.core.maths.mip_chain` (box filter).
+   measure the actual error, count the per-texel criterion, write); reducers
+   build levels 1 and down from the rows as they arrive, in float64, with
+   exactly the weights of :func:`leanbake.core.maths.mip_chain` (box filter).
+   The calling thread makes each band; each sink (one per texture) takes its
+   bands in order on a :class:`leanbake.workers.SerialChain`, the sinks side
+   by side with no barrier between bands, at most :data:`SINK_BANDS_AHEAD`
+   bands queued; the pool is a :class:`leanbake.workers.HelpingPool`, so the
+   calling thread runs sinks while it waits and the process never has more
+   computing threads than its thread budget.  Band buffers rotate through
+   :data:`BUFFER_SETS` sets.
 
 Inside the pipeline N.z is carried as its complement Z = 1 - N.z =
 t / (sqrt(1 + t) (1 + sqrt(1 + t))), t = |b|^2, which keeps float32's relative
 precision for nearly flat maps; every stored value is
 ``base + sign * internal`` per channel (:data:`SIGNS`, :func:`bases`).
 
-Peak memory: the decoded map, a few bands, and what the writers hold
-(:func:`memory_need`): DDS and uncompressed EXR levels are written in place,
-at their offsets; a ZIP EXR keeps levels 1 and down (a third of level 0) until
-level 0 is written.
+Peak memory: the decoded map, a few bands, the kept values (up to 4096²),
+and what the writers hold (:func:`memory_need`): DDS and uncompressed EXR
+levels are written in place, at their offsets; a ZIP EXR keeps levels 1 and
+down (a third of level 0) until level 0 is written.
 """
 
 from __future__ import annotations
