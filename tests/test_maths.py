@@ -111,3 +111,26 @@ def test_psd_violation_is_minus_the_smallest_eigenvalue(rng):
     np.testing.assert_allclose(maths.psd_violation(s), np.maximum(0, -min_eigenvalue(s)), atol=1e-12)
     # a negative Sigma.xy is legitimate
     assert maths.psd_violation(np.array([1.0, -0.9, 1.0])) == 0
+
+
+@pytest.mark.parametrize("slope_filter", ["central", "sobel"])
+@pytest.mark.parametrize("edge", ["wrap", "clamp"])
+def test_band_slopes_are_the_whole_map_slopes_to_the_bit(slope_filter, edge):
+    """band_slopes_from_height of any band (rows r0 .. r1 and one halo row each side, wrapped or
+    clamped) gives the bits of slopes_from_height's rows r0 .. r1, for maps from 1x1 up, uint16
+    and float heights, both y conventions; -0 included (flat rows)."""
+    rng = np.random.default_rng(11)
+    for h, w in ((1, 1), (1, 2), (2, 1), (2, 2), (3, 5), (7, 3), (9, 17)):
+        for heights in ((rng.random((h, w)) * 65535).astype(np.uint16), rng.standard_normal((h, w)),
+                        np.full((h, w), 7, np.uint16)):
+            for normal_y in ("gl", "dx"):
+                whole = maths.slopes_from_height(heights, 3.7, edge=edge, slope_filter=slope_filter,
+                                                 normal_y=normal_y)
+                for r0 in range(h):
+                    for r1 in range(r0 + 1, h + 1):
+                        halo = np.arange(r0 - 1, r1 + 1)
+                        halo = halo % h if edge == "wrap" else np.clip(halo, 0, h - 1)
+                        band = maths.band_slopes_from_height(heights[halo], 3.7, edge=edge,
+                                                             slope_filter=slope_filter, normal_y=normal_y)
+                        np.testing.assert_array_equal(
+                            np.moveaxis(band, 0, -1).view(np.uint64), whole[r0:r1].view(np.uint64))

@@ -120,13 +120,18 @@ def _shift_cols(a: np.ndarray, offset: int, edge: str) -> np.ndarray:
     return out
 
 
-def _col_derivative(a: np.ndarray, edge: str) -> np.ndarray:
-    """(a[:, j+1] - a[:, j-1]) * 0.5 of (n, W) ``a``, the same numbers as ``_derivative(a, 1, edge, "central")``."""
+def _col_derivative(a: np.ndarray, edge: str, scale: float = 0.5, out: np.ndarray | None = None) -> np.ndarray:
+    """(a[:, j+1] - a[:, j-1]) * scale of (n, W) ``a``; with the default 0.5 the same numbers as
+    ``_derivative(a, 1, edge, "central")``, with -0.5 exactly their negatives (a product by a power
+    of two is rounded symmetrically).  ``out``: (n, W) float64 to write to (new when None)."""
     w = a.shape[1]
     if w <= 2:
         d = _shift_cols(a, 1, edge) - _shift_cols(a, -1, edge)
+        if out is not None:
+            out[...] = d
+            d = out
     else:
-        d = np.empty_like(a)
+        d = np.empty_like(a) if out is None else out
         np.subtract(a[:, 2:], a[:, :-2], out=d[:, 1:-1])
         if edge == "wrap":
             np.subtract(a[:, 1], a[:, -1], out=d[:, 0])
@@ -134,7 +139,7 @@ def _col_derivative(a: np.ndarray, edge: str) -> np.ndarray:
         else:
             np.subtract(a[:, 1], a[:, 0], out=d[:, 0])
             np.subtract(a[:, -1], a[:, -2], out=d[:, -1])
-    d *= 0.5
+    d *= scale
     return d
 
 
@@ -171,15 +176,14 @@ def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: s
     """
     if slope_filter not in SLOPE_FILTERS:
         raise ValueError(f"unknown slope filter {slope_filter!r}")
-    h = np.asarray(h, dtype=np.float64) * float(height_scale)
+    h = np.multiply(h, float(height_scale), dtype=np.float64)   # converted, then scaled: one pass
     b = np.empty((2, h.shape[0] - 2, h.shape[1])) if out is None else out
-    dcol = _col_derivative(h, edge)
     if slope_filter == "sobel":
-        dcol = 0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:])
-    else:
-        dcol = dcol[1:-1]
-    np.negative(dcol, out=b[0])
-    del dcol
+        dcol = _col_derivative(h, edge)
+        np.negative(0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:]), out=b[0])
+        del dcol
+    else:   # -(d * 0.5) as d * -0.5, of the band's own rows only
+        _col_derivative(h[1:-1], edge, -0.5, out=b[0])
     drow = np.subtract(h[2:], h[:-2], out=b[1])
     drow *= 0.5
     if slope_filter == "sobel":
