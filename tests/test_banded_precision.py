@@ -227,18 +227,16 @@ def test_half_rounding_by_bits_is_numpys():
 
 
 @pytest.mark.parametrize("exr_type", ["half", "float"])
-def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatch, rng, exr_type):
-    """Up to 4096² the write pass takes the statistics pass's level-0 values instead of
-    recomputing them: every output file is byte-identical to a bake that recomputes them
-    (several bands, a ragged last one; float32 and, for EXR float, float64 working types), and
-    the memory model counts the kept values.  The recomputing bake runs with slowed sinks, so
-    the band being made runs as far ahead of the sinks as the pipeline lets it: a band buffer
-    (level-0 planes, reducer outputs, working-type copies) reused too early would show in the bytes."""
+def test_band_buffers_are_not_reused_while_sinks_read_them(tmp_path, monkeypatch, rng, exr_type):
+    """With slowed sinks the band being made runs as far ahead of the sinks as the pipeline lets
+    it: a band buffer (level-0 planes, reducer outputs, working-type copies) reused too early
+    would show in the bytes.  Every file is byte-identical to the bake of one thread, in float32
+    and, for EXR float, float64 working types (whose sinks read the reducers' buffers)."""
     path = write_image(tmp_path / "h.png", (rng.random((4500, 300)) * 65535).astype(np.uint16))
     opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"), exr_type=exr_type)
-    assert banded.keeps_values(300, 4500) and len(banded._bands(4500, 300)) > banded.BUFFER_SETS + 1
-    pipeline.bake(path, tmp_path / "kept", opts)
-    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
+    assert len(banded._bands(4500, 300)) > banded.BUFFER_SETS + 1
+    monkeypatch.setenv("LEANBAKE_THREADS", "1")
+    pipeline.bake(path, tmp_path / "one", opts)
     real_call = banded._Sink.__call__
 
     def slow(self, items):
@@ -246,15 +244,11 @@ def test_kept_values_give_the_same_bytes_as_recomputed_ones(tmp_path, monkeypatc
         return real_call(self, items)
     monkeypatch.setattr(banded._Sink, "__call__", slow)
     monkeypatch.setenv("LEANBAKE_THREADS", "2")
-    pipeline.bake(path, tmp_path / "recomputed", opts)
-    files = sorted(p.name for p in (tmp_path / "kept").iterdir() if not p.name.startswith("."))
+    pipeline.bake(path, tmp_path / "slow", opts)
+    files = sorted(p.name for p in (tmp_path / "one").iterdir() if not p.name.startswith("."))
     assert len(files) == 5
     for name in files:
-        assert (tmp_path / "kept" / name).read_bytes() == (tmp_path / "recomputed" / name).read_bytes(), name
-    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 1 << 24)
-    kept_need = banded.memory_need(300, 1100, 1, 2)
-    monkeypatch.setattr(banded, "KEEP_VALUES_TEXELS", 0)
-    assert kept_need - banded.memory_need(300, 1100, 1, 2) == 300 * 1100 * 32
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "slow" / name).read_bytes(), name
 
 
 _HALF_FINITE = st.floats(-65519.99609375, 65519.99609375, width=32, allow_nan=False, allow_infinity=False)
@@ -297,13 +291,9 @@ def test_band_extremes_are_the_whole_band_reductions():
              flat, mixed, rng.standard_normal((2, 3, 1))]
     for dt in (np.float32, np.float64):
         for b in cases:
-            kept = {r: np.empty((4,) + b.shape[1:], dt) for r in banded.LEAN_LAYOUT}
-            for planes in (None, kept):   # chunk scratch only, or the band's planes kept
-                lo, hi = banded.band_extremes(b, dt, planes)
-                for role, v in banded.band_values(b, dt).items():
-                    flat_v = v.reshape(4, -1)
-                    assert lo[role].dtype == dt and hi[role].dtype == dt
-                    np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
-                    np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))
-                    if planes is not None:
-                        np.testing.assert_array_equal(planes[role].view(np.uint8), v.view(np.uint8))
+            lo, hi = banded.band_extremes(b, dt)
+            for role, v in banded.band_values(b, dt).items():
+                flat_v = v.reshape(4, -1)
+                assert lo[role].dtype == dt and hi[role].dtype == dt
+                np.testing.assert_array_equal(lo[role].view(np.uint8), flat_v.min(axis=1).view(np.uint8))
+                np.testing.assert_array_equal(hi[role].view(np.uint8), flat_v.max(axis=1).view(np.uint8))

@@ -10,8 +10,7 @@ height map).  Everything else is made one band of rows at a time:
    clamped and invalid texel counts.  The encodings' scales and offsets
    follow (:meth:`Encoding.range_for`), before any texel is written.  Two
    threads take bands; a one-channel map is still being decoded meanwhile
-   (:meth:`leanbake.core.inputs.SourceImage.decoding`).  Up to 4096² the
-   values are kept for the write pass (:func:`keeps_values`).
+   (:meth:`leanbake.core.inputs.SourceImage.decoding`).
 2. **Working type.**  float32 when the proven error of the float32 pipeline
    (:func:`pipeline_error`, derived in ``docs/numerics.md``) is at most 1/8 of
    the quantization step of every channel in every encoding evaluated;
@@ -33,8 +32,7 @@ t / (sqrt(1 + t) (1 + sqrt(1 + t))), t = |b|^2, which keeps float32's relative
 precision for nearly flat maps; every stored value is
 ``base + sign * internal`` per channel (:data:`SIGNS`, :func:`bases`).
 
-Peak memory: the decoded map, a few bands, the kept values (up to 4096²),
-and what the writers hold (:func:`memory_need`): DDS and uncompressed EXR
+Peak memory: the decoded map, a few bands, and what the writers hold (:func:`memory_need`): DDS and uncompressed EXR
 levels are written in place, at their offsets; a ZIP EXR keeps levels 1 and
 down (a third of level 0) until level 0 is written.
 """
@@ -86,12 +84,6 @@ BAND_BYTES_PER_TEXEL = 160
 BANDS_IN_FLIGHT = 3
 #: Interpreter, numpy and OpenImageIO, measured.
 FIXED_BYTES = 160 << 20
-#: Maps of at most this many texels (4096²) keep the statistics pass's level-0 values
-#: (:data:`KEPT_BYTES_PER_TEXEL`, 512 MiB at 4096² in float32) for the write pass, which
-#: then neither recomputes slopes nor values: its feeding thread does a third of the work.
-KEEP_VALUES_TEXELS = 1 << 24
-#: Two roles x 4 channels of the working type (float32; float64 maps keep nothing).
-KEPT_BYTES_PER_TEXEL = 32
 
 
 def bases(options) -> dict[str, np.ndarray]:
@@ -127,30 +119,13 @@ def band_rows(width: int) -> int:
     return max(TILE_ROWS, (BAND_TEXELS // max(1, width)) // TILE_ROWS * TILE_ROWS)
 
 
-def keeps_values(width: int, height: int) -> bool:
-    """Whether a map of this size keeps the statistics pass's values for the write pass.
-
-    Parameters
-    ----------
-    width, height : int
-        Level-0 size in texels.
-
-    Returns
-    -------
-    bool
-        True up to :data:`KEEP_VALUES_TEXELS` texels.
-    """
-    return width * height <= KEEP_VALUES_TEXELS
-
-
 def memory_need(width: int, height: int, channels: int, itemsize: int, *,
                 writer_bytes: int = 0, roles: int = 2) -> int:
     """Peak bytes of a banded bake of a ``width`` x ``height`` map.
 
     ``channels`` x ``itemsize``: the decoded map's bytes per texel (kept);
     ``writer_bytes``: what each texture's stream writer holds
-    (:func:`leanbake.formats.exr.kept_bytes`; DDS writes in place, 0); and up to
-    4096² the level-0 values kept between the passes (:func:`keeps_values`).
+    (:func:`leanbake.formats.exr.kept_bytes`; DDS writes in place, 0).
     The map is refused only when this exceeds the memory available.
 
     Parameters
@@ -173,8 +148,7 @@ def memory_need(width: int, height: int, channels: int, itemsize: int, *,
     """
     rows = min(height, band_rows(width))
     in_flight = min(BANDS_IN_FLIGHT, -(-height // rows))   # a map of one band has one in flight
-    kept = width * height * KEPT_BYTES_PER_TEXEL if keeps_values(width, height) else 0
-    return (width * height * channels * itemsize + kept
+    return (width * height * channels * itemsize
             + roles * writer_bytes
             + in_flight * rows * width * BAND_BYTES_PER_TEXEL + FIXED_BYTES)
 
@@ -240,8 +214,7 @@ def _values_into(b: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> None:
 _SIGNED_ZEROS = {"lean1": (0, 1, 3), "lean2": (0, 1)}
 
 
-def band_extremes(b: np.ndarray, dtype, planes: dict[str, np.ndarray] | None = None
-                  ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(lo, hi): role -> (4,) minimum and maximum over the band of :func:`band_values` ``(b, dtype)``,
     in ``dtype``, the same numbers (and bits) as reducing those planes whole.
 
@@ -257,10 +230,6 @@ def band_extremes(b: np.ndarray, dtype, planes: dict[str, np.ndarray] | None = N
         (2, n, W) float64 texel-space slope planes (b.x, b.y).
     dtype : numpy dtype
         The working type, float32 or float64.
-    planes : dict, optional
-        ``lean1``/``lean2`` -> (4, n, W) arrays of ``dtype`` that receive the band's
-        values, the numbers of :func:`band_values` (the statistics pass keeps them,
-        :func:`keeps_values`); None: chunk-sized scratch only.
 
     Returns
     -------
@@ -269,13 +238,11 @@ def band_extremes(b: np.ndarray, dtype, planes: dict[str, np.ndarray] | None = N
     """
     n, w = b.shape[1:]
     step = max(1, CHUNK_TEXELS // max(1, w))
-    kept = planes is not None
-    if not kept:
-        planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
+    planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
     parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
     for r in range(0, n, step):
         m = min(step, n - r)
-        v = {role: a[:, r:r + m] if kept else a[:, :m] for role, a in planes.items()}
+        v = {role: a[:, :m] for role, a in planes.items()}
         _values_into(b[:, r:r + m], v["lean1"], v["lean2"])
         for role, a in v.items():
             parts[role].append((a.min(axis=(1, 2)), a.max(axis=(1, 2))))
@@ -284,7 +251,7 @@ def band_extremes(b: np.ndarray, dtype, planes: dict[str, np.ndarray] | None = N
     exact = all(np.all(np.isfinite(lo[r])) and np.all(np.isfinite(hi[r]))
                 and not any(lo[r][k] == 0 or hi[r][k] == 0 for k in ks) for r, ks in _SIGNED_ZEROS.items())
     if not exact:
-        vals = planes if kept else band_values(b, dtype)
+        vals = band_values(b, dtype)
         lo = {r: v.reshape(4, -1).min(axis=1) for r, v in vals.items()}
         hi = {r: v.reshape(4, -1).max(axis=1) for r, v in vals.items()}
     return lo, hi
@@ -882,9 +849,6 @@ class Stats:
         level 0 (which bound every level); None until gathered.
     dtype : numpy dtype
         The working type the pass ran in.
-    kept : dict
-        (r0, r1) -> role -> (4, n, W) level-0 internal values of that band, kept by a
-        float32 pass for the write pass (:func:`keeps_values`), which takes them out.
     """
     texels: int
     clamped: int
@@ -892,7 +856,6 @@ class Stats:
     lo: dict[str, np.ndarray] | None
     hi: dict[str, np.ndarray] | None
     dtype: np.dtype
-    kept: dict = field(default_factory=dict, repr=False)
 
     @property
     def complete(self) -> bool:
@@ -997,10 +960,8 @@ class SlopeBands:
         return np.moveaxis(self.b[r0:r1], -1, 0).copy(), 0, 0
 
 
-def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
+def statistics(bands, options, dtype=np.float32) -> Stats:
     """The statistics pass over ``bands`` (:class:`ImageBands`), two bands at a time on two threads.
-
-    With ``keep`` the values of every band are kept in :attr:`Stats.kept`.
 
     Parameters
     ----------
@@ -1010,8 +971,6 @@ def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
         The bake's options.
     dtype : numpy dtype
         Working type, float32 or float64.
-    keep : bool
-        Keep every band's values for the write pass.
 
     Returns
     -------
@@ -1026,16 +985,14 @@ def statistics(bands, options, dtype=np.float32, keep: bool = False) -> Stats:
 
     def one(band):
         b, clamped, invalid = bands(*band)
-        vals = {r: np.empty((4,) + b.shape[1:], dtype) for r in LEAN_LAYOUT} if keep else None
-        lo, hi = band_extremes(b, dtype, vals)   # the values into the kept planes, chunk by chunk
-        return clamped, invalid, lo, hi, vals
+        lo, hi = band_extremes(b, dtype)
+        return clamped, invalid, lo, hi
 
     with workers.thread_pool() as pool:  # the process's thread budget
         parts = list(pool.map(one, band_list))
     lo = {r: np.min([p[2][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
     hi = {r: np.max([p[3][r] for p in parts], axis=0).astype(np.float64) for r in LEAN_LAYOUT}
-    kept = {band: p[4] for band, p in zip(band_list, parts)} if keep else {}
-    return Stats(h * w, sum(p[0] for p in parts), sum(p[1] for p in parts), lo, hi, np.dtype(dtype), kept)
+    return Stats(h * w, sum(p[0] for p in parts), sum(p[1] for p in parts), lo, hi, np.dtype(dtype))
 
 
 def pipeline_error(stats: Stats, role: str, encoding: Encoding, scale, offset, base,
@@ -1207,10 +1164,9 @@ def plan(bands, options, encodings) -> Stats:
     if all(e.name == "half" for e in encodings):
         h, w = bands.shape
         return Stats(h * w, 0, 0, None, None, np.dtype(np.float32))
-    stats = statistics(bands, options, np.float32, keep=keeps_values(*bands.shape[::-1]))
+    stats = statistics(bands, options, np.float32)
     check_range(stats, encodings, options)
     if not float32_is_enough(stats, encodings, options):
-        stats.kept.clear()
         stats = statistics(bands, options, np.float64)
     return stats
 
@@ -1420,11 +1376,9 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
                     _map_rows([p for p, sink in zip(parts, sinks) if sink.keep_worst], texel_map)
 
         for i, (r0, r1) in enumerate(band_list):
-            rows0 = stats.kept.pop((r0, r1), None)   # the statistics pass's, when it kept them
-            if rows0 is None:
-                b, clamped, invalid = bands(r0, r1)
-                rows0 = band_values(b, stats.dtype, planes[i % len(planes)])
-                del b
+            b, clamped, invalid = bands(r0, r1)
+            rows0 = band_values(b, stats.dtype, planes[i % len(planes)])
+            del b
             if gather:
                 stats.clamped += clamped
                 stats.invalid += invalid
