@@ -184,7 +184,8 @@ def open_stream(path, width: int, height: int, levels: int, channel_names: tuple
 
 
 class ExrStreamWriter:
-    """Writes the same tiled MIPMAP_LEVELS file as :func:`write_exr`, band by band.
+    """Writes a tiled MIPMAP_LEVELS file band by band through OpenImageIO (the compressed ones;
+    :func:`open_stream` picks it for any compression but "none").
 
     Level 0 goes to the file as it arrives (:meth:`write_rows` with ``r0`` a
     multiple of :data:`TILE`, rows in order); the smaller levels, a third of
