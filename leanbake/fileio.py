@@ -166,6 +166,57 @@ def base_name_problem(name: str) -> str | None:
     return None
 
 
+def pwrite_all(fd: int, data, offset: int) -> None:
+    """Write every byte of ``data`` at ``offset`` of ``fd`` (``os.pwrite`` may write fewer).
+
+    Parameters
+    ----------
+    fd : int
+        An open file descriptor.
+    data : bytes-like
+        The bytes.
+    offset : int
+        Where they go in the file.
+
+    Returns
+    -------
+    None
+        OSError as ``os.pwrite`` raises it (no space left on device ...).
+    """
+    data = memoryview(data).cast("B")
+    while len(data):
+        n = os.pwrite(fd, data, offset)
+        data, offset = data[n:], offset + n
+
+
+def finish_sha256(fd: int, sha, start: int, size: int) -> str:
+    """Hex sha256 of a file of ``size`` bytes whose bytes before ``start`` are already in ``sha``:
+    the rest is read back from ``fd`` (the stream writers hash what they write in file order).
+
+    Parameters
+    ----------
+    fd : int
+        The file, open for reading.
+    sha : hashlib object
+        sha256 of bytes 0 .. start (copied, not changed).
+    start, size : int
+        Byte offsets.
+
+    Returns
+    -------
+    str
+        64 lowercase hex digits; OSError when the file is shorter than ``size``.
+    """
+    sha = sha.copy()
+    while start < size:
+        chunk = os.pread(fd, min(1 << 22, size - start), start)
+        if not chunk:
+            raise OSError("file shorter than written")
+        sha.update(chunk)
+        start += len(chunk)
+    return sha.hexdigest()
+
+
 def sha256_file(path) -> str:
     """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput).
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from leanbake.errors import BadInput, LeanbakeError
-from leanbake.fileio import open_regular
+from leanbake.fileio import finish_sha256, open_regular, pwrite_all
 
 DXGI_FORMATS = {
     "R32G32B32A32_FLOAT": 2,
@@ -200,7 +200,7 @@ class DdsStreamWriter:
             # no O_TRUNC: truncating the staged file to zero makes ext4 flush it on close
             # (auto_da_alloc); the exact size is set below and every byte is written
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
-            os.pwrite(self._fd, header, 0)
+            pwrite_all(self._fd, header, 0)
             os.ftruncate(self._fd, off)
         except OSError as e:
             self.close()
@@ -233,9 +233,7 @@ class DdsStreamWriter:
             self._sha.update(data)
             self._hashed += len(data)
         try:
-            while len(data):
-                n = os.pwrite(self._fd, data, off)
-                data, off = data[n:], off + n
+            pwrite_all(self._fd, data, off)
         except OSError as e:
             raise LeanbakeError(f"{self.path}: cannot write DDS: {e.strerror or e}") from None
 
@@ -248,17 +246,10 @@ class DdsStreamWriter:
         str
             64 lowercase hex digits; LeanbakeError when the file cannot be read back.
         """
-        sha, off = self._sha.copy(), self._hashed
         try:
-            while off < self.size:
-                chunk = os.pread(self._fd, min(1 << 20, self.size - off), off)
-                if not chunk:
-                    raise OSError("file shorter than written")
-                sha.update(chunk)
-                off += len(chunk)
+            return finish_sha256(self._fd, self._sha, self._hashed, self.size)
         except OSError as e:
-            raise LeanbakeError(f"{self.path}: cannot read DDS back: {getattr(e, 'strerror', None) or e}") from None
-        return sha.hexdigest()
+            raise LeanbakeError(f"{self.path}: cannot read DDS back: {e.strerror or e}") from None
 
     def close(self) -> None:
         """Close the file (also :meth:`abort`; safe to call twice).

@@ -34,6 +34,7 @@ import struct
 import numpy as np
 
 from leanbake.errors import OutputError
+from leanbake.fileio import finish_sha256, pwrite_all
 
 TILE = 64
 MAGIC = b"\x76\x2f\x31\x01"
@@ -153,17 +154,11 @@ class RawExrStream:
             # no O_TRUNC (as the DDS writer): ext4 flushes a file truncated to zero when it is
             # closed; ftruncate sets the exact size and every byte is written
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
-            self._pwrite(head, 0)
+            pwrite_all(self._fd, head, 0)
             os.ftruncate(self._fd, self.size)
         except OSError as e:
             self.close()
             raise OutputError(f"{self.path}: cannot write EXR: {e.strerror or e}") from None
-
-    def _pwrite(self, data, off: int) -> None:
-        data = memoryview(data).cast("B")
-        while len(data):
-            n = os.pwrite(self._fd, data, off)
-            data, off = data[n:], off + n
 
     def _tile_row(self, level: int, ty: int) -> np.ndarray:
         """A zeroed tile-row buffer of ``level`` with its tile headers filled in (uint8)."""
@@ -234,7 +229,7 @@ class RawExrStream:
                     self._sha.update(buf)
                     self._hashed += len(buf)
                 try:
-                    self._pwrite(buf, off)
+                    pwrite_all(self._fd, buf, off)
                 except OSError as e:
                     raise OutputError(f"{self.path}: cannot write EXR: {e.strerror or e}") from None
         self._next[level] = r0 + n
@@ -248,17 +243,10 @@ class RawExrStream:
             64 lowercase hex digits; OutputError when a level is incomplete or unreadable.
         """
         self._check_complete()
-        sha, off = self._sha.copy(), self._hashed
         try:
-            while off < self.size:
-                chunk = os.pread(self._fd, min(1 << 22, self.size - off), off)
-                if not chunk:
-                    raise OSError("file shorter than written")
-                sha.update(chunk)
-                off += len(chunk)
+            return finish_sha256(self._fd, self._sha, self._hashed, self.size)
         except OSError as e:
-            raise OutputError(f"{self.path}: cannot read EXR back: {getattr(e, 'strerror', None) or e}") from None
-        return sha.hexdigest()
+            raise OutputError(f"{self.path}: cannot read EXR back: {e.strerror or e}") from None
 
     def _check_complete(self) -> None:
         for k, ((_, h), got) in enumerate(zip(self.sizes, self._next)):
