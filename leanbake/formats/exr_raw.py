@@ -180,7 +180,12 @@ class RawExrStream:
         n, c = rows.shape[0], self.channels
         full = w // TILE
         stride = _TILE_HEADER + th * TILE * c * self.dtype.itemsize
-        src = rows[..., self._order] if self._order != list(range(c)) else rows
+        if self._order == list(range(c)):
+            src = rows
+        elif self._order == list(range(c))[::-1]:   # RGBA stored ABGR: a view, no copy
+            src = rows[..., ::-1]
+        else:
+            src = rows[..., self._order]
         if full:
             tiles = buf[:full * stride].reshape(full, stride)[:, _TILE_HEADER:]
             tiles = tiles.view(self.dtype).reshape(full, th, c, TILE)
