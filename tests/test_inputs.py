@@ -151,3 +151,40 @@ def test_bake_that_cannot_fit_in_memory_fails_before_reading(tmp_path, monkeypat
 def test_available_memory_is_read_from_the_system():
     have = inputs.available_memory()
     assert have is None or 0 < have <= 2**50
+
+
+@pytest.mark.parametrize("name, dtype, fmt, tiled", [
+    ("g8.png", np.uint8, "uint8", False), ("g16.tif", np.uint16, "uint16", False),
+    ("g16t.tif", np.uint16, "uint16", True), ("g32.tif", np.uint32, "uint32", False)])
+def test_progressive_decode_gives_the_bytes_of_a_whole_read(tmp_path, name, dtype, fmt, tiled, monkeypatch):
+    """A bake reads one-channel scanline maps row by row beside its statistics pass (tiled files,
+    which have no scanlines, are read whole): every output is the bytes of a bake of the map read
+    whole first, for 8-, 16- and 32-bit PNG and TIFF, tiled or not."""
+    import hashlib
+    import OpenImageIO as oiio
+    from leanbake.core import pipeline
+    from leanbake.options import BakeOptions
+    a = (np.random.default_rng(3).random((700, 333)) * np.iinfo(dtype).max).astype(dtype)
+    spec = oiio.ImageSpec(333, 700, 1, fmt)
+    if tiled:
+        spec.tile_width = spec.tile_height = 64
+    out = oiio.ImageOutput.create(str(tmp_path / name))
+    assert out.open(str(tmp_path / name), spec) and out.write_image(a)
+    out.close()
+    opts = BakeOptions(height_scale=8.0, formats=("exr", "dds"))
+    img = inputs.read_image(tmp_path / name, progressive=True)
+    assert (img.decoder is None) == tiled   # the row-by-row path is taken where it can be
+    with img.decoding():
+        pass
+    assert np.array_equal(img.raw[..., 0], a)
+
+    def digests(d):
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())
+                if not p.name.startswith(".")}
+    pipeline.bake(tmp_path / name, tmp_path / "progressive", opts)
+    real = inputs.read_image
+    monkeypatch.setattr(inputs, "read_image", lambda path, need=inputs.in_memory_need, progressive=False:
+                        real(path, need, False))
+    pipeline.bake(tmp_path / name, tmp_path / "whole", opts)
+    assert digests(tmp_path / "progressive") == digests(tmp_path / "whole")
+    assert len(digests(tmp_path / "whole")) == 5

@@ -385,8 +385,8 @@ def read_image(path: str, memory_need: MemoryNeed = in_memory_need, progressive:
     memory_need : MemoryNeed
         ``need(width, height, channels, bytes per channel) -> bytes`` of the bake.
     progressive : bool
-        For a one-channel image of integer pixels (which cannot hold NaN, and whose
-        kind is known without its pixels): check the header and
+        For a one-channel scanline image of integer pixels (which cannot hold NaN,
+        and whose kind is known without its pixels): check the header and
         return at once, the rows decoded as they are asked for, inside
         :meth:`SourceImage.decoding` (the banded pipeline's statistics pass runs
         beside the decoding).  Decoding errors then surface there, as one line.
@@ -452,7 +452,9 @@ def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -
         # Unsigned integers are kept native and scaled in float64 when used
         # (exact c / (2^bits - 1)); OpenImageIO's own conversion would round to float32.
         native = pixel_type in INTEGER_TYPES or pixel_type == "half"
-        if progressive and pixel_type in INTEGER_TYPES and c == 1:  # kind detection reads no pixels
+        # one channel: kind detection reads no pixels; scanline files only (a tiled file has no
+        # scanlines to read in order)
+        if progressive and pixel_type in INTEGER_TYPES and c == 1 and spec.tile_width == 0:
             raw = np.empty((h, w, c), _INTEGER_DTYPES[pixel_type])
             img = SourceImage(path, raw, pixel_type, tuple(spec.channelnames), spec.alpha_channel,
                               _RowDecoder(path, inp, raw))
