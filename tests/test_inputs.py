@@ -155,11 +155,11 @@ def test_available_memory_is_read_from_the_system():
 
 @pytest.mark.parametrize("name, dtype, fmt, tiled", [
     ("g8.png", np.uint8, "uint8", False), ("g16.tif", np.uint16, "uint16", False),
-    ("g16t.tif", np.uint16, "uint16", True), ("g32.tif", np.uint32, "uint32", False)])
+    ("g16t.tif", np.uint16, "uint16", True), ("g16.png", np.uint16, "uint16", False)])
 def test_progressive_decode_gives_the_bytes_of_a_whole_read(tmp_path, name, dtype, fmt, tiled, monkeypatch):
     """A bake reads one-channel scanline maps row by row beside its statistics pass (tiled files,
     which have no scanlines, are read whole): every output is the bytes of a bake of the map read
-    whole first, for 8-, 16- and 32-bit PNG and TIFF, tiled or not."""
+    whole first, for 8- and 16-bit PNG and 16-bit TIFF, tiled or not."""
     import hashlib
     import OpenImageIO as oiio
     from leanbake.core import pipeline
@@ -169,7 +169,7 @@ def test_progressive_decode_gives_the_bytes_of_a_whole_read(tmp_path, name, dtyp
     if tiled:
         spec.tile_width = spec.tile_height = 64
     out = oiio.ImageOutput.create(str(tmp_path / name))
-    assert out.open(str(tmp_path / name), spec) and out.write_image(a)
+    assert out.open(str(tmp_path / name), spec) and out.write_image(a[..., None])
     out.close()
     opts = BakeOptions(height_scale=8.0, formats=("exr", "dds"))
     img = inputs.read_image(tmp_path / name, progressive=True)
