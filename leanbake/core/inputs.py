@@ -165,9 +165,9 @@ class SourceImage:
         ndarray
             (n, W, C') float64, unorm types scaled to [0, 1].
         """
-        if self.decoder is not None:
-            self.decoded(index.stop if isinstance(index, slice) and index.stop is not None and index.stop >= 0
-                         else int(np.max(np.arange(self.raw.shape[0])[index])) + 1)
+        if self.decoder is not None:   # the rows asked for, decoded first
+            picked = np.arange(self.raw.shape[0])[index]
+            self.decoded(int(np.max(picked)) + 1 if np.size(picked) else 0)
         rows = self.raw[index]
         return to_float64(rows if self.alpha_channel < 0 else rows[..., self.colour_index])
 
