@@ -170,3 +170,19 @@ def test_uncompressed_writer_refuses_bad_rows_and_incomplete_levels(tmp_path):
         w.close()
     with pytest.raises(ValueError, match="neither one level nor the whole chain"):
         exr.open_stream(tmp_path / "y.exr", 8, 8, 2, ("R",), "half", compression="none")
+
+
+def test_stream_writers_never_follow_a_symlink_at_their_path(tmp_path):
+    """A symlink where a staged texture should be (planted after staging) is refused in one
+    OutputError/LeanbakeError line; the file it points to, outside the output, is untouched."""
+    from leanbake.errors import LeanbakeError
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"precious")
+    for name, open_writer in [("t.exr", lambda p: exr.open_stream(p, 8, 8, 4, ("R", "G", "B", "A"), "half",
+                                                                   compression="none")),
+                              ("t.dds", lambda p: dds.DdsStreamWriter(p, 8, 8, 4, 11))]:
+        link = tmp_path / name
+        link.symlink_to(outside)
+        with pytest.raises(LeanbakeError, match="cannot write"):
+            open_writer(link)
+        assert outside.read_bytes() == b"precious"

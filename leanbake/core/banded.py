@@ -32,9 +32,10 @@ t / (sqrt(1 + t) (1 + sqrt(1 + t))), t = |b|^2, which keeps float32's relative
 precision for nearly flat maps; every stored value is
 ``base + sign * internal`` per channel (:data:`SIGNS`, :func:`bases`).
 
-Peak memory: the decoded map, a few bands, and what the writers hold (:func:`memory_need`): DDS and uncompressed EXR
-levels are written in place, at their offsets; a ZIP EXR keeps levels 1 and
-down (a third of level 0) until level 0 is written.
+Peak memory: the decoded map, a few bands, and what the writers hold
+(:func:`memory_need`): DDS and uncompressed EXR levels are written in place,
+at their offsets; a ZIP EXR keeps levels 1 and down (a third of level 0)
+until level 0 is written.
 """
 
 from __future__ import annotations
@@ -177,10 +178,9 @@ def band_values(b: np.ndarray, dtype, buffers: _Buffers | None = None) -> dict[s
     dict
         ``lean1``/``lean2`` -> (4, n, W) internal planes in ``dtype``.
     """
-    get = (lambda name, shape: np.empty(shape, dtype)) if buffers is None else \
-        (lambda name, shape: buffers.get(name, shape, dtype))
-    l1 = get("lean1", (4,) + b.shape[1:])
-    l2 = get("lean2", (4,) + b.shape[1:])
+    buffers = _Buffers() if buffers is None else buffers
+    l1 = buffers.get("lean1", (4,) + b.shape[1:], dtype)
+    l2 = buffers.get("lean2", (4,) + b.shape[1:], dtype)
     n, w = b.shape[1:]
     step = max(1, CHUNK_TEXELS // max(1, w))   # temporaries stay in cache: twice as fast as whole bands
     for r in range(0, n, step):
@@ -1377,7 +1377,7 @@ def run(bands, options, stats: Stats, targets: list[Target], collect: bool = Fal
 
         for i, (r0, r1) in enumerate(band_list):
             b, clamped, invalid = bands(r0, r1)
-            rows0 = band_values(b, stats.dtype, planes[i % len(planes)])
+            rows0 = band_values(b, stats.dtype, planes[i % BUFFER_SETS])
             del b
             if gather:
                 stats.clamped += clamped

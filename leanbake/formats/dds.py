@@ -199,7 +199,7 @@ class DdsStreamWriter:
         try:
             # no O_TRUNC: truncating the staged file to zero makes ext4 flush it on close
             # (auto_da_alloc); the exact size is set below and every byte is written
-            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
             pwrite_all(self._fd, header, 0)
             os.ftruncate(self._fd, off)
         except OSError as e:

@@ -72,11 +72,11 @@ def write_exr(path: str, levels: list[np.ndarray], channel_names: tuple[str, ...
     """Write a mip chain as one tiled MIPMAP_LEVELS EXR file (:func:`open_stream`).
 
     ``levels``: (h, w, C) arrays, largest first, each half the size (rounded
-    down) of the one before; one level of a larger image is written ONE_LEVEL.  ``pixel_type``: half | float.  ``wrap``: the
-    wrap mode recorded for texture samplers (periodic | clamp).  ``attributes``:
-    extra string attributes for the header (e.g. ``leanbake:semantics``).
-    Each level is written in bands of :data:`BAND_TILE_ROWS` tile rows, so a
-    failed write (a full disk) ends in OutputError instead of a hang.
+    down) of the one before; one level of a larger image is written ONE_LEVEL.
+    ``pixel_type``: half | float.  ``wrap``: the wrap mode recorded for texture
+    samplers (periodic | clamp).  ``attributes``: extra string attributes for
+    the header (e.g. ``leanbake:semantics``).  A failed write (a full disk)
+    ends in OutputError instead of a hang.
     ``compression``: one of :data:`COMPRESSIONS` (all lossless).
 
     Parameters

@@ -153,7 +153,7 @@ class RawExrStream:
         try:
             # no O_TRUNC (as the DDS writer): ext4 flushes a file truncated to zero when it is
             # closed; ftruncate sets the exact size and every byte is written
-            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
             pwrite_all(self._fd, head, 0)
             os.ftruncate(self._fd, self.size)
         except OSError as e:
