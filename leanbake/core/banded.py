@@ -182,7 +182,7 @@ def band_values(b: np.ndarray, dtype, buffers: _Buffers | None = None) -> dict[s
     l1 = buffers.get("lean1", (4,) + b.shape[1:], dtype)
     l2 = buffers.get("lean2", (4,) + b.shape[1:], dtype)
     n, w = b.shape[1:]
-    step = max(1, CHUNK_TEXELS // max(1, w))   # temporaries stay in cache: twice as fast as whole bands
+    step = max(1, chunk_texels() // max(1, w))   # temporaries stay in cache (see CHUNK_TEXELS)
     for r in range(0, n, step):
         sl = slice(r, r + step)
         _values_into(b[:, sl], l1[:, sl], l2[:, sl])
@@ -237,7 +237,7 @@ def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str
         ``lean1``/``lean2`` -> (4,) extremes in ``dtype``.
     """
     n, w = b.shape[1:]
-    step = max(1, CHUNK_TEXELS // max(1, w))
+    step = max(1, chunk_texels() // max(1, w))
     planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
     parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
     for r in range(0, n, step):
@@ -399,7 +399,28 @@ class Target:
     error: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
-CHUNK_TEXELS = 1 << 15  # quantize in cache-sized pieces (measured: 2^15 beats 2^14, 2^16, 2^17)
+#: Texels per numpy call inside a band (values, extremes, quantizing, the criterion), on one
+#: thread: the temporaries stay in the core's cache (measured, 4096² on one thread: 2^15 as fast
+#: as 2^16 and 7% faster than 2^14, 2^18 15% slower).
+CHUNK_TEXELS = 1 << 15
+#: The same with more than one thread: every numpy call releases and takes back the
+#: interpreter lock, and a thread that finds it taken sleeps until woken, so short calls
+#: spend their time in hand-overs (45,000 context switches in a 4096² bake at 2^15, 8,500
+#: at 2^18); the bake is about 15% faster at 2^18 (the whole band of a 4096-wide map).
+PARALLEL_CHUNK_TEXELS = 1 << 18
+
+
+def chunk_texels() -> int:
+    """Texels per numpy call inside a band: :data:`CHUNK_TEXELS` with a thread budget of 1
+    (:func:`leanbake.workers.thread_budget`), else :data:`PARALLEL_CHUNK_TEXELS`.
+
+    The chunking never changes a number: every kernel is elementwise or an exact extreme.
+
+    Returns
+    -------
+    int
+    """
+    return CHUNK_TEXELS if workers.thread_budget() == 1 else PARALLEL_CHUNK_TEXELS
 
 
 _U32 = np.uint32
@@ -469,7 +490,7 @@ class _Quantizer:
         largest error (in stored units).  Half overflow is ruled out beforehand (:func:`plan`)."""
         n, w = rows.shape[1:]
         out = np.empty((n, w, 4), self.dtype)
-        step = max(1, CHUNK_TEXELS // max(1, w))
+        step = max(1, chunk_texels() // max(1, w))
         d_buf = np.empty((4, min(step, n), w), rows.dtype)
         work = _scratch(min(step, n), w, rows.dtype)
         for r in range(0, n, step):
@@ -1227,7 +1248,7 @@ class _Sink:
         for level, r0, rows in items:
             own = rows[t.role]
             n, w = own.shape[1:]
-            step = max(1, CHUNK_TEXELS // max(1, w))
+            step = max(1, chunk_texels() // max(1, w))
             d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
             d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
             work = _scratch(min(step, n), w, own.dtype, self.buffers)
