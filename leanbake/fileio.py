@@ -217,6 +217,71 @@ def finish_sha256(fd: int, sha, start: int, size: int) -> str:
     return sha.hexdigest()
 
 
+#: renameat2's flag that swaps two names atomically (Linux 3.15+; ext4, xfs, btrfs, tmpfs).
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+_renameat2 = None
+
+
+def _exchange(src: str, dst: str) -> bool:
+    """Swap the names ``src`` and ``dst`` atomically (renameat2 RENAME_EXCHANGE); False where
+    the C library or the file system cannot."""
+    global _renameat2
+    if _renameat2 is None:
+        import ctypes
+
+        fn = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+        if fn is not None:
+            fn.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint)
+            fn.restype = ctypes.c_int
+        _renameat2 = fn or False
+    if not _renameat2:
+        return False
+    import ctypes
+
+    if _renameat2(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(dst), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EPERM):
+        return False
+    raise OSError(err, os.strerror(err), dst)
+
+
+def replace_file(src, dst) -> None:
+    """``os.replace(src, dst)`` for a new regular file ``src``, without the flush of ``src`` that
+    ext4 starts when a rename replaces an existing file.
+
+    ext4 (its default ``auto_da_alloc``) writes a file's delayed blocks out at once when a
+    rename or a truncation replaces another file's contents, so re-baking into the same
+    directory paid for writing every output to disk during the bake (0.3 to 1.0 s of a
+    4096² bake, measured).  So when ``dst`` exists and is a regular file or a symbolic
+    link, the two names are exchanged atomically (``dst`` always names a complete file) and
+    the old file, now named ``src``, is unlinked; otherwise, or where the exchange is not
+    supported, ``os.replace``.  A process killed between the exchange and the unlink leaves
+    the old file under its temporary name, where :func:`remove_stale_temps` finds it.
+
+    Parameters
+    ----------
+    src, dst : str or Path
+        Both in one directory; ``src`` a regular file.
+
+    Returns
+    -------
+    None
+        OSError as the rename raises it.
+    """
+    src, dst = os.fspath(src), os.fspath(dst)
+    try:
+        mode = os.lstat(dst).st_mode
+    except FileNotFoundError:
+        mode = None
+    if mode is not None and (stat.S_ISREG(mode) or stat.S_ISLNK(mode)) and _exchange(src, dst):
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(src)
+        return
+    os.replace(src, dst)
+
+
 def sha256_file(path) -> str:
     """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput).
 
@@ -558,7 +623,7 @@ class OutputSet:
             for tmp, target in self._staged:
                 try:
                     os.chmod(tmp, 0o644)
-                    os.replace(tmp, target)
+                    replace_file(tmp, target)
                 except OSError as e:
                     raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
             self._staged.clear()

@@ -320,6 +320,44 @@ def test_worker_killed_mid_job_fails_in_one_line_naming_it(tmp_path, held):
     assert temps(out) == []
 
 
+def test_commit_over_earlier_outputs_replaces_them_whole_and_leaves_nothing_behind(tmp_path, monkeypatch):
+    """Committing over existing outputs (which exchanges the names, then unlinks the old file):
+    each target holds the new bytes as a new file, the old file is gone, no temporary name is
+    left; a symbolic link in the way is replaced, never followed; a directory in the way fails
+    as os.replace does, and stays."""
+    outside = tmp_path / "outside.txt"
+    outside.write_text("outside")
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    (out_dir / "a.txt").write_text("old a")
+    (out_dir / "b.txt").symlink_to(outside)
+    held_open = open(out_dir / "a.txt")
+    old_a = os.fstat(held_open.fileno())
+    replaced = []
+    real_replace = os.replace
+    monkeypatch.setattr(fileio.os, "replace", lambda a, b: (replaced.append(Path(b).name), real_replace(a, b)))
+    with fileio.OutputSet() as out:
+        for name in ("a.txt", "b.txt", "c.txt"):
+            out.write_text(out_dir / name, f"new {name}")
+    assert sorted(os.listdir(out_dir)) == ["a.txt", "b.txt", "c.txt"]
+    assert replaced == ["c.txt"]          # the two that existed were exchanged (Linux renameat2)
+    for name in ("a.txt", "b.txt", "c.txt"):
+        assert not (out_dir / name).is_symlink()
+        assert (out_dir / name).read_text() == f"new {name}"
+    assert outside.read_text() == "outside"
+    assert os.fstat(held_open.fileno()).st_nlink == 0          # the old a.txt was unlinked
+    assert os.stat(out_dir / "a.txt").st_ino != old_a.st_ino
+    assert held_open.read() == "old a"                         # and was never written
+    held_open.close()
+    (out_dir / "d.txt").mkdir()
+    out = fileio.OutputSet()
+    out.write_text(out_dir / "d.txt", "new d")
+    with pytest.raises(fileio.OutputError, match="d.txt"):
+        out.commit()
+    out.abort()
+    assert (out_dir / "d.txt").is_dir() and not any(fileio.is_temp_name(n) for n in os.listdir(out_dir))
+
+
 # --------------------------------------------------------------------------
 # Stale temporary files
 # --------------------------------------------------------------------------
