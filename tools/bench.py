@@ -10,6 +10,8 @@ prints figures, it asserts nothing about speed.
   --bumpformat height -d half`` on the same file, and an EXR-only ``leanbake
   bake`` (the same container work as maketx).  Each run is its own process;
   wall time and peak RSS come from ``wait4``'s rusage of that process alone.
+  Every run writes new files: its previous output is removed and the file
+  systems synced before it starts (untimed).
   Prints medians with min-max and the ratios of medians.
 * **Per-megatexel table**: the full bake at every size (alternating with
   maketx up to 8192^2; 16384^2 is leanbake only, once by default: maketx
@@ -158,10 +160,18 @@ def load() -> str:
 
 def alternate(commands: dict[str, list[str]], rounds: int, label: str,
               cwd: dict[str, str] | None = None) -> dict[str, list[tuple[float, int]]]:
-    """Run every command once per round, in turn, ``rounds`` times; print each run."""
+    """Run every command once per round, in turn, ``rounds`` times; print each run.
+
+    Before each run (untimed) the command's output (``-o OUT``) is removed and the file
+    systems synced: every tool writes new files, none replaces its last run's output (ext4
+    writes a replaced file to disk at once, which leanbake avoids and maketx does not), and
+    no run pays for writing back the one before."""
     runs: dict[str, list[tuple[float, int, float]]] = {k: [] for k in commands}
     for r in range(rounds):
         for name, cmd in commands.items():
+            target = Path((cwd or {}).get(name) or ".") / cmd[cmd.index("-o") + 1]
+            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+            os.sync()
             wall, peak, cpu = run_timed(cmd, (cwd or {}).get(name))
             runs[name].append((wall, peak, cpu))
             print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  "

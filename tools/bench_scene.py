@@ -86,8 +86,10 @@ def load() -> str:
 
 def timed(cmd: list[str], cwd: Path, fresh: Path, env: dict | None = None) -> tuple[float, float]:
     """(wall seconds, CPU seconds of it and its children) of ``cmd`` run in ``cwd`` with extra
-    environment ``env``, after removing ``fresh`` (its outputs)."""
+    environment ``env``, after removing ``fresh`` (its outputs) and syncing the file systems (so
+    no run pays for writing back the one before)."""
     shutil.rmtree(fresh, ignore_errors=True)
+    os.sync()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     p = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
