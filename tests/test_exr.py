@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import OpenEXR
+import OpenImageIO as oiio
 import pytest
 
 from conftest import height_png
@@ -98,23 +99,32 @@ def test_exr_roundtrip_is_exact(tmp_path, rng):
 RAW_SHAPES = [(15, 17), (64, 4), (1, 9), (9, 1), (1, 1), (100, 37), (130, 65), (64, 128)]
 
 
-def _write_in_pieces(writer, levels, rng):
-    """Every level's rows in ragged pieces, the levels interleaved (as the banded pipeline does)."""
+def _write_in_pieces(writer, levels, rng, planes: bool = False):
+    """Every level's rows in ragged pieces, the levels interleaved (as the banded pipeline does);
+    with ``planes`` each piece goes, at random, as texels (write_rows) or as channel planes
+    (write_planes)."""
     at = [0] * len(levels)
     while any(a < lv.shape[0] for a, lv in zip(at, levels)):
         k = int(rng.choice([i for i, lv in enumerate(levels) if at[i] < lv.shape[0]]))
         n = int(rng.integers(1, 80))
         piece = levels[k][at[k]:at[k] + n]
-        writer.write_rows(k, at[k], piece)
+        if planes and rng.random() < 0.5:
+            writer.write_planes(k, at[k], np.ascontiguousarray(np.moveaxis(piece, -1, 0)))
+        else:
+            writer.write_rows(k, at[k], piece)
         at[k] += piece.shape[0]
 
 
 @pytest.mark.parametrize("w, h", RAW_SHAPES)
-@pytest.mark.parametrize("names, pixel", [(("R", "G", "B", "A"), "half"), (("Y",), "float")])
-def test_uncompressed_writer_gives_the_bytes_of_openimageio(tmp_path, rng, w, h, names, pixel):
+@pytest.mark.parametrize("names, pixel", [(("R", "G", "B", "A"), "half"), (("Y",), "float"),
+                                          (("N.x", "N.y", "N.z", "M.xy"), "half")])
+@pytest.mark.parametrize("planes", [False, True])
+def test_uncompressed_writer_gives_the_bytes_of_openimageio(tmp_path, rng, w, h, names, pixel, planes):
     """The direct uncompressed writer: byte for byte the file OpenImageIO writes for the same chain
-    (partial edge tiles, 1 and 4 channels, half and float), whatever the order of the pieces, its
-    sha256 that of the file, and every level read back by OpenImageIO and by the OpenEXR bindings."""
+    (partial edge tiles, 1 and 4 channels, stored in the given, reversed or another order, half
+    and float), whatever the order of the pieces and whether they come as texels or as channel
+    planes, its sha256 that of the file, and every level read back by OpenImageIO and by the
+    OpenEXR bindings."""
     import hashlib
     dt = exr.PIXEL_TYPES[pixel][1]
     levels = [rng.standard_normal((lh, lw, len(names))).astype(dt) for lw, lh in level_sizes(w, h)]
@@ -126,14 +136,17 @@ def test_uncompressed_writer_gives_the_bytes_of_openimageio(tmp_path, rng, w, h,
     (tmp_path / "ours.exr").write_bytes(b"stale" * 40000)   # a longer file there before: cut to size
     ours = exr.open_stream(tmp_path / "ours.exr", w, h, len(levels), names, pixel, "clamp", attrs, "none")
     assert isinstance(ours, exr_raw.RawExrStream)
-    _write_in_pieces(ours, levels, rng)
+    _write_in_pieces(ours, levels, rng, planes)
     digest = ours.sha256()
     ours.close()
     data = (tmp_path / "ours.exr").read_bytes()
     assert data == (tmp_path / "oiio.exr").read_bytes()
     assert digest == hashlib.sha256(data).hexdigest()
     back = read_exr_levels_oiio(tmp_path / "ours.exr")
-    assert all(np.array_equal(a, b) for a, b in zip(levels, back)) and len(back) == len(levels)
+    inp = oiio.ImageInput.open(str(tmp_path / "ours.exr"))
+    order = [names.index(n) for n in inp.spec().channelnames]   # OpenImageIO's channel order
+    inp.close()
+    assert all(np.array_equal(a[..., order], b) for a, b in zip(levels, back)) and len(back) == len(levels)
     with OpenEXR.File(str(tmp_path / "ours.exr")) as f:
         part = f.parts[0]
         assert part.header["tiles"].mode == OpenEXR.MIPMAP_LEVELS

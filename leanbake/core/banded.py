@@ -375,7 +375,8 @@ class _Taps:
 class Target:
     """One encoded texture of the pair: ``encoding`` of ``role``, written to ``writer`` (or only measured).
 
-    ``writer``: has ``write_rows(level, r0, stored_rows)``; None to measure the
+    ``writer``: has ``write_rows(level, r0, stored_rows)`` (and, if it takes channel planes,
+    ``write_planes(level, r0, stored_planes)``, used instead); None to measure the
     error only (the --shininess table of encodings that are not written).
 
     Parameters
@@ -385,7 +386,8 @@ class Target:
     role : str
         ``lean1`` or ``lean2``.
     writer : object or None
-        Receives ``write_rows(level, r0, stored)`` with stored (n, w, 4) texels.
+        Receives ``write_rows(level, r0, stored)`` with stored (n, w, 4) texels, or
+        ``write_planes(level, r0, stored)`` with (4, n, w) planes where it has that method.
     scale, offset : ndarray
         (4,) decode constants, set by :func:`run`.
     error : ndarray
@@ -499,8 +501,10 @@ class _Quantizer:
         return out
 
     def chunk(self, rows: np.ndarray, out: np.ndarray | None, r: int, m: int, d: np.ndarray,
-              channels=range(4), work: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Rows r .. r + m of internal planes ``rows`` (4, n, w) into ``out`` (n, w, 4).
+              channels=range(4), work: tuple[np.ndarray, np.ndarray] | None = None,
+              planar: bool = False) -> None:
+        """Rows r .. r + m of internal planes ``rows`` (4, n, w) into ``out``: (n, w, 4) stored
+        texels, or with ``planar`` (4, n, w) stored channel planes.
 
         ``d`` (4, m, w), in the type of ``rows``, receives the rounding error
         stored - exact of each of ``channels`` in stored units.  With ``out``
@@ -525,19 +529,20 @@ class _Quantizer:
             else:
                 x = np.multiply(src, a[k], out=x_buf)
                 x += c[k]
+            dst = None if out is None else out[k, r:r + m] if planar else out[r:r + m, :, k]
             if half32:
-                _to_half(x, None if out is None else out[r:r + m, :, k], dk, h_buf)
+                _to_half(x, dst, dk, h_buf)
                 continue
             if self.enc.is_float:
                 q = x.astype(self.dtype)
-                if out is not None:
-                    out[r:r + m, :, k] = q
+                if dst is not None:
+                    dst[...] = q
                 dk[...] = q
             else:
                 np.clip(x, self.lo, self.enc.levels, out=dk)
                 np.rint(dk, out=dk)
-                if out is not None:
-                    out[r:r + m, :, k] = dk
+                if dst is not None:
+                    dst[...] = dk
             dk -= x
         if out is not None:
             if tuple(channels) == (0, 1, 2, 3):   # one reduction per direction for the four planes
@@ -1252,18 +1257,22 @@ class _Sink:
             d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
             d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
             work = _scratch(min(step, n), w, own.dtype, self.buffers)
-            out = np.empty((n, w, 4), q.dtype)
+            # channel planes for a writer that takes them (the raw EXR layout is planar per scanline)
+            planar = hasattr(t.writer, "write_planes")
+            out = np.empty((4, n, w) if planar else (n, w, 4), q.dtype)
             keep = np.empty((n, w), own.dtype) if self.keep_worst else None
             for r in range(0, n, step):
                 m = min(step, n - r)
-                q.chunk(own, out, r, m, d[:, :m], work=work)
+                q.chunk(own, out, r, m, d[:, :m], work=work, planar=planar)
                 if crit is not None:
                     self.q1.chunk(rows["lean1"], None, r, m, d1[:, :m], channels=(3,), work=work)
                     worst = crit.worst(level, rows["lean1"][:, r:r + m], own[:, r:r + m], d1[:, :m], d[:, :m])
                     self.hist.add(worst)
                     if keep is not None:
                         keep[r:r + m] = worst
-            if t.writer is not None:
+            if planar:
+                t.writer.write_planes(level, r0, out)
+            elif t.writer is not None:
                 t.writer.write_rows(level, r0, out)
             if keep is not None:
                 worst_rows.append((level, r0, keep))

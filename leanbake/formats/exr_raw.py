@@ -173,27 +173,42 @@ class RawExrStream:
             pos += _TILE_HEADER + size
         return buf
 
-    def _fill(self, buf: np.ndarray, level: int, ty: int, y0: int, rows: np.ndarray) -> None:
-        """Scanlines y0 .. y0 + n (within tile row ``ty``) of ``rows`` (n, w, C) into ``buf``."""
+    def _fill(self, buf: np.ndarray, level: int, ty: int, y0: int, part: np.ndarray, planar: bool) -> None:
+        """Scanlines y0 .. y0 + n (within tile row ``ty``) of ``part`` into ``buf``: (n, w, C)
+        texels, or with ``planar`` (C, n, w) channel planes (a copy of 64-sample runs)."""
         w, h = self.sizes[level]
         th = min(TILE, h - ty * TILE)
-        n, c = rows.shape[0], self.channels
+        c = self.channels
         full = w // TILE
-        stride = _TILE_HEADER + th * TILE * c * self.dtype.itemsize
-        if self._order == list(range(c)):
-            src = rows
-        elif self._order == list(range(c))[::-1]:   # RGBA stored ABGR: a view, no copy
-            src = rows[..., ::-1]
-        else:
-            src = rows[..., self._order]
-        if full:
-            tiles = buf[:full * stride].reshape(full, stride)[:, _TILE_HEADER:]
-            tiles = tiles.view(self.dtype).reshape(full, th, c, TILE)
-            tiles[:, y0:y0 + n] = src[:, :full * TILE].reshape(n, full, TILE, c).transpose(1, 0, 3, 2)
         rest = w - full * TILE
+        stride = _TILE_HEADER + th * TILE * c * self.dtype.itemsize
+        tiles = buf[:full * stride].reshape(full, stride)[:, _TILE_HEADER:].view(self.dtype).reshape(full, th, c, TILE)
+        edge = buf[full * stride + _TILE_HEADER:].view(self.dtype).reshape(th, c, rest) if rest else None
+        if planar:
+            n = part.shape[1]
+            if self._order == list(range(c)) or self._order == list(range(c))[::-1]:
+                groups = [(slice(None), part if self._order[0] == 0 else part[::-1])]   # views, no copy
+            else:
+                groups = [(j, part[k]) for j, k in enumerate(self._order)]
+            for j, src in groups:   # src: (C, n, w) or one (n, w) plane
+                if full:
+                    body = src[..., :full * TILE].reshape(src.shape[:-1] + (full, TILE))
+                    tiles[:, y0:y0 + n, j] = (body.transpose(2, 1, 0, 3) if body.ndim == 4 else body.transpose(1, 0, 2))
+                if rest:
+                    edge[y0:y0 + n, j] = (src[..., full * TILE:].transpose(1, 0, 2) if src.ndim == 3
+                                          else src[:, full * TILE:])
+            return
+        n = part.shape[0]
+        if self._order == list(range(c)):
+            src = part
+        elif self._order == list(range(c))[::-1]:   # RGBA stored ABGR: a view, no copy
+            src = part[..., ::-1]
+        else:
+            src = part[..., self._order]
+        if full:
+            tiles[:, y0:y0 + n] = src[:, :full * TILE].reshape(n, full, TILE, c).transpose(1, 0, 3, 2)
         if rest:
-            part = buf[full * stride + _TILE_HEADER:].view(self.dtype).reshape(th, c, rest)
-            part[y0:y0 + n] = src[:, full * TILE:].transpose(0, 2, 1)
+            edge[y0:y0 + n] = src[:, full * TILE:].transpose(0, 2, 1)
 
     def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
         """Rows r0 .. r0 + n of ``level``: (n, w, C) in the pixel dtype, each level's rows in order.
@@ -205,18 +220,42 @@ class RawExrStream:
         r0 : int
             First row; the level's rows so far end there.
         rows : ndarray
-            (n, w, C) samples in the file's pixel dtype.
+            (n, w, C) samples in the file's pixel dtype, channels in the order of ``channel_names``.
 
         Returns
         -------
         None
             OutputError when the rows do not fit or cannot be written.
         """
+        self._write(level, r0, rows, planar=False)
+
+    def write_planes(self, level: int, r0: int, planes: np.ndarray) -> None:
+        """:meth:`write_rows` of the same rows as channel planes: (C, n, w) in the pixel dtype.
+
+        The file's own layout is a scanline of each channel in turn, so planes are copied
+        into it in runs of a tile's width (cheaper than transposing interleaved texels).
+
+        Parameters
+        ----------
+        level, r0
+            As for :meth:`write_rows`.
+        planes : ndarray
+            (C, n, w) samples, channels in the order of ``channel_names``; each plane's rows
+            contiguous.
+
+        Returns
+        -------
+        None
+            OutputError when the rows do not fit or cannot be written.
+        """
+        self._write(level, r0, planes, planar=True)
+
+    def _write(self, level: int, r0: int, data: np.ndarray, planar: bool) -> None:
         w, h = self.sizes[level]
-        n = rows.shape[0]
-        if rows.shape[1:] != (w, self.channels) or r0 != self._next[level] or r0 + n > h \
-                or rows.dtype != self.dtype:
-            raise OutputError(f"{self.path}: EXR rows {r0}..{r0 + n} {rows.shape} {rows.dtype} out of "
+        n = data.shape[1] if planar else data.shape[0]
+        fits = data.shape == ((self.channels, n, w) if planar else (n, w, self.channels))
+        if not fits or r0 != self._next[level] or r0 + n > h or data.dtype != self.dtype:
+            raise OutputError(f"{self.path}: EXR rows {r0}..{r0 + n} {data.shape} {data.dtype} out of "
                               f"order or do not fit level {level} ({w}x{h}, {self.channels} x {self.dtype})")
         y = r0
         while y < r0 + n:
@@ -225,7 +264,8 @@ class RawExrStream:
             m = min(th - y0, r0 + n - y)
             if self._buf[level] is None:
                 self._buf[level] = self._tile_row(level, ty)
-            self._fill(self._buf[level], level, ty, y0, rows[y - r0:y - r0 + m])
+            part = data[:, y - r0:y - r0 + m] if planar else data[y - r0:y - r0 + m]
+            self._fill(self._buf[level], level, ty, y0, part, planar)
             y += m
             if y0 + m == th:   # the tile row is complete
                 buf, self._buf[level] = self._buf[level], None
