@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import ctypes
-import ctypes.util
 import os
 import signal
 import sys
@@ -366,8 +364,10 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
     bool
         True when ``prctl(PR_SET_PDEATHSIG)`` succeeded.
     """
+    import ctypes   # here: only worker processes need it
+
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        libc = ctypes.CDLL(None, use_errno=True)   # the process's own symbols, libc's among them
         return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False

@@ -314,8 +314,9 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
     pipeline.bake(heights, out, BakeOptions(height_scale=2.0))
     before = files_of(out)
     calls = []
-    writer = {"exr": exr_raw.RawExrStream, "dds": dds.DdsStreamWriter}[target]
-    real = writer.write_rows
+    # the raw EXR writer's rows and planes both go through _write
+    writer, method = {"exr": (exr_raw.RawExrStream, "_write"), "dds": (dds.DdsStreamWriter, "write_rows")}[target]
+    real = getattr(writer, method)
 
     def dying(self, *a, **kw):
         if self.path not in calls:
@@ -326,7 +327,7 @@ def test_writer_failure_midway_keeps_earlier_outputs(heights, tmp_path, monkeypa
             raise OutputError(f"{self.path}: disk full (simulated)")
         return real(self, *a, **kw)
 
-    monkeypatch.setattr(writer, "write_rows", dying)
+    monkeypatch.setattr(writer, method, dying)
     with pytest.raises(OutputError, match="simulated"):
         pipeline.bake(heights, out, BakeOptions(height_scale=5.0))
     assert len(calls) == 2
@@ -435,3 +436,20 @@ def test_sigterm_between_creating_and_recording_a_temp_file(tmp_path, rng):
     assert files_of(out) == before
     assert "interrupted" in p.stderr and "Traceback" not in p.stderr
     assert "SIGNAL-HANDLED-IN-WINDOW" in p.stderr  # held back until the file was recorded
+
+
+def test_lazy_command_modules_define_exactly_the_commands_named_for_them():
+    """LAZY_COMMANDS names each command of the modules imported on demand, and only those; a bake
+    in a fresh interpreter imports none of them."""
+    import importlib
+    import subprocess
+    import sys
+
+    from leanbake import cli
+    for mod in set(cli.LAZY_COMMANDS.values()):
+        module = importlib.import_module(f"leanbake.cli.{mod}")
+        assert {c.name for c in module.COMMANDS} == {k for k, v in cli.LAZY_COMMANDS.items() if v == mod}
+    code = ("import sys; from leanbake.cli import main; main.get_command(None, 'bake'); "
+            "print(sorted(m for m in sys.modules if m.startswith('leanbake.cli.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['leanbake.cli.util']"

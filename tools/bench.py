@@ -114,18 +114,50 @@ def _tile_map(path: Path, tile_path: Path, size: int) -> Path:
     return path
 
 
-def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int, float]:
+#: The environment of every timed run: this one without PYTHONDONTWRITEBYTECODE, so leanbake
+#: runs from cached bytecode as an installed package does (compiling its modules at every start
+#: cost about 0.1 s per run); :func:`warm_up` writes the cache first.
+CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def warm_up() -> None:
+    """One untimed ``leanbake --version``, which imports (and so byte-compiles) the command line."""
+    subprocess.run([sys.executable, "-m", "leanbake", "--version"], env=CHILD_ENV, check=True,
+                   stdout=subprocess.DEVNULL)
+
+
+def cpu_jiffies() -> list[int]:
+    """The machine's CPU time counters (``/proc/stat``'s ``cpu`` line: user .. steal), [] elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return []
+
+
+def steal_share(before: list[int], after: list[int]) -> float:
+    """The share of the machine's CPU time in between that the hypervisor gave to others (steal),
+    0 .. 1 (nan where unknown).  A run with a large share had less than the machine's cores."""
+    if len(before) < 8 or len(after) < 8:
+        return float("nan")
+    d = [b - a for a, b in zip(before, after)]
+    return d[7] / sum(d) if sum(d) > 0 else float("nan")
+
+
+def run_timed(cmd: list[str], cwd: str | None = None) -> tuple[float, int, float, float]:
     """Run ``cmd`` (in ``cwd``); return (wall seconds, peak RSS in bytes, CPU seconds user + sys)
-    of that process alone (its threads included)."""
+    of that process alone (its threads included), and the machine's steal share meanwhile."""
+    jiffies = cpu_jiffies()
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd, env=CHILD_ENV)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
+    stolen = steal_share(jiffies, cpu_jiffies())
     proc.returncode = os.waitstatus_to_exitcode(status)
     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
     if proc.returncode != 0:
         raise SystemExit(f"bench: {' '.join(cmd)} failed ({proc.returncode}):\n{err}")
-    return wall, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime
+    return wall, usage.ru_maxrss * 1024, usage.ru_utime + usage.ru_stime, stolen
 
 
 def maketx_path() -> str:
@@ -172,10 +204,10 @@ def alternate(commands: dict[str, list[str]], rounds: int, label: str,
             target = Path((cwd or {}).get(name) or ".") / cmd[cmd.index("-o") + 1]
             shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
             os.sync()
-            wall, peak, cpu = run_timed(cmd, (cwd or {}).get(name))
-            runs[name].append((wall, peak, cpu))
+            wall, peak, cpu, stolen = run_timed(cmd, (cwd or {}).get(name))
+            runs[name].append((wall, peak, cpu, stolen))
             print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  "
-                  f"peak RSS {peak / 2**20:7.0f} MiB", flush=True)
+                  f"peak RSS {peak / 2**20:7.0f} MiB  steal {100 * stolen:3.0f}%", flush=True)
     return runs
 
 
@@ -190,7 +222,8 @@ def med_cpu(runs: list[tuple[float, int, float]]) -> float:
 def row(name: str, runs: list[tuple[float, int, float]]) -> str:
     walls = [r[0] for r in runs]
     return (f"  {name:18s} {med(runs):9.2f} {min(walls):7.2f} {max(walls):7.2f} "
-            f"{max(r[1] for r in runs) / 2**20:13.0f} {med_cpu(runs):9.2f}")
+            f"{max(r[1] for r in runs) / 2**20:13.0f} {med_cpu(runs):9.2f} "
+            f"{100 * statistics.median(r[3] for r in runs):7.0f}%")
 
 
 def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[str, list[tuple[float, int]]]:
@@ -211,7 +244,8 @@ def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[
     print(f"bake of a {SIZE}x{SIZE} 16-bit height map, {rounds} alternating rounds; {load()}", flush=True)
     runs = alternate(commands, rounds, f"{SIZE}^2", {"before exr+dds": baseline} if baseline else None)
     print()
-    print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s} {'CPU s':>9s}")
+    print(f"  {'tool':18s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'peak RSS MiB':>13s} {'CPU s':>9s} "
+          f"{'steal':>8s}")
     for k in commands:
         print(row(k, runs[k]))
     m = med(runs["maketx"])
@@ -447,6 +481,8 @@ def main(argv: list[str] | None = None) -> None:
     workdir.mkdir(parents=True, exist_ok=True)
     print(f"machine: {machine()}")
     print(f"start: {time.strftime('%Y-%m-%d %H:%M:%S')}, {load()}", flush=True)
+    print("(steal: the share of the machine's CPU time the hypervisor gave to other guests during a run)")
+    warm_up()
     rounds = max(3, args.rounds)
     known = bench_bake(workdir, rounds, args.baseline)
     sizes = [int(s) for s in args.sizes.split(",") if s]

@@ -46,7 +46,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import make_height_map, maketx_path  # noqa: E402  (the single-map benchmark's helpers)
+from bench import (CHILD_ENV, cpu_jiffies, make_height_map, maketx_path, steal_share,  # noqa: E402
+                   warm_up)  # the single-map benchmark's helpers
 
 SIZE = 1024
 HEIGHT_SCALE = 4
@@ -84,21 +85,24 @@ def load() -> str:
     return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-def timed(cmd: list[str], cwd: Path, fresh: Path, env: dict | None = None) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of it and its children) of ``cmd`` run in ``cwd`` with extra
-    environment ``env``, after removing ``fresh`` (its outputs) and syncing the file systems (so
-    no run pays for writing back the one before)."""
+def timed(cmd: list[str], cwd: Path, fresh: Path, env: dict | None = None) -> tuple[float, float, float]:
+    """(wall seconds, CPU seconds of it and its children, the machine's steal share meanwhile) of
+    ``cmd`` run in ``cwd`` with extra environment ``env`` (over ``bench.CHILD_ENV``), after
+    removing ``fresh`` (its outputs) and syncing the file systems (so no run pays for writing
+    back the one before)."""
     shutil.rmtree(fresh, ignore_errors=True)
     os.sync()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    jiffies = cpu_jiffies()
     start = time.perf_counter()
     p = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                       env={**os.environ, **(env or {})})
+                       env={**CHILD_ENV, **(env or {})})
     wall = time.perf_counter() - start
+    stolen = steal_share(jiffies, cpu_jiffies())
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise SystemExit(f"bench_scene: {' '.join(cmd)} failed ({p.returncode}):\n{p.stderr}")
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), stolen
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -125,13 +129,17 @@ def main(argv: list[str] | None = None) -> None:
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: dict[str, list[float]] = {k: [] for k in runs}
     pairs: dict[str, list[float]] = {J1: [], J1_ONE: []}  # per round: -j 2 throughput / -j 1's
+    warm_up()
+    stolen: list[float] = []
     for r in range(rounds):
         for name, (cmd, fresh, env) in runs.items():
-            wall, used = timed(cmd, workdir, fresh, env)
+            wall, used, steal = timed(cmd, workdir, fresh, env)
             times[name].append(wall)
             cpu[name].append(used)
+            stolen.append(steal)
             print(f"  round {r + 1}/{rounds}  {name:26s} {wall:8.2f} s wall {used:8.2f} s CPU "
-                  f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}", flush=True)
+                  f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}   "
+                  f"steal {100 * steal:3.0f}%", flush=True)
         for k in pairs:
             pairs[k].append(times[k][-1] / times[J2][-1])
     after = load()
@@ -143,6 +151,8 @@ def main(argv: list[str] | None = None) -> None:
           f"{CORES} usable cores")
     print(f"load average (1, 5, 15 min) before: {before}; after: {after} "
           "(above ~0.2 the machine was shared; ratios of alternating runs are the figure to trust)")
+    print(f"steal (the share of the machine's CPU time the hypervisor gave to other guests): median "
+          f"{100 * statistics.median(stolen):.0f}%, {100 * min(stolen):.0f}-{100 * max(stolen):.0f}% over the runs")
     print(f"  {'run':28s} {'median s':>9s} {'min-max s':>15s} {'maps/s':>8s} {'CPU s/map':>10s} {'CPU use':>8s}")
     for k in runs:
         spread = f"{min(times[k]):.2f}-{max(times[k]):.2f}"

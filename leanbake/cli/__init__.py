@@ -5,8 +5,9 @@ traceback); 2 usage error (one line: click's errors are reformatted by :class:`O
 69 the Dask cluster is unavailable (``build --scheduler``); 75 the output directory is locked and the command must not wait (build
 ``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
 
-Commands live in ``cli`` (bake, info) and in ``cli_layers``, ``cli_scene``
-and ``cli_report``; each of those modules lists its commands in ``COMMANDS``.
+Commands live here (bake, info) and in the modules of :data:`LAZY_COMMANDS`, each of
+which lists its commands in ``COMMANDS``; a module is imported only when one of its commands
+runs (or help lists them), so ``bake`` does not pay for the others' imports.
 """
 
 from __future__ import annotations
@@ -19,10 +20,6 @@ import click
 
 from leanbake import __version__
 from leanbake.core import pipeline, precision
-from leanbake.cli import layers as cli_layers
-from leanbake.cli import report as cli_report
-from leanbake.cli import scene as cli_scene
-from leanbake.cli import shaders as cli_shaders
 from leanbake.formats import info as info_mod, manifest
 from leanbake.cli.util import (bake_options, build_record_option, check_name_option, command_lock, emit_json, fail,
                                json_option, no_lock_option, quiet_option, resolve_options,
@@ -31,8 +28,28 @@ from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
 
 
+#: Command name -> the module (``leanbake.cli.<module>``) whose ``COMMANDS`` define it.
+LAZY_COMMANDS = {"mix": "layers", "combine": "layers", "plan": "scene", "build": "scene", "check": "scene",
+                 "report": "report", "preview": "report", "shader": "shaders"}
+
+
 class OneLineErrors(click.Group):
-    """The command group, printing click's usage errors as one line (exit 2) instead of three."""
+    """The command group, printing click's usage errors as one line (exit 2) instead of three, and
+    importing the modules of :data:`LAZY_COMMANDS` only when their commands are asked for."""
+
+    def list_commands(self, ctx):
+        """Every command name, sorted (the lazy ones included, not imported)."""
+        return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
+
+    def get_command(self, ctx, name):
+        """The command ``name``, importing its module first if it is a lazy one (None: no such command)."""
+        if name in LAZY_COMMANDS and name not in self.commands:
+            import importlib
+
+            module = importlib.import_module(f"leanbake.cli.{LAZY_COMMANDS[name]}")
+            for command in module.COMMANDS:
+                self.add_command(command)
+        return super().get_command(ctx, name)
 
     def main(self, *args, **kwargs):
         """Run the command line; a :class:`click.UsageError` becomes ``leanbake: error: ...``.
@@ -186,7 +203,3 @@ def info(file, as_json):
     else:
         click.echo(info_mod.format_text(doc))
 
-
-for _module in (cli_layers, cli_scene, cli_report, cli_shaders):
-    for _command in _module.COMMANDS:
-        main.add_command(_command)

@@ -1,6 +1,6 @@
 """Shared pieces of the command line: error handling, common options, JSON output.
 
-Every command module (``cli``, ``cli_layers``, ``cli_scene``, ``cli_report``)
+Every command module (``leanbake.cli`` and its ``layers``, ``scene``, ``report``, ``shaders``)
 uses these so that all commands behave alike: one-line errors with exit
 status 1, ``--quiet`` and ``--json``, and the same bake options.
 """
