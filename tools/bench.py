@@ -16,7 +16,8 @@ prints figures, it asserts nothing about speed.
 * **Per-megatexel table**: the full bake at every size (alternating with
   maketx up to 8192^2; 16384^2 is leanbake only, once by default: maketx
   would need about 13 GiB there).  Prints seconds per megatexel and each
-  size's deviation from the mean of the sizes from 2048^2 up.
+  size's deviation from the mean of the sizes from 2048^2 up, as measured and
+  net of the process's fixed cost (the median of three 64^2 bakes).
 * **Where the time goes**: one 4096^2 bake in this process, stage by stage
   (from its progress steps, wall and CPU seconds), the CPU cost of the per-texel
   precision criterion (the write pass with and without it, alternating), the EXR
@@ -283,21 +284,30 @@ def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int, known: dict)
         for k in commands:  # outputs of a big size are not needed afterwards
             target = workdir / (f"leanbake_{size}" if k == "leanbake" else f"maketx_{size}.exr")
             shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+    # the cost of a process that bakes almost nothing (start-up, imports, a 64^2 map's few bands)
+    tiny = make_height_map(workdir / "bench_height_64.png", 64)
+    fixed = med(alternate({"leanbake": leanbake_cmd(tiny, workdir / "leanbake_64")}, 3, "64^2 (fixed cost)")["leanbake"])
     print()
     print("full bake (EXR half pair + DDS unorm16 pair + manifest), seconds per megatexel (2^20 texels):")
     print(f"  {'size':>6s} {'runs':>4s} {'median s':>9s} {'s/Mtexel':>9s} {'vs mean':>8s} "
-          f"{'peak RSS MiB':>13s} {'maketx s/Mtexel':>16s}")
+          f"{'net s/Mtexel':>13s} {'vs mean':>8s} {'peak RSS MiB':>13s} {'maketx s/Mtexel':>16s}")
     mtex = {size: size * size / 2**20 for size in results}
     per = {size: med(r["leanbake"]) / mtex[size] for size, r in results.items()}
+    net = {size: (med(r["leanbake"]) - fixed) / mtex[size] for size, r in results.items()}
     flat = [per[s] for s in per if s >= 2048]
+    flat_net = [net[s] for s in net if s >= 2048]
     mean = statistics.mean(flat) if flat else float("nan")
+    mean_net = statistics.mean(flat_net) if flat_net else float("nan")
     for size, r in results.items():
         mk = f"{med(r['maketx']) / mtex[size]:16.3f}" if "maketx" in r else f"{'-':>16s}"
         print(f"  {size:6d} {len(r['leanbake']):4d} {med(r['leanbake']):9.2f} {per[size]:9.3f} "
-              f"{100 * (per[size] / mean - 1):+7.0f}% {max(x[1] for x in r['leanbake']) / 2**20:13.0f} {mk}")
+              f"{100 * (per[size] / mean - 1):+7.0f}% {net[size]:13.3f} {100 * (net[size] / mean_net - 1):+7.0f}% "
+              f"{max(x[1] for x in r['leanbake']) / 2**20:13.0f} {mk}")
+    print(f"  (net: less the {fixed:.2f} s of a 64^2 bake, the process's fixed cost)")
     if flat:
         print(f"  spread from 2048^2 up: {100 * (min(flat) / mean - 1):+.0f}% .. {100 * (max(flat) / mean - 1):+.0f}% "
-              "of the mean")
+              f"of the mean; net of the fixed cost {100 * (min(flat_net) / mean_net - 1):+.0f}% .. "
+              f"{100 * (max(flat_net) / mean_net - 1):+.0f}%")
     print(f"  {load()}", flush=True)
 
 
