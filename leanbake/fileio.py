@@ -276,7 +276,7 @@ def replace_file(src, dst) -> None:
     except FileNotFoundError:
         mode = None
     if mode is not None and (stat.S_ISREG(mode) or stat.S_ISLNK(mode)) and _exchange(src, dst):
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):   # dst is complete; an old file left is a stale temporary
             os.unlink(src)
         return
     os.replace(src, dst)
