@@ -230,11 +230,13 @@ def test_half_rounding_by_bits_is_numpys():
 def test_band_buffers_are_not_reused_while_sinks_read_them(tmp_path, monkeypatch, rng, exr_type):
     """With slowed sinks the band being made runs as far ahead of the sinks as the pipeline lets
     it: a band buffer (level-0 planes, reducer outputs, working-type copies) reused too early
-    would show in the bytes.  Every file is byte-identical to the bake of one thread, in float32
-    and, for EXR float, float64 working types (whose sinks read the reducers' buffers)."""
+    would show in the bytes.  Every file is byte-identical to the bake of one thread (whose numpy
+    calls take chunks of CHUNK_TEXELS, the two threads' whole bands), in float32 and, for EXR
+    float, float64 working types (whose sinks read the reducers' buffers)."""
     path = write_image(tmp_path / "h.png", (rng.random((4500, 300)) * 65535).astype(np.uint16))
     opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"), exr_type=exr_type)
     assert len(banded._bands(4500, 300)) > banded.BUFFER_SETS + 1
+    assert banded.CHUNK_TEXELS // 300 < banded.band_rows(300) <= banded.PARALLEL_CHUNK_TEXELS // 300
     monkeypatch.setenv("LEANBAKE_THREADS", "1")
     pipeline.bake(path, tmp_path / "one", opts)
     real_call = banded._Sink.__call__
