@@ -226,10 +226,10 @@ _renameat2 = None
 def _exchange(src: str, dst: str) -> bool:
     """Swap the names ``src`` and ``dst`` atomically (renameat2 RENAME_EXCHANGE); False where
     the C library or the file system cannot."""
+    import ctypes   # here: only a commit over an existing file needs it
+
     global _renameat2
     if _renameat2 is None:
-        import ctypes
-
         fn = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
         if fn is not None:
             fn.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint)
@@ -237,8 +237,6 @@ def _exchange(src: str, dst: str) -> bool:
         _renameat2 = fn or False
     if not _renameat2:
         return False
-    import ctypes
-
     if _renameat2(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(dst), _RENAME_EXCHANGE) == 0:
         return True
     err = ctypes.get_errno()

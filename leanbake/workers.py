@@ -141,7 +141,7 @@ class SerialChain:
     Parameters
     ----------
     pool : concurrent.futures.Executor
-        From :func:`thread_pool` (inline pools run each call at once).
+        From :func:`thread_pool` (inline pools run each call at once) or :func:`helping_pool`.
     fn : callable
         Called with each submitted argument tuple.
     """

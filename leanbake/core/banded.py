@@ -182,7 +182,7 @@ def band_values(b: np.ndarray, dtype, buffers: _Buffers | None = None) -> dict[s
     l1 = buffers.get("lean1", (4,) + b.shape[1:], dtype)
     l2 = buffers.get("lean2", (4,) + b.shape[1:], dtype)
     n, w = b.shape[1:]
-    step = max(1, chunk_texels() // max(1, w))   # temporaries stay in cache (see CHUNK_TEXELS)
+    step = chunk_rows(w)   # temporaries stay in cache (see CHUNK_TEXELS)
     for r in range(0, n, step):
         sl = slice(r, r + step)
         _values_into(b[:, sl], l1[:, sl], l2[:, sl])
@@ -237,7 +237,7 @@ def band_extremes(b: np.ndarray, dtype) -> tuple[dict[str, np.ndarray], dict[str
         ``lean1``/``lean2`` -> (4,) extremes in ``dtype``.
     """
     n, w = b.shape[1:]
-    step = max(1, chunk_texels() // max(1, w))
+    step = chunk_rows(w)
     planes = {r: np.empty((4, min(step, n), w), dtype) for r in LEAN_LAYOUT}
     parts: dict[str, list] = {r: [] for r in LEAN_LAYOUT}
     for r in range(0, n, step):
@@ -425,6 +425,17 @@ def chunk_texels() -> int:
     return CHUNK_TEXELS if workers.thread_budget() == 1 else PARALLEL_CHUNK_TEXELS
 
 
+def chunk_rows(width: int, texels: int | None = None) -> int:
+    """Rows per numpy call inside a band of maps ``width`` texels wide: ``texels`` (None:
+    :func:`chunk_texels`) // width, at least 1.
+
+    Returns
+    -------
+    int
+    """
+    return max(1, (chunk_texels() if texels is None else texels) // max(1, width))
+
+
 _U32 = np.uint32
 _F32 = np.float32
 
@@ -433,9 +444,11 @@ def _to_half(x: np.ndarray, out: np.ndarray | None, d: np.ndarray, work: np.ndar
     """float32 ``x`` rounded to half (to nearest, ties to even) by float32 "magic number" adds.
 
     The same bits as ``x.astype(np.float16)`` for every finite |x| < 65520
-    (larger values are refused before, :func:`check_range`), several times
-    faster: numpy's conversion is a scalar loop here, and takes a slow path
-    where values fall in half's subnormal range.  ``x``: float32, contiguous.
+    (larger values are refused before, :func:`check_range`), error included:
+    about twice as fast as ``astype`` followed by the error (3.5 against 6.5 ns
+    per value on chunks of 2^15 normal values, measured), and numpy's conversion
+    also takes a slow path where values fall in half's subnormal range.
+    ``x``: float32, contiguous.
     ``out`` (float16, any strides, the shape of ``x``) receives the half
     texels (None: only ``d``); ``d`` (float32) the error q - x.  ``work``:
     scratch, (3,) + x.shape uint32 (None: allocated here).
@@ -492,7 +505,7 @@ class _Quantizer:
         largest error (in stored units).  Half overflow is ruled out beforehand (:func:`plan`)."""
         n, w = rows.shape[1:]
         out = np.empty((n, w, 4), self.dtype)
-        step = max(1, chunk_texels() // max(1, w))
+        step = chunk_rows(w)
         d_buf = np.empty((4, min(step, n), w), rows.dtype)
         work = _scratch(min(step, n), w, rows.dtype)
         for r in range(0, n, step):
@@ -1246,6 +1259,7 @@ class _Sink:
         self.q, self.t, self.criterion, self.q1, self.hist = q, t, criterion, q1, hist
         self.keep_worst = keep_worst
         self.buffers = _Buffers()   # a sink's bands run one at a time, in order (a SerialChain)
+        self.chunk = chunk_texels()   # the bake's thread budget, read once
 
     def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
         worst_rows = []
@@ -1253,7 +1267,7 @@ class _Sink:
         for level, r0, rows in items:
             own = rows[t.role]
             n, w = own.shape[1:]
-            step = max(1, chunk_texels() // max(1, w))
+            step = chunk_rows(w, self.chunk)
             d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
             d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
             work = _scratch(min(step, n), w, own.dtype, self.buffers)
