@@ -39,8 +39,6 @@ import signal
 import sys
 import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
-from multiprocessing import get_context
-from multiprocessing.connection import wait as wait_ready
 
 from leanbake.errors import LeanbakeError
 from leanbake.fileio import HELD_SIGNALS, signals_held
@@ -453,6 +451,8 @@ class WorkerPool:
         self.workers: list[_Worker] = []
 
     def __enter__(self) -> "WorkerPool":
+        from multiprocessing import get_context  # only process pools need it: not imported by a bake
+
         ctx = get_context("spawn")
         with signals_held():  # workers start with them blocked, until their handlers are in place
             try:
@@ -489,6 +489,8 @@ class WorkerPool:
         dict
             Job id -> the function's return value.
         """
+        from multiprocessing.connection import wait as wait_ready
+
         queue = list(calls)
         results: dict = {}
         idle = list(self.workers)

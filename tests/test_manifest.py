@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import leanbake
-from conftest import height_png
+from conftest import height_png, normal_png
 from leanbake.core import pipeline
 from leanbake.formats import manifest
 from leanbake.options import BakeOptions
@@ -76,6 +76,41 @@ def test_schema_rejects_broken_manifests(baked):
             jsonschema.validate(d, schema, cls=jsonschema.Draft202012Validator)
         with pytest.raises(BadInput, match="invalid manifest"):
             manifest.validate(d)
+
+
+
+def test_every_kind_of_manifest_the_writers_make_is_schema_valid(tmp_path, rng):
+    """Manifests are validated where they are read, not when written; so every writer's
+    output is checked here, with jsonschema directly: a height bake on the banded path,
+    a normal-map bake on the whole-array path with a scene build record, a combined
+    pair and a mixture (which also writes its layers' pairs)."""
+    from leanbake.layers import mixture
+
+    schema = json.loads(SCHEMA.read_text())
+    h1 = height_png(tmp_path / "a.png", rng.integers(0, 65536, (24, 20)) / 65535)
+    h2 = height_png(tmp_path / "b.png", rng.integers(0, 65536, (24, 20)) / 65535)
+    b = rng.normal(0, 0.3, (16, 16, 2))
+    n = b / 1.0
+    normal = normal_png(tmp_path / "n.png", np.dstack([n, np.ones((16, 16, 1))])
+                        / np.sqrt(1 + (n ** 2).sum(-1, keepdims=True)))
+    out = tmp_path / "out"
+    opts = BakeOptions(height_scale=3.0)
+    assert pipeline.takes_banded_path(opts)
+    pipeline.bake(h1, out, opts)
+    whole = BakeOptions(formats=("exr",), exr_type="float", bake_roughness=512.0, mip_filter="tent")
+    assert not pipeline.takes_banded_path(whole)
+    record = {"key": "0" * 64, "scene": "s", "material": "m", "target": "t"}
+    pipeline.bake(normal, out, whole, build=record)
+    mixture.combine([mixture.Layer(str(h1), opts), mixture.Layer(str(h2), opts)], [1.0, -0.5], out, opts, name="ab")
+    mixture.mix([mixture.Layer(str(h1), opts), mixture.Layer(str(h2), opts)], out, opts, name="mx")
+    written = sorted(out.glob("*.json"))
+    kinds = {}
+    for path in written:
+        doc = json.loads(path.read_text())
+        jsonschema.validate(doc, schema, cls=jsonschema.Draft202012Validator)
+        kinds.setdefault(doc["kind"], []).append(path.name)
+    assert sorted(kinds) == ["combined", "lean", "mixture"], kinds
+    assert json.loads((out / "n.lean.json").read_text())["build"] == record
 
 
 #: A stand-alone decoder: json + numpy + OpenImageIO + struct, nothing from leanbake.

@@ -15,7 +15,6 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-import jsonschema
 import numpy as np
 
 from leanbake import __version__
@@ -47,7 +46,14 @@ def schema() -> dict:
 
 
 @lru_cache(maxsize=1)
-def _validator() -> jsonschema.Draft202012Validator:
+def _validator():
+    """The Draft 2020-12 validator of :func:`schema`, made on first use.
+
+    jsonschema is imported here, not with this module: a bake only writes
+    manifests, and importing jsonschema takes about as long as importing numpy.
+    """
+    import jsonschema
+
     return jsonschema.Draft202012Validator(schema())
 
 
@@ -112,7 +118,11 @@ def header(kind: str, name: str, build: dict | None = None) -> dict:
 
 
 def stage(out, path, doc: dict) -> dict:
-    """Validate ``doc`` and stage it as the manifest ``path`` in the OutputSet ``out``.
+    """Stage ``doc`` as the manifest ``path`` in the OutputSet ``out``.
+
+    It is not validated here.  Manifests are validated where they are read
+    (:func:`load`: ``check``, ``info``, linked layers, scene builds), and the
+    tests validate every kind the writers make against the schema.
 
     Parameters
     ----------
@@ -128,7 +138,6 @@ def stage(out, path, doc: dict) -> dict:
     dict
         ``doc`` unchanged.
     """
-    validate(doc, str(path))
     out.write_text(path, dumps(doc))
     return doc
 
@@ -208,6 +217,8 @@ def parse_build_record(text: str, where: str = "--build-record") -> dict:
         if not eq or k not in BUILD_FIELDS or k in doc:
             raise BadInput(f"{where} {text!r}: expected key=SHA256[,scene=NAME][,material=NAME][,target=NAME]")
         doc[k] = v
+    import jsonschema  # see _validator
+
     sub = {"$defs": schema()["$defs"], **schema()["properties"]["build"]}
     error = jsonschema.exceptions.best_match(jsonschema.Draft202012Validator(sub).iter_errors(doc))
     if error is not None:
