@@ -231,12 +231,16 @@ def test_band_buffers_are_not_reused_while_sinks_read_them(tmp_path, monkeypatch
     """With slowed sinks the band being made runs as far ahead of the sinks as the pipeline lets
     it: a band buffer (level-0 planes, reducer outputs, working-type copies) reused too early
     would show in the bytes.  Every file is byte-identical to the bake of one thread (whose numpy
-    calls take chunks of CHUNK_TEXELS, the two threads' whole bands), in float32 and, for EXR
-    float, float64 working types (whose sinks read the reducers' buffers)."""
-    path = write_image(tmp_path / "h.png", (rng.random((4500, 300)) * 65535).astype(np.uint16))
+    calls take chunks of CHUNK_TEXELS, the two threads' chunks of PARALLEL_CHUNK_TEXELS, both
+    splitting each band differently), in float32 and, for EXR float, float64 working types
+    (whose sinks read the reducers' buffers)."""
+    h, w = 2700, 1000
+    path = write_image(tmp_path / "h.png", (rng.random((h, w)) * 65535).astype(np.uint16))
     opts = BakeOptions(height_scale=40.0, formats=("exr", "dds"), exr_type=exr_type)
-    assert len(banded._bands(4500, 300)) > banded.BUFFER_SETS + 1
-    assert banded.CHUNK_TEXELS // 300 < banded.band_rows(300) <= banded.PARALLEL_CHUNK_TEXELS // 300
+    assert len(banded._bands(h, w)) > banded.BUFFER_SETS + 1
+    rows = banded.band_rows(w)
+    assert banded.chunk_rows(w, banded.CHUNK_TEXELS) < banded.chunk_rows(w, banded.PARALLEL_CHUNK_TEXELS) < rows
+    assert rows % banded.chunk_rows(w, banded.PARALLEL_CHUNK_TEXELS) != 0   # a short last chunk in every band
     monkeypatch.setenv("LEANBAKE_THREADS", "1")
     pipeline.bake(path, tmp_path / "one", opts)
     real_call = banded._Sink.__call__

@@ -68,10 +68,11 @@ REDUCER_ERROR = 2.0 ** -47
 CAST_ULPS = 1.0
 EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
 
-#: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).  2^18 keeps the
-#: first and last bands (which the worker threads cannot overlap) short: a 2048² bake is 8%
-#: faster than with 2^20, a 4096² one the same.
-BAND_TEXELS = 1 << 18
+#: Level-0 texels per band (rows are a multiple of 64, the EXR tile height).  Measured with
+#: numpy calls of PARALLEL_CHUNK_TEXELS on two threads, alternating, in-process: 2^19 is 2-4%
+#: faster than 2^18 at 2048² and 4096² (fewer bands, each handed over once), while 2^20 makes
+#: the first and last bands (which the threads cannot overlap) long enough to cost at 2048².
+BAND_TEXELS = 1 << 19
 TILE_ROWS = 64
 #: Bands the sinks may have queued or in hand while the next one is made (:func:`run`).
 SINK_BANDS_AHEAD = 2
