@@ -680,10 +680,11 @@ class TexelHistogram:
 
         self.flush()
         n = self.n
-        counts = self.counts.copy()
-        counts[0] -= self.unbounded            # the unbounded texels were counted in bin 0
-        # bins from the largest worst (smallest s_max) down
-        desc = np.cumsum(counts[::-1])
+        bins = np.flatnonzero(self.counts)[::-1]    # the occupied bins, largest worst (smallest s_max) first
+        counts = self.counts[bins]
+        if len(bins) and bins[-1] == 0:
+            counts[-1] -= self.unbounded        # the unbounded texels were counted in bin 0
+        desc = np.cumsum(counts)
         top_s = (1.0 / self.top) if self.top > 0 else None
         out = {"min": top_s}
         for key, q in TEXEL_QUANTILES.items():
@@ -692,7 +693,7 @@ class TexelHistogram:
             if j >= len(desc) or top_s is None:
                 out[key] = None
                 continue
-            b = len(counts) - 1 - j                           # the quantile's bin
+            b = int(bins[j])                                  # the quantile's bin
             hi_edge = np.array([(b + 1) << _HIST_SHIFT], np.int32).view(np.float32)[0]
             s = 1.0 / float(hi_edge) if np.isfinite(hi_edge) else 0.0
             out[key] = max(top_s, s)
