@@ -112,6 +112,27 @@ class Progress:
             self.stream.write(("\r\x1b[K" if self._tty else "") + text + "\n")
             self.stream.flush()
 
+    def warning(self, text: str) -> None:
+        """A warning: shown even with ``quiet``, as ``leanbake: warning: TEXT``, or with
+        ``json_lines`` as one JSON object ``{"elapsed_s", "warning": TEXT}``.
+
+        Parameters
+        ----------
+        text : str
+            The warning, without the ``leanbake: warning:`` prefix.
+
+        Returns
+        -------
+        None
+        """
+        with self._lock:
+            if self.json_lines:
+                line = json.dumps({"elapsed_s": round(time.monotonic() - self.start, 3), "warning": text})
+            else:
+                line = f"leanbake: warning: {text}"
+            self.stream.write(("\r\x1b[K" if self._tty else "") + line + "\n")
+            self.stream.flush()
+
     def finish(self) -> None:
         """Clear the last step line on a terminal.
 

@@ -131,6 +131,14 @@ def test_allow_unsafe_warns_and_records(steep):
     assert doc["shininess"]["requested"] == s and doc["shininess"]["allow_unsafe"] is True
     assert doc["shininess"]["unsafe"] == ["EXR half"]
 
+    # with --json every stderr line is a JSON object, the warning too (not a text line)
+    p = run_cli("bake", src, "-o", out, "--height-scale", "4", "--json", "--shininess", s, "--allow-unsafe")
+    assert p.returncode == 0
+    records = [json.loads(line) for line in p.stderr.splitlines()]
+    warnings = [r["warning"] for r in records if "warning" in r]
+    assert len(warnings) == 1 and "EXR half holds s ≤" in warnings[0], records
+    assert json.loads(p.stdout)["ok"] is True
+
 
 def test_safe_shininess_and_preset_shininess(steep, tmp_path):
     """A safe S passes silently and is recorded; a preset's shininess is applied, and the

@@ -153,8 +153,8 @@ def _bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, check
     progress.advance()
     shading = doc.get("shininess")
     if shading and shading["unsafe"]:  # a warning is shown even with --quiet
-        click.echo(f"leanbake: warning: {path}: " + (shading.get("message") or precision.shininess_message(
-            shading["requested"], shading["max_safe"], shading["unsafe"])), err=True)
+        progress.warning(f"{path}: " + (shading.get("message") or precision.shininess_message(
+            shading["requested"], shading["max_safe"], shading["unsafe"])))
     elif shading and "message" in shading:
         progress.message(f"leanbake: {path}: {shading['message']}")
     clamped = doc["stats"]["clamped_texels"]

@@ -156,7 +156,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
                          gpu_viewport=viewport, gpu_repeats=gpu_repeats, progress=progress)
     progress.finish()
     for line in doc["warnings"]:  # shown even with --quiet
-        click.echo(f"leanbake: warning: {line}", err=True)
+        progress.warning(line)
     if outdir:
         written = report_mod.write_outputs(doc, outdir)
         progress.message("leanbake: wrote " + ", ".join(written))
@@ -200,7 +200,7 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
                                  supersample=supersample, gpu=gpu, precision_map=precision_map)
     progress.finish()
     for line in result["warnings"]:  # shown even with --quiet
-        click.echo(f"leanbake: warning: {line}", err=True)
+        progress.warning(line)
     ci = result["rmse_vs_truth_ci95"]
     errs = ", ".join(f"{k} {v:.3g} ± {ci[k]:.2g}" for k, v in result["rmse_vs_truth"].items())
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")

@@ -100,8 +100,7 @@ def build(scene, outdir, jobs, prune, no_wait, shaders, scheduler, worker_timeou
     for f in res["prunable"]:
         progress.message(f"leanbake: not in the plan: {f} (remove with --prune)")
     for r in res["refused"]:  # a warning is shown even with --quiet
-        click.echo(f"leanbake: warning: path refused, not touched: {r['path']} (in {r['in']}): {r['reason']}",
-                   err=True)
+        progress.warning(f"path refused, not touched: {r['path']} (in {r['in']}): {r['reason']}")
     for f in res["pruned"]:
         progress.message(f"leanbake: pruned {f}")
     for f in res["stale_temps_removed"]:
