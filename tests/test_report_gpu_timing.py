@@ -196,3 +196,49 @@ def test_gpu_timing_bad_input_is_one_line(tmp_path):
         assert p.returncode == code, (args, p.stderr)
         assert p.stderr.count("\n") == 1 and p.stderr.startswith("leanbake: error:"), p.stderr
         assert "Traceback" not in p.stderr
+
+
+def _run_hanging(tmp_path, patch: str, *args, deadline="2"):
+    """``leanbake ARGS`` in a subprocess whose GPU call ``patch`` never returns."""
+    code = ("import runpy, sys, time, moderngl\n" + patch + "\n"
+            "sys.argv = ['leanbake', *sys.argv[1:]]\nrunpy.run_module('leanbake', run_name='__main__')\n")
+    env = {**os.environ, "LEANBAKE_GPU_DEADLINE": deadline}
+    # a watchdog that never fired would show as the subprocess's TimeoutExpired
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          timeout=300, env=env, cwd=tmp_path)
+
+
+@pytest.mark.gpu
+def test_a_gpu_that_stops_answering_ends_the_report_in_one_line(tmp_path):
+    """A driver call that never returns in the timed draws (here ``Context.finish``, which every
+    draw waits on, made to sleep) ends the report after LEANBAKE_GPU_DEADLINE seconds: one
+    line, exit 1, no report files and no temporary files."""
+    _device()[1].release()   # a real device, or skip / fail under LEANBAKE_REQUIRE_GPU=1
+    out = tmp_path / "rep"
+    p = _run_hanging(tmp_path, "moderngl.Context.finish = lambda self: time.sleep(3600)",
+                           "report", _map(tmp_path), *FAST, "--gpu-timing", "on", "--gpu-size", "32x32",
+                           "-o", out, "-q")
+    assert p.returncode == 1, p.stderr
+    assert p.stderr.count("\n") == 1, p.stderr
+    assert p.stderr.startswith("leanbake: error: GPU time of ") and \
+        "the GPU did not answer within 2 s (a hung driver?); stopped" in p.stderr, p.stderr
+    assert not out.exists() or not any(out.iterdir())
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["a.png"]
+
+
+def test_an_egl_device_that_never_opens_ends_in_one_line(tmp_path):
+    """Opening the device is bounded too (no device needed: the open itself is made to hang)."""
+    try:
+        import moderngl  # noqa: F401
+    except ImportError:
+        gpu.unavailable("the gpu extra (moderngl) is not installed")
+    p = _run_hanging(tmp_path, "moderngl.create_standalone_context = lambda **k: time.sleep(3600)",
+                           "preview", _map(tmp_path), "--gpu", "-o", tmp_path / "p.png", "-q", deadline="1.5")
+    assert p.returncode == 1, p.stderr
+    assert p.stderr == ("leanbake: error: --gpu: opening the EGL device: the GPU did not answer within "
+                        "1.5 s (a hung driver?); stopped\n"), p.stderr
+    assert not (tmp_path / "p.png").exists()
+    p = _run_hanging(tmp_path, "", "preview", _map(tmp_path), "--gpu", "-o", tmp_path / "p.png", "-q",
+                        deadline="soon")
+    assert p.returncode == 1 and p.stderr.count("\n") == 1 and \
+        p.stderr.startswith("leanbake: error: LEANBAKE_GPU_DEADLINE='soon': expected seconds > 0"), p.stderr

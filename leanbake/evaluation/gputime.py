@@ -391,11 +391,12 @@ def gpu_time(ctx, method: str, tech: Technique, surface: Surface, encoding: str,
     """
     if repeats < MIN_REPEATS:
         raise BadInput(f"GPU timing repeats = {repeats}: at least {MIN_REPEATS} (median and IQR)")
-    td = TimedDraw(ctx, tech, surface, encoding, *viewport)
-    try:
-        draws = td.times(method, repeats, warmup)
-    finally:
-        td.release()
+    with preview_gpu.gpu_deadline(f"GPU time of {tech.name}, {encoding}"):
+        td = TimedDraw(ctx, tech, surface, encoding, *viewport)
+        try:
+            draws = td.times(method, repeats, warmup)
+        finally:
+            td.release()
     out = median_iqr([ns / td.pixels for ns in draws], repeats)
     out.update(draws_ns=draws, pixels=td.pixels)
     return out

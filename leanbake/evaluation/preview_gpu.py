@@ -26,7 +26,9 @@ panels agree with the numpy preview to about 1e-3 of the display white (see
 
 from __future__ import annotations
 
+import contextlib
 import os
+import threading
 
 import numpy as np
 
@@ -48,6 +50,65 @@ class GpuUnavailable(LeanbakeError):
 
 
 PANEL_CODES = {"plain": 0, "toksvig": 1, "lean": 2, "truth": 3}
+
+#: Seconds a unit of GPU work (opening the device; one technique's timed draws; one preview)
+#: may take before leanbake decides the driver hung; ``LEANBAKE_GPU_DEADLINE`` overrides it.
+GPU_DEADLINE = 600.0
+#: The exit status of a GPU that stopped answering (a failed run, see docs/safety.md).
+HUNG_STATUS = 1
+
+
+def gpu_deadline_seconds() -> float:
+    """:data:`GPU_DEADLINE`, or ``LEANBAKE_GPU_DEADLINE`` (seconds > 0) when set.
+
+    Returns
+    -------
+    float
+    """
+    text = os.environ.get("LEANBAKE_GPU_DEADLINE", "")
+    try:
+        value = float(text) if text else GPU_DEADLINE
+    except ValueError:
+        raise LeanbakeError(f"LEANBAKE_GPU_DEADLINE={text!r}: expected seconds > 0") from None
+    if not value > 0:
+        raise LeanbakeError(f"LEANBAKE_GPU_DEADLINE={text!r}: expected seconds > 0")
+    return value
+
+
+@contextlib.contextmanager
+def gpu_deadline(what: str):
+    """Bound a unit of GPU work: past :func:`gpu_deadline_seconds`, one line and exit 1.
+
+    A driver call that never returns (a hung GPU, a lost device) cannot be
+    interrupted from Python, so a watchdog thread ends the process: it
+    writes ``leanbake: error: WHAT: the GPU did not answer within N s (a hung
+    driver?); stopped`` to stderr and exits with :data:`HUNG_STATUS`.  No
+    output is staged while GPU work runs (the report and the preview write
+    their files afterwards), so nothing is left behind.
+
+    Parameters
+    ----------
+    what : str
+        The work, as the line names it.
+
+    Returns
+    -------
+    context manager
+    """
+    seconds = gpu_deadline_seconds()
+    done = threading.Event()
+
+    def watch() -> None:
+        if not done.wait(seconds):
+            os.write(2, f"leanbake: error: {what}: the GPU did not answer within {seconds:g} s "
+                        "(a hung driver?); stopped\n".encode())
+            os._exit(HUNG_STATUS)
+
+    threading.Thread(target=watch, name="leanbake-gpu-deadline", daemon=True).start()
+    try:
+        yield
+    finally:
+        done.set()
 
 FRAGMENT = """
 uniform sampler2D geometry;
@@ -116,10 +177,11 @@ def context(option: str = "--gpu", require: int = 330):
         from OpenGL import GL  # noqa: F401
     except ImportError as e:
         raise GpuUnavailable(f"{option} needs the gpu extra (pip install 'leanbake[gpu]'): {e}") from None
-    try:
-        return moderngl.create_standalone_context(backend="egl", require=require)
-    except Exception as e:
-        raise GpuUnavailable(f"{option}: no EGL OpenGL device: {' '.join(str(e).split())}") from None
+    with gpu_deadline(f"{option}: opening the EGL device"):
+        try:
+            return moderngl.create_standalone_context(backend="egl", require=require)
+        except Exception as e:
+            raise GpuUnavailable(f"{option}: no EGL OpenGL device: {' '.join(str(e).split())}") from None
 
 
 #: Storage dtype -> (GL internal format, pixel type): the stored values as they are (16-bit
@@ -220,8 +282,13 @@ def render(surface: techniques.Surface, s: float, options, width: int = 320, hei
         irradiance, ``ground`` -> (height, width) bool. GpuUnavailable (one
         line) without an EGL device or the gpu extra.
     """
-    from OpenGL import GL
     ctx = context()
+    with gpu_deadline("preview --gpu"):
+        return _render(ctx, surface, s, options, width, height, supersample)
+
+
+def _render(ctx, surface, s, options, width, height, supersample) -> dict[str, np.ndarray]:
+    from OpenGL import GL
     opt = options.replace(bake_roughness=None)
     textures = {}
     coded = {role: _half_chain(levels) for role, levels in techniques.BY_NAME["lean"].bake(surface, opt).items()}
