@@ -15,9 +15,10 @@ prints figures, it asserts nothing about speed.
   Prints medians with min-max and the ratios of medians.
 * **Per-megatexel table**: the full bake at every size (alternating with
   maketx up to 8192^2; 16384^2 is leanbake only, once by default: maketx
-  would need about 13 GiB there).  Prints seconds per megatexel and each
-  size's deviation from the mean of the sizes from 2048^2 up, as measured and
-  net of the process's fixed cost (the median of three 64^2 bakes).
+  would need about 13 GiB there), the sizes interleaved round by round with
+  the 64^2 bakes that measure the process's fixed cost.  Prints seconds per
+  megatexel and each size's deviation from the mean of the sizes from 2048^2
+  up, as measured and net of the fixed cost (the median of the 64^2 bakes).
 * **Where the time goes**: one 4096^2 bake in this process, stage by stage
   (from its progress steps, wall and CPU seconds), the CPU cost of the per-texel
   precision criterion (the write pass with and without it, alternating), the EXR
@@ -26,7 +27,11 @@ prints figures, it asserts nothing about speed.
 
 Machines are shared and noisy: the load average is printed before and after;
 compare ratios of runs made in the same alternation, not absolute seconds.  Every
-run also reports its CPU time (user + sys, all threads), which load inflates less.
+run also reports its CPU time (user + sys, all threads), which load inflates less,
+and the steal share (``/proc/stat``: the machine's CPU time the hypervisor gave to
+other guests).  A run with more than 10 % steal had less than the machine's cores:
+it is printed as discarded and run again, at most twice (:data:`MAX_STEAL`), the
+same for every tool.
 """
 
 from __future__ import annotations
@@ -191,24 +196,42 @@ def load() -> str:
     return f"load average {one:.2f}, {five:.2f}, {fifteen:.2f} on {os.cpu_count()} cores"
 
 
-def alternate(commands: dict[str, list[str]], rounds: int, label: str,
-              cwd: dict[str, str] | None = None) -> dict[str, list[tuple[float, int]]]:
-    """Run every command once per round, in turn, ``rounds`` times; print each run.
+#: A run during which the hypervisor gave more than this share of the machine's CPU time to
+#: other guests (steal) had less than the machine's cores: it is run again, at most
+#: MAX_REPEATS times, and the discarded run is printed.  Every tool gets the same rule.
+MAX_STEAL = 0.10
+MAX_REPEATS = 2
+
+
+def measure(label: str, name: str, cmd: list[str], cwd: str | None = None) -> tuple[float, int, float, float]:
+    """One timed run of ``cmd`` (see :func:`run_timed`), printed; repeated while its steal
+    share exceeds :data:`MAX_STEAL` (at most :data:`MAX_REPEATS` times; the last run counts).
 
     Before each run (untimed) the command's output (``-o OUT``) is removed and the file
     systems synced: every tool writes new files, none replaces its last run's output (ext4
     writes a replaced file to disk at once, which leanbake avoids and maketx does not), and
     no run pays for writing back the one before."""
-    runs: dict[str, list[tuple[float, int, float]]] = {k: [] for k in commands}
+    target = Path(cwd or ".") / cmd[cmd.index("-o") + 1]
+    for attempt in range(MAX_REPEATS + 1):
+        shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+        os.sync()
+        wall, peak, cpu, stolen = run_timed(cmd, cwd)
+        busy = stolen > MAX_STEAL and attempt < MAX_REPEATS
+        print(f"  {label}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB  "
+              f"steal {100 * stolen:3.0f}%" + ("  (discarded: steal above 10%, run again)" if busy else ""),
+              flush=True)
+        if not busy:
+            return wall, peak, cpu, stolen
+    raise AssertionError("unreachable")
+
+
+def alternate(commands: dict[str, list[str]], rounds: int, label: str,
+              cwd: dict[str, str] | None = None) -> dict[str, list[tuple[float, int, float, float]]]:
+    """Run every command once per round, in turn, ``rounds`` times (each run: :func:`measure`)."""
+    runs: dict[str, list[tuple[float, int, float, float]]] = {k: [] for k in commands}
     for r in range(rounds):
         for name, cmd in commands.items():
-            target = Path((cwd or {}).get(name) or ".") / cmd[cmd.index("-o") + 1]
-            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
-            os.sync()
-            wall, peak, cpu, stolen = run_timed(cmd, (cwd or {}).get(name))
-            runs[name].append((wall, peak, cpu, stolen))
-            print(f"  {label} round {r + 1}/{rounds}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  "
-                  f"peak RSS {peak / 2**20:7.0f} MiB  steal {100 * stolen:3.0f}%", flush=True)
+            runs[name].append(measure(f"{label} round {r + 1}/{rounds}", name, cmd, (cwd or {}).get(name)))
     return runs
 
 
@@ -267,26 +290,36 @@ def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[
     return runs
 
 
-def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int, known: dict) -> None:
-    """Seconds per megatexel of the full bake at each size, maketx alongside up to 8192^2."""
-    results = {}
+def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int) -> None:
+    """Seconds per megatexel of the full bake at each size, maketx alongside up to 8192^2.
+
+    The sizes are interleaved: each round runs every size once (and the 64^2 bake that
+    measures the fixed cost), so a drift of the shared machine's speed falls on all sizes
+    alike instead of on whichever size was being measured then.  16384^2 runs in the first
+    ``big_rounds`` rounds only."""
+    plan = []
     for size in sizes:
-        if size == SIZE and known:
-            results[size] = {"leanbake": known["leanbake exr+dds"], "maketx": known["maketx"]}
-            continue
         src = make_height_map(workdir / f"bench_height_{size}.png", size)
         commands = {"leanbake": leanbake_cmd(src, workdir / f"leanbake_{size}")}
         if size <= 8192:
             commands["maketx"] = maketx_cmd(src, workdir / f"maketx_{size}.exr")
-        n = rounds if size <= 8192 else big_rounds
-        print(f"{size}^2: {n} round(s); {load()}", flush=True)
-        results[size] = alternate(commands, n, f"{size}^2")
-        for k in commands:  # outputs of a big size are not needed afterwards
-            target = workdir / (f"leanbake_{size}" if k == "leanbake" else f"maketx_{size}.exr")
-            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+        plan.append((size, commands, rounds if size <= 8192 else big_rounds))
     # the cost of a process that bakes almost nothing (start-up, imports, a 64^2 map's few bands)
     tiny = make_height_map(workdir / "bench_height_64.png", 64)
-    fixed = med(alternate({"leanbake": leanbake_cmd(tiny, workdir / "leanbake_64")}, 3, "64^2 (fixed cost)")["leanbake"])
+    plan.append((64, {"leanbake": leanbake_cmd(tiny, workdir / "leanbake_64")}, rounds))
+    print(f"sizes {', '.join(f'{s}^2' for s in sizes)} and 64^2 (the fixed cost), interleaved, {rounds} rounds "
+          f"({big_rounds} at 16384^2); {load()}", flush=True)
+    results: dict[int, dict[str, list]] = {size: {k: [] for k in commands} for size, commands, _ in plan}
+    for r in range(rounds):
+        for size, commands, n in plan:
+            if r < n:
+                for name, cmd in commands.items():
+                    results[size][name].append(measure(f"{size}^2 round {r + 1}/{n}", name, cmd))
+    for size, commands, _ in plan:  # outputs are not needed afterwards
+        for cmd in commands.values():
+            target = Path(cmd[cmd.index("-o") + 1])
+            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+    fixed = med(results.pop(64)["leanbake"])
     print()
     print("full bake (EXR half pair + DDS unorm16 pair + manifest), seconds per megatexel (2^20 texels):")
     print(f"  {'size':>6s} {'runs':>4s} {'median s':>9s} {'s/Mtexel':>9s} {'vs mean':>8s} "
@@ -494,10 +527,10 @@ def main(argv: list[str] | None = None) -> None:
     print("(steal: the share of the machine's CPU time the hypervisor gave to other guests during a run)")
     warm_up()
     rounds = max(3, args.rounds)
-    known = bench_bake(workdir, rounds, args.baseline)
+    bench_bake(workdir, rounds, args.baseline)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     if sizes:
-        bench_sizes(workdir, rounds, sizes, max(1, args.big_rounds), known)
+        bench_sizes(workdir, rounds, sizes, max(1, args.big_rounds))
     bench_stages(workdir)
     if not args.no_report:
         bench_report(workdir)

@@ -30,7 +30,8 @@ prints figures and asserts nothing about speed.
   same load, and ``-j 2``'s scaling relative to make's.  The load average
   before and after is printed too: on a shared machine the wall-time figures
   are only as good as the machine was quiet, and ``make -j2``'s scaling shows
-  what the load left.
+  what the load left.  A run with more than 10 % steal is run again, at most
+  twice, as in ``tools/bench.py``.
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import (CHILD_ENV, cpu_jiffies, make_height_map, maketx_path, steal_share,  # noqa: E402
-                   warm_up)  # the single-map benchmark's helpers
+from bench import (CHILD_ENV, MAX_REPEATS, MAX_STEAL, cpu_jiffies, make_height_map, maketx_path,  # noqa: E402
+                   steal_share, warm_up)  # the single-map benchmark's helpers
 
 SIZE = 1024
 HEIGHT_SCALE = 4
@@ -133,13 +134,18 @@ def main(argv: list[str] | None = None) -> None:
     stolen: list[float] = []
     for r in range(rounds):
         for name, (cmd, fresh, env) in runs.items():
-            wall, used, steal = timed(cmd, workdir, fresh, env)
+            for attempt in range(MAX_REPEATS + 1):  # a run with steal above MAX_STEAL is run again
+                wall, used, steal = timed(cmd, workdir, fresh, env)
+                busy = steal > MAX_STEAL and attempt < MAX_REPEATS
+                print(f"  round {r + 1}/{rounds}  {name:26s} {wall:8.2f} s wall {used:8.2f} s CPU "
+                      f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}   "
+                      f"steal {100 * steal:3.0f}%" + ("  (discarded: steal above 10%, run again)" if busy else ""),
+                      flush=True)
+                if not busy:
+                    break
             times[name].append(wall)
             cpu[name].append(used)
             stolen.append(steal)
-            print(f"  round {r + 1}/{rounds}  {name:26s} {wall:8.2f} s wall {used:8.2f} s CPU "
-                  f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}   "
-                  f"steal {100 * steal:3.0f}%", flush=True)
         for k in pairs:
             pairs[k].append(times[k][-1] / times[J2][-1])
     after = load()
