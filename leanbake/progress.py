@@ -42,6 +42,15 @@ class Progress:
         self._lock = threading.Lock()
         self._tty = not json_lines and bool(getattr(self.stream, "isatty", lambda: False)())
 
+    def _json(self, **fields) -> str:
+        """One ``--json`` record: ``{"elapsed_s", **fields}`` as a JSON line (no newline)."""
+        return json.dumps({"elapsed_s": round(time.monotonic() - self.start, 3), **fields})
+
+    def _stay(self, line: str) -> None:
+        """Write ``line`` so that it stays (on a terminal: over the updating step line); lock held."""
+        self.stream.write(("\r\x1b[K" if self._tty else "") + line + "\n")
+        self.stream.flush()
+
     def _prefix(self) -> str:
         count = f"[{min(self.done + 1, self.total)}/{self.total}] " if self.total else ""
         return f"leanbake {time.monotonic() - self.start:6.1f}s {count}"
@@ -62,10 +71,8 @@ class Progress:
             return
         with self._lock:
             if self.json_lines:
-                record = {"elapsed_s": round(time.monotonic() - self.start, 3)}
-                if self.total:
-                    record.update(item=min(self.done + 1, self.total), total=self.total)
-                self.stream.write(json.dumps({**record, "step": text}) + "\n")
+                count = {"item": min(self.done + 1, self.total), "total": self.total} if self.total else {}
+                self.stream.write(self._json(**count, step=text) + "\n")
                 self.stream.flush()
                 return
             line = self._prefix() + text
@@ -107,10 +114,7 @@ class Progress:
         if self.quiet:
             return
         with self._lock:
-            if self.json_lines:
-                text = json.dumps({"elapsed_s": round(time.monotonic() - self.start, 3), "message": text})
-            self.stream.write(("\r\x1b[K" if self._tty else "") + text + "\n")
-            self.stream.flush()
+            self._stay(self._json(message=text) if self.json_lines else text)
 
     def warning(self, text: str) -> None:
         """A warning: shown even with ``quiet``, as ``leanbake: warning: TEXT``, or with
@@ -126,12 +130,7 @@ class Progress:
         None
         """
         with self._lock:
-            if self.json_lines:
-                line = json.dumps({"elapsed_s": round(time.monotonic() - self.start, 3), "warning": text})
-            else:
-                line = f"leanbake: warning: {text}"
-            self.stream.write(("\r\x1b[K" if self._tty else "") + line + "\n")
-            self.stream.flush()
+            self._stay(self._json(warning=text) if self.json_lines else f"leanbake: warning: {text}")
 
     def finish(self) -> None:
         """Clear the last step line on a terminal.

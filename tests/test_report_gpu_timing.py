@@ -238,7 +238,8 @@ def test_an_egl_device_that_never_opens_ends_in_one_line(tmp_path):
     assert p.stderr == ("leanbake: error: --gpu: opening the EGL device: the GPU did not answer within "
                         "1.5 s (a hung driver?); stopped\n"), p.stderr
     assert not (tmp_path / "p.png").exists()
-    p = _run_hanging(tmp_path, "", "preview", _map(tmp_path), "--gpu", "-o", tmp_path / "p.png", "-q",
-                        deadline="soon")
-    assert p.returncode == 1 and p.stderr.count("\n") == 1 and \
-        p.stderr.startswith("leanbake: error: LEANBAKE_GPU_DEADLINE='soon': expected seconds > 0"), p.stderr
+    for bad in ("soon", "0", "inf"):
+        p = _run_hanging(tmp_path, "", "preview", _map(tmp_path), "--gpu", "-o", tmp_path / "p.png", "-q",
+                         deadline=bad)
+        assert p.returncode == 1 and p.stderr.count("\n") == 1 and \
+            p.stderr.startswith(f"leanbake: error: LEANBAKE_GPU_DEADLINE='{bad}': expected seconds > 0"), p.stderr

@@ -203,26 +203,47 @@ MAX_STEAL = 0.10
 MAX_REPEATS = 2
 
 
+#: Printed after a discarded run.
+DISCARDED = f"  (discarded: steal above {MAX_STEAL:.0%}, run again)"
+
+
+def until_quiet(run, show):
+    """``run()`` -> a result whose last item is the steal share, shown by ``show(result,
+    discarded)``; run again while the share exceeds :data:`MAX_STEAL`, at most
+    :data:`MAX_REPEATS` times.  Returns the last result (the one that counts)."""
+    for attempt in range(MAX_REPEATS + 1):
+        result = run()
+        discarded = result[-1] > MAX_STEAL and attempt < MAX_REPEATS
+        show(result, discarded)
+        if not discarded:
+            return result
+
+
+def remove_output(target: Path) -> None:
+    """Delete a run's output, a file or a directory (missing is fine)."""
+    shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+
+
 def measure(label: str, name: str, cmd: list[str], cwd: str | None = None) -> tuple[float, int, float, float]:
-    """One timed run of ``cmd`` (see :func:`run_timed`), printed; repeated while its steal
-    share exceeds :data:`MAX_STEAL` (at most :data:`MAX_REPEATS` times; the last run counts).
+    """One timed run of ``cmd`` (see :func:`run_timed`), printed, with :func:`until_quiet`.
 
     Before each run (untimed) the command's output (``-o OUT``) is removed and the file
     systems synced: every tool writes new files, none replaces its last run's output (ext4
     writes a replaced file to disk at once, which leanbake avoids and maketx does not), and
     no run pays for writing back the one before."""
     target = Path(cwd or ".") / cmd[cmd.index("-o") + 1]
-    for attempt in range(MAX_REPEATS + 1):
-        shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+
+    def run():
+        remove_output(target)
         os.sync()
-        wall, peak, cpu, stolen = run_timed(cmd, cwd)
-        busy = stolen > MAX_STEAL and attempt < MAX_REPEATS
+        return run_timed(cmd, cwd)
+
+    def show(result, discarded):
+        wall, peak, cpu, stolen = result
         print(f"  {label}  {name:18s} {wall:7.2f} s  CPU {cpu:7.2f} s  peak RSS {peak / 2**20:7.0f} MiB  "
-              f"steal {100 * stolen:3.0f}%" + ("  (discarded: steal above 10%, run again)" if busy else ""),
-              flush=True)
-        if not busy:
-            return wall, peak, cpu, stolen
-    raise AssertionError("unreachable")
+              f"steal {100 * stolen:3.0f}%" + (DISCARDED if discarded else ""), flush=True)
+
+    return until_quiet(run, show)
 
 
 def alternate(commands: dict[str, list[str]], rounds: int, label: str,
@@ -317,8 +338,7 @@ def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int) -> None:
                     results[size][name].append(measure(f"{size}^2 round {r + 1}/{n}", name, cmd))
     for size, commands, _ in plan:  # outputs are not needed afterwards
         for cmd in commands.values():
-            target = Path(cmd[cmd.index("-o") + 1])
-            shutil.rmtree(target, ignore_errors=True) if target.is_dir() else target.unlink(missing_ok=True)
+            remove_output(Path(cmd[cmd.index("-o") + 1]))
     fixed = med(results.pop(64)["leanbake"])
     print()
     print("full bake (EXR half pair + DDS unorm16 pair + manifest), seconds per megatexel (2^20 texels):")

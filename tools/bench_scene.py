@@ -47,8 +47,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import (CHILD_ENV, MAX_REPEATS, MAX_STEAL, cpu_jiffies, make_height_map, maketx_path,  # noqa: E402
-                   steal_share, warm_up)  # the single-map benchmark's helpers
+from bench import (CHILD_ENV, DISCARDED, cpu_jiffies, make_height_map, maketx_path, steal_share,  # noqa: E402
+                   until_quiet, warm_up)  # the single-map benchmark's helpers
 
 SIZE = 1024
 HEIGHT_SCALE = 4
@@ -134,15 +134,12 @@ def main(argv: list[str] | None = None) -> None:
     stolen: list[float] = []
     for r in range(rounds):
         for name, (cmd, fresh, env) in runs.items():
-            for attempt in range(MAX_REPEATS + 1):  # a run with steal above MAX_STEAL is run again
-                wall, used, steal = timed(cmd, workdir, fresh, env)
-                busy = steal > MAX_STEAL and attempt < MAX_REPEATS
+            def show(result, discarded, name=name):
+                wall, used, steal = result
                 print(f"  round {r + 1}/{rounds}  {name:26s} {wall:8.2f} s wall {used:8.2f} s CPU "
                       f"({100 * used / wall / CORES:3.0f}% of {CORES} cores)   load {load()}   "
-                      f"steal {100 * steal:3.0f}%" + ("  (discarded: steal above 10%, run again)" if busy else ""),
-                      flush=True)
-                if not busy:
-                    break
+                      f"steal {100 * steal:3.0f}%" + (DISCARDED if discarded else ""), flush=True)
+            wall, used, steal = until_quiet(lambda: timed(cmd, workdir, fresh, env), show)
             times[name].append(wall)
             cpu[name].append(used)
             stolen.append(steal)

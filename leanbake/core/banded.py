@@ -1262,6 +1262,8 @@ class _Sink:
         self.keep_worst = keep_worst
         self.buffers = _Buffers()   # a sink's bands run one at a time, in order (a SerialChain)
         self.chunk = chunk_texels()   # the bake's thread budget, read once
+        # channel planes for a writer that takes them (the raw EXR layout is planar per scanline)
+        self.planar = hasattr(t.writer, "write_planes")
 
     def __call__(self, items) -> list[tuple[int, int, np.ndarray]]:
         worst_rows = []
@@ -1273,8 +1275,7 @@ class _Sink:
             d = self.buffers.get("d", (4, min(step, n), w), own.dtype)
             d1 = self.buffers.get("d1", (4, min(step, n), w), own.dtype) if crit is not None else None
             work = _scratch(min(step, n), w, own.dtype, self.buffers)
-            # channel planes for a writer that takes them (the raw EXR layout is planar per scanline)
-            planar = hasattr(t.writer, "write_planes")
+            planar = self.planar
             out = np.empty((4, n, w) if planar else (n, w, 4), q.dtype)
             keep = np.empty((n, w), own.dtype) if self.keep_worst else None
             for r in range(0, n, step):

@@ -27,6 +27,7 @@ panels agree with the numpy preview to about 1e-3 of the display white (see
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import threading
 
@@ -59,7 +60,7 @@ HUNG_STATUS = 1
 
 
 def gpu_deadline_seconds() -> float:
-    """:data:`GPU_DEADLINE`, or ``LEANBAKE_GPU_DEADLINE`` (seconds > 0) when set.
+    """:data:`GPU_DEADLINE`, or ``LEANBAKE_GPU_DEADLINE`` (finite seconds > 0) when set.
 
     Returns
     -------
@@ -69,8 +70,8 @@ def gpu_deadline_seconds() -> float:
     try:
         value = float(text) if text else GPU_DEADLINE
     except ValueError:
-        raise LeanbakeError(f"LEANBAKE_GPU_DEADLINE={text!r}: expected seconds > 0") from None
-    if not value > 0:
+        value = math.nan
+    if not 0 < value < math.inf:   # also refuses nan and inf (a wait that long overflows)
         raise LeanbakeError(f"LEANBAKE_GPU_DEADLINE={text!r}: expected seconds > 0")
     return value
 
