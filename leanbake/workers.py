@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import importlib
 import os
 import signal
 import sys
@@ -371,8 +372,13 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
         return False
 
 
-def _worker_main(conn, parent_pid: int, threads: int) -> None:
-    """A worker's loop: receive (fn, args), send ("ok", result) or ("error", exception)."""
+def _worker_main(conn, parent_pid: int, threads: int, preload: tuple[str, ...] = ()) -> None:
+    """A worker's loop: import ``preload``, then receive (fn, args), send ("ok", result) or ("error", exception).
+
+    A ``None`` message (the parent is done) ends the worker at once, without the
+    interpreter's teardown: it holds no state worth tearing down, and the
+    parent waits for its exit.
+    """
     set_thread_budget(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -382,13 +388,17 @@ def _worker_main(conn, parent_pid: int, threads: int) -> None:
     try:
         if os.getppid() != parent_pid:  # the parent died before the death signal was set
             raise _Stopped
+        for name in preload:
+            importlib.import_module(name)
         while True:
             try:
                 msg = conn.recv()
             except EOFError:  # the parent closed its end
                 return
             if msg is None:
-                return
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(0)
             fn, args = msg
             try:
                 reply = ("ok", fn(*args))
@@ -422,9 +432,9 @@ def _death(exitcode: int | None) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, parent_pid: int, threads: int) -> None:
+    def __init__(self, ctx, parent_pid: int, threads: int, preload: tuple[str, ...]) -> None:
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, parent_pid, threads), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, parent_pid, threads, preload), daemon=True)
         self.proc.start()
         child.close()
         self.job: str | None = None
@@ -443,12 +453,18 @@ class WorkerPool:
         Worker processes (spawned on entry).
     threads : int, optional
         Each worker's thread budget (default: :func:`share_of_cores` of ``size``).
+    preload : sequence of str
+        Modules each worker imports as soon as it starts, before its first
+        call arrives: a pool started early does its imports while the caller
+        is still preparing the calls.
     """
 
-    def __init__(self, size: int, threads: int | None = None) -> None:
+    def __init__(self, size: int, threads: int | None = None, preload=()) -> None:
         self.size = size
         self.threads = threads or share_of_cores(size)
+        self.preload = tuple(preload)
         self.workers: list[_Worker] = []
+        self.closed = False
 
     def __enter__(self) -> "WorkerPool":
         from multiprocessing import get_context  # only process pools need it: not imported by a bake
@@ -457,7 +473,7 @@ class WorkerPool:
         with signals_held():  # workers start with them blocked, until their handlers are in place
             try:
                 for _ in range(self.size):
-                    self.workers.append(_Worker(ctx, os.getpid(), self.threads))
+                    self.workers.append(_Worker(ctx, os.getpid(), self.threads, self.preload))
             except BaseException:
                 self._stop()
                 raise
@@ -528,10 +544,24 @@ class WorkerPool:
                                      "the other jobs were cancelled")
         return results
 
+    def close(self) -> None:
+        """Tell every worker to exit once idle, without waiting (leaving the block waits).
+
+        No call may be run after it.
+        """
+        if not self.closed:
+            self.closed = True
+            for w in self.workers:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)
+
+    def terminate(self) -> None:
+        """Stop every worker now (SIGTERM, then SIGKILL after :data:`STOP_SECONDS`), and wait."""
+        self.closed = True
+        self._stop()
+
     def _finish(self) -> None:
-        for w in self.workers:
-            with contextlib.suppress(OSError):
-                w.conn.send(None)
+        self.close()
         for w in self.workers:
             w.proc.join(STOP_SECONDS)
         self._stop()

@@ -10,6 +10,7 @@ import numpy as np
 
 from conftest import height_png, run_cli
 from leanbake.scene import build as build_mod
+from leanbake.scene.scene_manifest import scene_schema
 from leanbake.formats import manifest
 from leanbake.fileio import sha256_file
 from test_scene import SCENE, write_scene
@@ -28,7 +29,7 @@ def test_build_incremental_parallel_and_manifest(tmp_path):
     progress = [json.loads(line) for line in p.stderr.splitlines()]  # --json: JSON lines on stderr
     assert any(r.get("item") == 9 and r.get("total") == 9 for r in progress)  # one overall progress count
     doc = json.loads((out / build_mod.SCENE_MANIFEST).read_text())
-    jsonschema.validate(doc, build_mod.scene_schema())
+    jsonschema.validate(doc, scene_schema())
     assert {o["id"] for o in doc["outputs"]} == {b["id"] for b in res["built"]}
     for o in doc["outputs"]:
         assert sha256_file(out / o["manifest"]) == o["sha256"]
@@ -42,6 +43,12 @@ def test_build_incremental_parallel_and_manifest(tmp_path):
     p = run_cli("build", s, "-o", out, check=True)
     assert "nothing to do" in p.stderr
     assert snapshot(out) == before
+
+    # current outputs without their scene manifest: the workers a first build starts before
+    # planning are stopped unused, nothing is rebuilt, and the same scene manifest is written
+    (out / build_mod.SCENE_MANIFEST).unlink()
+    res = json.loads(run_cli("build", s, "-o", out, "-j", 2, "--json", check=True).stdout)
+    assert res["built"] == [] and snapshot(out) == before
 
     # timestamps do not matter: a touched source is not a changed source
     os.utime(tmp_path / "b.png", (1, 1))

@@ -37,6 +37,31 @@ def test_pool_budget_divides_the_callers_budget(monkeypatch):
         assert pool.run([("j", _budget_seen, ())])["j"][:3] == (6, 6, 6)
 
 
+def _loaded(module: str) -> bool:
+    """In a worker: whether ``module`` is imported."""
+    return module in sys.modules
+
+
+def test_pool_workers_import_their_preload_before_the_first_call():
+    with workers.WorkerPool(1, preload=("colorsys",)) as pool:
+        assert pool.run([("j", _loaded, ("colorsys",))]) == {"j": True}
+    with workers.WorkerPool(1) as pool:  # the control: nothing else imports it
+        assert pool.run([("j", _loaded, ("colorsys",))]) == {"j": False}
+
+
+def test_closed_pool_workers_exit_by_themselves_and_terminate_stops_them_now():
+    with workers.WorkerPool(2) as pool:
+        assert pool.run([("a", _loaded, ("os",)), ("b", _loaded, ("os",))]) == {"a": True, "b": True}
+        pool.close()
+        for w in pool.workers:
+            w.proc.join(60)
+        assert [w.proc.exitcode for w in pool.workers] == [0, 0]
+    with workers.WorkerPool(2, preload=("leanbake.scene.build",)) as pool:
+        pool.terminate()  # perhaps mid-import: stopped, and waited for
+        assert not any(w.proc.is_alive() for w in pool.workers)
+        assert all(w.proc.exitcode is not None for w in pool.workers)
+
+
 @pytest.mark.parametrize("value", ["", "0", "-2", "many"])
 def test_unusable_budget_variable_means_every_core(value, monkeypatch):
     monkeypatch.setenv(workers.THREADS_ENV, value)

@@ -6,7 +6,10 @@
   to still have the sha256 it links.  Timestamps are never consulted.
 * **Parallel.** Jobs run in worker processes (``jobs``, default: the number
   of cores); layer and single bakes first, mixtures (which link their layers'
-  manifests) after them.  One progress display on stderr counts jobs.
+  manifests) after them.  One progress display on stderr counts jobs.  A
+  first build (no scene manifest in OUTDIR: every job runs) starts the
+  workers before planning, so their imports (:data:`WORKER_MODULES`) overlap
+  the hashing of the sources.
 * **Distributed.** With ``scheduler`` (``tcp://HOST:PORT`` or ``local:N``)
   the same jobs run as tasks on a Dask cluster instead (see
   :mod:`leanbake.scene.distributed`), inside the same lock; everything else
@@ -31,8 +34,6 @@ import os
 import time
 from pathlib import Path, PurePosixPath as PurePath
 
-import jsonschema
-
 from leanbake import paths
 from leanbake.core import pipeline
 from leanbake.layers import mixture as layers_mod
@@ -40,12 +41,17 @@ from leanbake.formats import manifest
 from leanbake.scene import plan as plan_mod
 from leanbake.scene import scenefile as scene_mod
 from leanbake.scene.scene_manifest import (SCENE_MANIFEST, find_manifests, job_status, load_scene_manifest,
-                                           scene_manifest, scene_schema)
+                                           scene_manifest)
 from leanbake import fileio
 from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet, ensure_dir
 from leanbake.progress import Progress
 from leanbake.workers import WorkerPool, share_of_cores
+
+#: What a build worker imports when it starts (see :class:`leanbake.workers.WorkerPool`): this
+#: module, whose :func:`run_job` it runs, and the bake pipeline behind it.
+WORKER_MODULES = (__name__,)
+
 
 def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     """Bake one planned job (in a worker process); returns its id.
@@ -61,36 +67,37 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
 
     Returns
     -------
-    str
-        ``job.id``.
+    dict
+        The job's manifest as written (``job.manifest`` in ``outdir``).
     """
     outdir = Path(outdir)
     target = outdir / job.name
     build = {"key": job.key, "scene": scene_name, "material": job.material, "target": job.target}
     quiet = Progress(quiet=True)
     if job.kind == "lean":
-        pipeline.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
+        return pipeline.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
                       progress=quiet, build=build)
     elif job.kind == "combined":
         lay = [layers_mod.Layer(s, o, n) for s, o, n in zip(job.sources, job.layer_options, job.layer_names)]
-        layers_mod.combine(lay, job.weights, target.parent, job.options, name=target.name,
+        return layers_mod.combine(lay, job.weights, target.parent, job.options, name=target.name,
                            progress=quiet, build=build)
     else:
         lay = [layers_mod.Layer(str(outdir / d), job.options) for d in job.layer_manifests]
-        layers_mod.mix(lay, target.parent, job.options, name=target.name, shininess=job.shininess,
-                       progress=quiet, build=build)
-    return job.id
+    return layers_mod.mix(lay, target.parent, job.options, name=target.name, shininess=job.shininess,
+                          progress=quiet, build=build)
 
 
 def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress: Progress,
-              pool: WorkerPool | None) -> None:
+              pool: WorkerPool | None) -> dict:
+    """Run ``batch`` here (``pool`` None) or in ``pool``; returns {job id: its manifest as written}."""
     if pool is None:
+        written = {}
         for job in batch:
             progress.step(f"building {job.id}")
-            run_job(job, str(outdir), scene_name)
+            written[job.id] = run_job(job, str(outdir), scene_name)
             progress.advance(f"built {job.id}")
-        return
-    pool.run([(job.id, run_job, (job, str(outdir), scene_name)) for job in batch],
+        return written
+    return pool.run([(job.id, run_job, (job, str(outdir), scene_name)) for job in batch],
              on_start=lambda jid: progress.step(f"building {jid}"),
              on_done=lambda jid: progress.advance(f"built {jid}"))
 
@@ -227,49 +234,61 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
     start = time.monotonic()
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
-    old = load_scene_manifest(outdir)
-    p = plan_mod.plan(scene, (old or {}).get("analysis"))
-    stale_ids = set()
-    status = {}
-    for j in p.jobs:  # in plan order, so a mixture sees its layers' verdicts
-        s = job_status(j, outdir)
-        if s == "up to date" and any(d in stale_ids for d in j.depends):
-            s = "layer rebuilt"
-        status[j.id] = s
-        if s != "up to date":
-            stale_ids.add(j.id)
-    todo = [j for j in p.jobs if j.id in stale_ids]
-    extra, refused = prunable(p, outdir, old)
     jobs = max(1, jobs or os.cpu_count() or 1)
-    if todo and scheduler is not None:
-        from leanbake.scene import distributed
-        progress.total = len(todo)
-        kind, n = distributed.parse_scheduler(scheduler)
-        with distributed.connect(scheduler) as client:
-            distributed.run_jobs(client, todo, outdir, p.scene.name, progress, where=scheduler,
-                                 worker_timeout=worker_timeout or distributed.WORKER_TIMEOUT,
-                                 threads=share_of_cores(n) if kind == "local" else None)
-    elif todo:
-        progress.total = len(todo)
-        waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]
-        workers = min(jobs, max(len(w) for w in waves))
-        with (WorkerPool(workers) if workers > 1 else contextlib.nullcontext()) as pool:
+    with contextlib.ExitStack() as stack:
+        old = load_scene_manifest(outdir)
+        pool = None
+        early = min(jobs, len(scene.materials) * len(scene.targets))
+        if scheduler is None and early > 1 and not os.path.lexists(outdir / SCENE_MANIFEST):
+            # A first build runs every job: start the workers now, so that their
+            # imports overlap the planning (which hashes every source).
+            pool = stack.enter_context(WorkerPool(early, preload=WORKER_MODULES))
+        p = plan_mod.plan(scene, (old or {}).get("analysis"))
+        stale_ids = set()
+        status = {}
+        for j in p.jobs:  # in plan order, so a mixture sees its layers' verdicts
+            s = job_status(j, outdir)
+            if s == "up to date" and any(d in stale_ids for d in j.depends):
+                s = "layer rebuilt"
+            status[j.id] = s
+            if s != "up to date":
+                stale_ids.add(j.id)
+        todo = [j for j in p.jobs if j.id in stale_ids]
+        extra, refused = prunable(p, outdir, old)
+        written: dict = {}  # job id -> its manifest, as the bake returned it
+        if todo and scheduler is not None:
+            from leanbake.scene import distributed
+            progress.total = len(todo)
+            kind, n = distributed.parse_scheduler(scheduler)
+            with distributed.connect(scheduler) as client:
+                distributed.run_jobs(client, todo, outdir, p.scene.name, progress, where=scheduler,
+                                     worker_timeout=worker_timeout or distributed.WORKER_TIMEOUT,
+                                     threads=share_of_cores(n) if kind == "local" else None)
+        elif todo:
+            progress.total = len(todo)
+            waves = [[j for j in todo if j.kind != "mixture"], [j for j in todo if j.kind == "mixture"]]
+            workers = min(jobs, max(len(w) for w in waves))
+            if pool is None and workers > 1:
+                pool = stack.enter_context(WorkerPool(workers, preload=WORKER_MODULES))
             for wave in waves:
                 if wave:
-                    _run_wave(wave, outdir, p.scene.name, progress, pool)
-    pruned = []
-    if prune:
-        for f in extra:
-            try:
-                if paths.remove_output(outdir, f):
-                    pruned.append(f)
-            except paths.PathRefused as e:
-                refused.append({"path": f, "in": str(outdir), "reason": e.reason})
-    doc = scene_manifest(p, outdir)
-    if todo or pruned or old != doc:
-        jsonschema.validate(doc, scene_schema())
-        with OutputSet() as out:
-            out.write_text(outdir / SCENE_MANIFEST, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+                    written.update(_run_wave(wave, outdir, p.scene.name, progress, pool))
+        if pool is not None and todo:
+            pool.close()  # the workers exit while the scene manifest is written
+        elif pool is not None:
+            pool.terminate()  # started for a first build that found its outputs all there
+        pruned = []
+        if prune:
+            for f in extra:
+                try:
+                    if paths.remove_output(outdir, f):
+                        pruned.append(f)
+                except paths.PathRefused as e:
+                    refused.append({"path": f, "in": str(outdir), "reason": e.reason})
+        doc = scene_manifest(p, outdir, written)
+        if todo or pruned or old != doc:
+            with OutputSet() as out:  # valid by construction (tests validate it), so not validated here
+                out.write_text(outdir / SCENE_MANIFEST, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     progress.finish()
     return {"ok": True, "scene": p.scene.name, "outdir": str(outdir),
             "built": [{"id": j.id, "why": status[j.id]} for j in todo],

@@ -230,8 +230,9 @@ def worker_memory(client) -> dict[str, float]:
             if MEMORY in res}
 
 
-def _run(job: plan_mod.Job, outdir: str, scene_name: str, threads: int | None, *_layers_done: str) -> str:
-    """The task of one job; ``_layers_done`` are its layer jobs' results, so Dask runs it after them.
+def _run(job: plan_mod.Job, outdir: str, scene_name: str, threads: int | None, *_layers_done: dict) -> dict:
+    """The task of one job, returning its manifest as written; ``_layers_done`` are its layer jobs'
+    results, so Dask runs it after them.
     ``threads``: the worker process's thread budget (None: see the module docstring)."""
     if threads is None:
         import os

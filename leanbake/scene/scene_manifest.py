@@ -15,8 +15,6 @@ from importlib import resources
 from pathlib import Path, PurePosixPath as PurePath
 from typing import TYPE_CHECKING
 
-import jsonschema
-
 from leanbake import paths
 from leanbake.errors import BadInput
 from leanbake.fileio import sha256_file
@@ -63,12 +61,36 @@ def read_scene_manifest(outdir) -> dict:
     """
     path = Path(outdir) / SCENE_MANIFEST
     doc = manifest.read_json(path, "scene manifest")
+    error = scene_manifest_error(doc)
+    if error:
+        raise BadInput(f"{path}: not a valid leanbake scene manifest {error}")
+    return doc
+
+
+def scene_manifest_error(doc) -> str | None:
+    """Where and how ``doc`` breaks the scene manifest's schema (``at LOCATION: MESSAGE``), or None.
+
+    jsonschema is imported here, not with this module: the module is also
+    imported by every build worker (through the plan's job records), which
+    never validate.
+
+    Parameters
+    ----------
+    doc : object
+        A parsed scene manifest.
+
+    Returns
+    -------
+    str or None
+    """
+    import jsonschema
+
     try:
         jsonschema.validate(doc, scene_schema())
     except jsonschema.ValidationError as e:
         loc = "/".join(str(p) for p in e.absolute_path) or "(top level)"
-        raise BadInput(f"{path}: not a valid leanbake scene manifest at {loc}: {e.message}") from None
-    return doc
+        return f"at {loc}: {e.message}"
+    return None
 
 
 def load_scene_manifest(outdir) -> dict | None:
@@ -159,7 +181,7 @@ def job_status(job: "Job", outdir: Path) -> str:
     return "up to date"
 
 
-def scene_manifest(p: "Plan", outdir: Path) -> dict:
+def scene_manifest(p: "Plan", outdir: Path, written: dict | None = None) -> dict:
     """The index of every output, for engine import.
 
     Parameters
@@ -168,6 +190,10 @@ def scene_manifest(p: "Plan", outdir: Path) -> dict:
         The plan built (every job's manifest exists in ``outdir``).
     outdir : Path
         The output directory.
+    written : dict, optional
+        Job id -> the manifest its bake returned, for jobs this build ran:
+        those are not read back (and schema-validated) again.  Every other
+        job's manifest is loaded from ``outdir``.
 
     Returns
     -------
@@ -178,7 +204,7 @@ def scene_manifest(p: "Plan", outdir: Path) -> dict:
     outputs = []
     for j in p.jobs:
         mpath = outdir / j.manifest
-        doc = manifest.load(mpath)
+        doc = (written or {}).get(j.id) or manifest.load(mpath)
         outputs.append({**j.record(), "sha256": sha256_file(mpath),
                         "textures": [{"path": (PurePath(j.manifest).parent / t["path"]).as_posix(),
                                       "role": t["role"], "container": t["container"], "sha256": t["sha256"]}
