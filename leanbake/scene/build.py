@@ -53,8 +53,8 @@ from leanbake.workers import WorkerPool, share_of_cores
 WORKER_MODULES = (__name__,)
 
 
-def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
-    """Bake one planned job (in a worker process); returns its id.
+def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> dict:
+    """Bake one planned job (in a worker process); returns its manifest as written.
 
     Parameters
     ----------
@@ -76,13 +76,12 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> str:
     quiet = Progress(quiet=True)
     if job.kind == "lean":
         return pipeline.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
-                      progress=quiet, build=build)
-    elif job.kind == "combined":
+                             progress=quiet, build=build)
+    if job.kind == "combined":
         lay = [layers_mod.Layer(s, o, n) for s, o, n in zip(job.sources, job.layer_options, job.layer_names)]
         return layers_mod.combine(lay, job.weights, target.parent, job.options, name=target.name,
-                           progress=quiet, build=build)
-    else:
-        lay = [layers_mod.Layer(str(outdir / d), job.options) for d in job.layer_manifests]
+                                  progress=quiet, build=build)
+    lay = [layers_mod.Layer(str(outdir / d), job.options) for d in job.layer_manifests]
     return layers_mod.mix(lay, target.parent, job.options, name=target.name, shininess=job.shininess,
                           progress=quiet, build=build)
 
@@ -98,8 +97,8 @@ def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress
             progress.advance(f"built {job.id}")
         return written
     return pool.run([(job.id, run_job, (job, str(outdir), scene_name)) for job in batch],
-             on_start=lambda jid: progress.step(f"building {jid}"),
-             on_done=lambda jid: progress.advance(f"built {jid}"))
+                    on_start=lambda jid: progress.step(f"building {jid}"),
+                    on_done=lambda jid: progress.advance(f"built {jid}"))
 
 
 def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str], list[dict]]:
