@@ -383,9 +383,10 @@ def _worker_main(conn, parent_pid: int, threads: int, preload: tuple[str, ...] =
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
     set_parent_death_signal(signal.SIGTERM)
-    # Started with SIGINT and SIGTERM blocked (see WorkerPool): deliver them now.
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
     try:
+        # Started with SIGINT and SIGTERM blocked (see WorkerPool): deliver them now, inside
+        # the block that turns a SIGTERM into a quiet exit.
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
         if os.getppid() != parent_pid:  # the parent died before the death signal was set
             raise _Stopped
         for name in preload:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -57,9 +58,11 @@ def test_closed_pool_workers_exit_by_themselves_and_terminate_stops_them_now():
             w.proc.join(60)
         assert [w.proc.exitcode for w in pool.workers] == [0, 0]
     with workers.WorkerPool(2, preload=("leanbake.scene.build",)) as pool:
-        pool.terminate()  # perhaps mid-import: stopped, and waited for
+        pool.terminate()  # perhaps still starting, or mid-import: stopped, and waited for
         assert not any(w.proc.is_alive() for w in pool.workers)
-        assert all(w.proc.exitcode is not None for w in pool.workers)
+        # 130: stopped by its SIGTERM handler; -15: ended by SIGTERM before it had installed one
+        # (before any job, so nothing to clean up); never a traceback's 1
+        assert {w.proc.exitcode for w in pool.workers} <= {130, -signal.SIGTERM}
 
 
 @pytest.mark.parametrize("value", ["", "0", "-2", "many"])
