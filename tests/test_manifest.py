@@ -78,7 +78,6 @@ def test_schema_rejects_broken_manifests(baked):
             manifest.validate(d)
 
 
-
 def test_every_kind_of_manifest_the_writers_make_is_schema_valid(tmp_path, rng):
     """Manifests are validated where they are read, not when written; so every writer's
     output is checked here, with jsonschema directly: a height bake on the banded path,
@@ -89,10 +88,9 @@ def test_every_kind_of_manifest_the_writers_make_is_schema_valid(tmp_path, rng):
     schema = json.loads(SCHEMA.read_text())
     h1 = height_png(tmp_path / "a.png", rng.integers(0, 65536, (24, 20)) / 65535)
     h2 = height_png(tmp_path / "b.png", rng.integers(0, 65536, (24, 20)) / 65535)
-    b = rng.normal(0, 0.3, (16, 16, 2))
-    n = b / 1.0
-    normal = normal_png(tmp_path / "n.png", np.dstack([n, np.ones((16, 16, 1))])
-                        / np.sqrt(1 + (n ** 2).sum(-1, keepdims=True)))
+    b = rng.normal(0, 0.3, (16, 16, 2))   # slopes; the normal is (b, 1) normalised
+    normal = normal_png(tmp_path / "n.png", np.dstack([b, np.ones((16, 16, 1))])
+                        / np.sqrt(1 + (b ** 2).sum(-1, keepdims=True)))
     out = tmp_path / "out"
     opts = BakeOptions(height_scale=3.0)
     assert pipeline.takes_banded_path(opts)

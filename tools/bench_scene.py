@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import os
 import resource
-import shutil
 import statistics
 import subprocess
 import sys
@@ -47,8 +46,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import (CHILD_ENV, DISCARDED, cpu_jiffies, make_height_map, maketx_path, steal_share,  # noqa: E402
-                   until_quiet, warm_up)  # the single-map benchmark's helpers
+from bench import (CHILD_ENV, DISCARDED, cpu_jiffies, make_height_map, maketx_path, remove_output,  # noqa: E402
+                   steal_share, until_quiet, warm_up)  # the single-map benchmark's helpers
 
 SIZE = 1024
 HEIGHT_SCALE = 4
@@ -91,7 +90,7 @@ def timed(cmd: list[str], cwd: Path, fresh: Path, env: dict | None = None) -> tu
     ``cmd`` run in ``cwd`` with extra environment ``env`` (over ``bench.CHILD_ENV``), after
     removing ``fresh`` (its outputs) and syncing the file systems (so no run pays for writing
     back the one before)."""
-    shutil.rmtree(fresh, ignore_errors=True)
+    remove_output(fresh)
     os.sync()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     jiffies = cpu_jiffies()

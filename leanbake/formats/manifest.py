@@ -33,7 +33,22 @@ MIX_SUFFIX = ".mix.json"
 SUFFIXES = (SUFFIX, MIX_SUFFIX)
 
 
-@lru_cache(maxsize=1)
+@lru_cache(maxsize=None)
+def load_schema(name: str = "manifest.schema.json") -> dict:
+    """A JSON Schema shipped in the package (``leanbake/data/schemas/NAME``), parsed and cached.
+
+    Parameters
+    ----------
+    name : str
+        The schema's file name.
+
+    Returns
+    -------
+    dict
+    """
+    return json.loads(resources.files("leanbake.data.schemas").joinpath(name).read_text())
+
+
 def schema() -> dict:
     """The manifest JSON Schema shipped in the package.
 
@@ -42,19 +57,41 @@ def schema() -> dict:
     dict
         The parsed ``manifest.schema.json`` (Draft 2020-12), cached.
     """
-    return json.loads(resources.files("leanbake.data.schemas").joinpath("manifest.schema.json").read_text())
+    return load_schema("manifest.schema.json")
 
 
-@lru_cache(maxsize=1)
-def _validator():
-    """The Draft 2020-12 validator of :func:`schema`, made on first use.
+@lru_cache(maxsize=None)
+def _validator(name: str):
+    """The Draft 2020-12 validator of the shipped schema ``name``, made on first use.
 
     jsonschema is imported here, not with this module: a bake only writes
     manifests, and importing jsonschema takes about as long as importing numpy.
     """
     import jsonschema
 
-    return jsonschema.Draft202012Validator(schema())
+    return jsonschema.Draft202012Validator(load_schema(name))
+
+
+def schema_error(doc, name: str = "manifest.schema.json") -> str | None:
+    """``at LOCATION: MESSAGE`` for the first violation (by location) of the shipped schema
+    ``name`` in ``doc``, or None when ``doc`` is valid.
+
+    Parameters
+    ----------
+    doc : object
+        A parsed JSON document.
+    name : str
+        The schema's file name (``manifest.schema.json``, ``scene.schema.json``).
+
+    Returns
+    -------
+    str or None
+    """
+    errors = sorted(_validator(name).iter_errors(doc), key=lambda e: list(e.absolute_path))
+    if not errors:
+        return None
+    e = errors[0]
+    return f"at {'/'.join(str(p) for p in e.absolute_path) or '(top level)'}: {e.message}"
 
 
 def validate(doc: dict, where: str = "manifest") -> None:
@@ -71,12 +108,9 @@ def validate(doc: dict, where: str = "manifest") -> None:
     -------
     None
     """
-    validator = _validator()
-    errors = sorted(validator.iter_errors(doc), key=lambda e: list(e.absolute_path))
-    if errors:
-        e = errors[0]
-        loc = "/".join(str(p) for p in e.absolute_path) or "(top level)"
-        raise BadInput(f"{where}: invalid manifest at {loc}: {e.message}")
+    error = schema_error(doc)
+    if error:
+        raise BadInput(f"{where}: invalid manifest {error}")
 
 
 def tool_record() -> dict:

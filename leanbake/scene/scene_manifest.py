@@ -8,10 +8,7 @@ Schema: ``leanbake/data/schemas/scene.schema.json``.
 
 from __future__ import annotations
 
-import json
 import os
-from functools import lru_cache
-from importlib import resources
 from pathlib import Path, PurePosixPath as PurePath
 from typing import TYPE_CHECKING
 
@@ -27,7 +24,10 @@ SCENE_MANIFEST = "leanbake-scene.json"
 SCENE_FORMAT = "leanbake-scene"
 
 
-@lru_cache(maxsize=1)
+#: The scene manifest's JSON Schema, shipped in the package (leanbake/data/schemas/).
+SCENE_SCHEMA = "scene.schema.json"
+
+
 def scene_schema() -> dict:
     """The scene manifest's JSON Schema shipped in the package.
 
@@ -36,7 +36,7 @@ def scene_schema() -> dict:
     dict
         The parsed ``scene.schema.json``, cached.
     """
-    return json.loads(resources.files("leanbake.data.schemas").joinpath("scene.schema.json").read_text())
+    return manifest.load_schema(SCENE_SCHEMA)
 
 
 def read_scene_manifest(outdir) -> dict:
@@ -61,36 +61,10 @@ def read_scene_manifest(outdir) -> dict:
     """
     path = Path(outdir) / SCENE_MANIFEST
     doc = manifest.read_json(path, "scene manifest")
-    error = scene_manifest_error(doc)
+    error = manifest.schema_error(doc, SCENE_SCHEMA)
     if error:
         raise BadInput(f"{path}: not a valid leanbake scene manifest {error}")
     return doc
-
-
-def scene_manifest_error(doc) -> str | None:
-    """Where and how ``doc`` breaks the scene manifest's schema (``at LOCATION: MESSAGE``), or None.
-
-    jsonschema is imported here, not with this module: the module is also
-    imported by every build worker (through the plan's job records), which
-    never validate.
-
-    Parameters
-    ----------
-    doc : object
-        A parsed scene manifest.
-
-    Returns
-    -------
-    str or None
-    """
-    import jsonschema
-
-    try:
-        jsonschema.validate(doc, scene_schema())
-    except jsonschema.ValidationError as e:
-        loc = "/".join(str(p) for p in e.absolute_path) or "(top level)"
-        return f"at {loc}: {e.message}"
-    return None
 
 
 def load_scene_manifest(outdir) -> dict | None:
