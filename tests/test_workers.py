@@ -222,3 +222,26 @@ def test_an_interrupt_in_a_call_the_caller_runs_reaches_the_caller():
         with pytest.raises(KeyboardInterrupt):
             pool.wait([fut])
     assert isinstance(fut.exception(), KeyboardInterrupt)
+
+
+_THREADS_AT_EXIT = """
+import atexit, os, sys
+atexit.register(lambda: print(len(os.listdir('/proc/self/task')), file=sys.stderr))
+sys.argv = ['leanbake', '--version']
+from leanbake.__main__ import run
+run()
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
+@pytest.mark.parametrize("setting, threads", [(None, 1), ("2", 2)])
+def test_the_command_starts_numpy_without_blas_helper_threads_unless_told(setting, threads):
+    """The command's process has no OpenBLAS helper thread (they busy-wait, taking CPU from the
+    bake's threads), unless OPENBLAS_NUM_THREADS asks for them: with 2 it has one (2 in all)."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if setting is not None:
+        env["OPENBLAS_NUM_THREADS"] = setting
+    done = subprocess.run([sys.executable, "-c", _THREADS_AT_EXIT], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stderr.split()[-1]) == threads
