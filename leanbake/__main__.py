@@ -6,12 +6,8 @@ line every interrupt prints and exits 130 (nothing has been written yet).
 The commands then install handlers that unwind their work (see
 :func:`leanbake.cli.util.user_errors`).
 
-leanbake runs its own threads and makes no BLAS calls, so the command
-starts numpy's OpenBLAS with one thread (unless ``OPENBLAS_NUM_THREADS`` is
-set): OpenBLAS's helper threads busy-wait after start-up, about 0.1 CPU
-seconds a process taken from the bake's own threads (measured on 2 cores:
-a 2048² bake 0.25 CPU s and 0.1-0.17 s of wall time less).  Worker processes
-inherit the setting.
+Before numpy is imported, the command keeps numpy's OpenBLAS from starting
+helper threads (:func:`leanbake.workers.no_blas_threads`).
 """
 
 import os
@@ -33,7 +29,9 @@ def run() -> None:
     """
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupted_early)
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported
+    from leanbake.workers import no_blas_threads  # does not import numpy
+
+    no_blas_threads()
     from leanbake.cli import main
     main()
 

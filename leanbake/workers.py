@@ -49,6 +49,8 @@ STOP_SECONDS = 10.0
 PR_SET_PDEATHSIG = 1
 #: Environment variable holding a process's thread budget (inherited by the processes it starts).
 THREADS_ENV = "LEANBAKE_THREADS"
+#: Environment variable read by numpy's OpenBLAS when it loads: its number of threads.
+BLAS_THREADS_ENV = "OPENBLAS_NUM_THREADS"
 
 
 def usable_cores() -> int:
@@ -63,6 +65,22 @@ def usable_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return max(1, os.cpu_count() or 1)
+
+
+def no_blas_threads() -> None:
+    """Have numpy's OpenBLAS, once loaded, run without helper threads, unless :data:`BLAS_THREADS_ENV` is set.
+
+    leanbake runs threads of its own and makes no BLAS calls, while OpenBLAS's
+    helper threads busy-wait after they start: about 0.1 CPU s per process
+    taken from the bake's threads (on 2 cores, a 2048² bake used 0.25 CPU s
+    and 0.1-0.17 s of wall time less without them).  Effective only before
+    numpy is first imported; processes started later inherit it.
+
+    Returns
+    -------
+    None
+    """
+    os.environ.setdefault(BLAS_THREADS_ENV, "1")
 
 
 def thread_budget() -> int:
@@ -379,6 +397,7 @@ def _worker_main(conn, parent_pid: int, threads: int, preload: tuple[str, ...] =
     interpreter's teardown: it holds no state worth tearing down, and the
     parent waits for its exit.
     """
+    no_blas_threads()  # before set_thread_budget imports OpenImageIO, and with it numpy
     set_thread_budget(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)

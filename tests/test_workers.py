@@ -233,6 +233,23 @@ run()
 """
 
 
+def _threads_with_numpy() -> int:
+    """In a worker: its threads once numpy is loaded."""
+    import numpy  # noqa: F401 - loaded already by the worker's start-up
+
+    return len(os.listdir("/proc/self/task"))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
+@pytest.mark.parametrize("setting, threads", [(None, 1), ("2", 2)])
+def test_pool_workers_load_numpy_without_blas_helper_threads_unless_told(setting, threads, monkeypatch):
+    monkeypatch.delenv(workers.BLAS_THREADS_ENV, raising=False)
+    if setting is not None:
+        monkeypatch.setenv(workers.BLAS_THREADS_ENV, setting)
+    with workers.WorkerPool(1, threads=1) as pool:  # a budget of 1: OpenImageIO starts no pool thread
+        assert pool.run([("j", _threads_with_numpy, ())]) == {"j": threads}
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
 @pytest.mark.parametrize("setting, threads", [(None, 1), ("2", 2)])
 def test_the_command_starts_numpy_without_blas_helper_threads_unless_told(setting, threads):
