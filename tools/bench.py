@@ -197,10 +197,12 @@ def load() -> str:
 
 
 #: A run during which the hypervisor gave more than this share of the machine's CPU time to
-#: other guests (steal) had less than the machine's cores: it is run again, at most
-#: MAX_REPEATS times, and the discarded run is printed.  Every tool gets the same rule.
+#: other guests (steal) had less than the machine's cores: it is run again, after a pause of
+#: RETRY_PAUSE seconds (steal comes in bursts), at most MAX_REPEATS times, and the discarded
+#: run is printed.  Every tool gets the same rule.
 MAX_STEAL = 0.10
-MAX_REPEATS = 2
+MAX_REPEATS = 4
+RETRY_PAUSE = 5.0
 
 
 #: Printed after a discarded run.
@@ -210,8 +212,11 @@ DISCARDED = f"  (discarded: steal above {MAX_STEAL:.0%}, run again)"
 def until_quiet(run, show):
     """``run()`` -> a result whose last item is the steal share, shown by ``show(result,
     discarded)``; run again while the share exceeds :data:`MAX_STEAL`, at most
-    :data:`MAX_REPEATS` times.  Returns the last result (the one that counts)."""
+    :data:`MAX_REPEATS` times, each after :data:`RETRY_PAUSE` seconds.  Returns the last result
+    (the one that counts)."""
     for attempt in range(MAX_REPEATS + 1):
+        if attempt:
+            time.sleep(RETRY_PAUSE)
         result = run()
         discarded = result[-1] > MAX_STEAL and attempt < MAX_REPEATS
         show(result, discarded)
@@ -311,13 +316,21 @@ def bench_bake(workdir: Path, rounds: int, baseline: str | None = None) -> dict[
     return runs
 
 
+#: Sizes below this side are "small": a run takes a second or two, so a round runs them once
+#: before each larger size (several samples per round, spread over it).
+SMALL_SIDE = 4096
+
+
 def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int) -> None:
     """Seconds per megatexel of the full bake at each size, maketx alongside up to 8192^2.
 
-    The sizes are interleaved: each round runs every size once (and the 64^2 bake that
-    measures the fixed cost), so a drift of the shared machine's speed falls on all sizes
-    alike instead of on whichever size was being measured then.  16384^2 runs in the first
-    ``big_rounds`` rounds only."""
+    The sizes are interleaved: each round runs every size (and the 64^2 bake that measures
+    the fixed cost), so a drift of the shared machine's speed falls on all sizes alike
+    instead of on whichever size was being measured then.  The small sizes (below
+    :data:`SMALL_SIDE`) and the 64^2 bake run once before each larger size of the round:
+    a single run of them lasts a second or two, about as long as one of the host's bursts
+    of slowness, so their medians need more runs.  16384^2 runs in the first ``big_rounds``
+    rounds only."""
     plan = []
     for size in sizes:
         src = make_height_map(workdir / f"bench_height_{size}.png", size)
@@ -331,9 +344,11 @@ def bench_sizes(workdir: Path, rounds: int, sizes, big_rounds: int) -> None:
     print(f"sizes {', '.join(f'{s}^2' for s in sizes)} and 64^2 (the fixed cost), interleaved, {rounds} rounds "
           f"({big_rounds} at 16384^2); {load()}", flush=True)
     results: dict[int, dict[str, list]] = {size: {k: [] for k in commands} for size, commands, _ in plan}
+    small = [p for p in plan if p[0] < SMALL_SIDE]
+    large = [p for p in plan if p[0] >= SMALL_SIDE]
     for r in range(rounds):
-        for size, commands, n in plan:
-            if r < n:
+        for group in ([small + [p] for p in large if r < p[2]] or [small]):
+            for size, commands, n in group:
                 for name, cmd in commands.items():
                     results[size][name].append(measure(f"{size}^2 round {r + 1}/{n}", name, cmd))
     for size, commands, _ in plan:  # outputs are not needed afterwards
