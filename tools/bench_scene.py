@@ -30,8 +30,11 @@ prints figures and asserts nothing about speed.
   same load, and ``-j 2``'s scaling relative to make's.  The load average
   before and after is printed too: on a shared machine the wall-time figures
   are only as good as the machine was quiet, and ``make -j2``'s scaling shows
-  what the load left.  A run with more than 10 % steal is run again, at most
-  twice, as in ``tools/bench.py``.
+  what the load left.  A run with more than 10 % steal is run again, as in
+  ``tools/bench.py``.
+* Alternates with them two one-thread ``-j 1`` builds of the whole scene at
+  once (:data:`J1_TWICE`): against one alone, what two jobs side by side cost
+  on this machine with no scheduling, the ceiling for ``-j 2`` here.
 """
 
 from __future__ import annotations
@@ -55,6 +58,10 @@ HEIGHT_SCALE = 4
 THREADS_ENV = "LEANBAKE_THREADS"
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 J1, J1_ONE, J2 = "leanbake build -j 1", "leanbake build -j 1 (1 thread)", "leanbake build -j 2"
+#: Two one-thread builds of the whole scene at once, into two directories: two jobs' work side
+#: by side with no scheduling at all.  Against one such build alone it shows what running two
+#: at once costs on this machine (shared caches, memory, the host), whatever schedules them.
+J1_TWICE = "two -j 1 (1 thread) at once"
 
 
 def make_scene(workdir: Path, maps: int, size: int = SIZE) -> tuple[Path, list[Path]]:
@@ -124,6 +131,8 @@ def main(argv: list[str] | None = None) -> None:
         J2: (leanbake + ["-o", "out_j2", "-j", "2"], workdir / "out_j2", full),
         "make -j1 maketx": (["make", "-s", "-j1", "-f", makefile.name], workdir / "maketx", None),
         "make -j2 maketx": (["make", "-s", "-j2", "-f", makefile.name], workdir / "maketx", None),
+        J1_TWICE: (["sh", "-c", '"$@" -o out_twice/a & a=$!; "$@" -o out_twice/b & b=$!; wait $a && wait $b',
+                    "sh", *leanbake, "-j", "1"], workdir / "out_twice", {THREADS_ENV: "1"}),
     }
     before = load()
     times: dict[str, list[float]] = {k: [] for k in runs}
@@ -181,6 +190,12 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  -j 2 scaling relative to make's under the same load: one-thread single job "
           f"{statistics.median(pairs[J1_ONE]) / mk:.2f}, full-budget single job {statistics.median(pairs[J1]) / mk:.2f}")
     print(f"  build -j 2 / make -j2 maketx wall time: {med[J2] / med['make -j2 maketx']:.2f}")
+    side = statistics.median(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE]))
+    print(f"  two one-thread builds at once: {2 * side:.2f}x the throughput of one alone = {100 * side:.0f}% of "
+          f"ideal (rounds {100 * min(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE])):.0f}-"
+          f"{100 * max(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE])):.0f}%): what running two jobs at "
+          f"once leaves on this machine with no scheduler at all; -j 2 reaches "
+          f"{100 * statistics.median(pairs[J1_ONE]) / 2 / side:.0f}% of that")
     print("  (leanbake: two EXRs, two DDS files and a manifest per map; maketx: one 6-channel half EXR)")
 
 
