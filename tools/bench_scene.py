@@ -34,7 +34,7 @@ prints figures and asserts nothing about speed.
   ``tools/bench.py``.
 * Alternates with them two one-thread ``-j 1`` builds of the whole scene at
   once (:data:`J1_TWICE`): against one alone, what two jobs side by side cost
-  on this machine with no scheduling, the ceiling for ``-j 2`` here.
+  on this machine with no scheduling, a reference for what ``-j 2`` loses.
 """
 
 from __future__ import annotations
