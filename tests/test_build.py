@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import jsonschema
 import numpy as np
 
 from conftest import height_png, run_cli
 from leanbake.scene import build as build_mod
-from leanbake.scene.scene_manifest import scene_schema
 from leanbake.formats import manifest
 from leanbake.fileio import sha256_file
 from test_scene import SCENE, write_scene
+
+#: The shipped schema, read from the file itself (not through the package's loader).
+SCENE_SCHEMA = Path(build_mod.__file__).parents[1] / "data" / "schemas" / "scene.schema.json"
 
 
 def snapshot(out):
@@ -29,7 +32,7 @@ def test_build_incremental_parallel_and_manifest(tmp_path):
     progress = [json.loads(line) for line in p.stderr.splitlines()]  # --json: JSON lines on stderr
     assert any(r.get("item") == 9 and r.get("total") == 9 for r in progress)  # one overall progress count
     doc = json.loads((out / build_mod.SCENE_MANIFEST).read_text())
-    jsonschema.validate(doc, scene_schema())
+    jsonschema.validate(doc, json.loads(SCENE_SCHEMA.read_text()))
     assert {o["id"] for o in doc["outputs"]} == {b["id"] for b in res["built"]}
     for o in doc["outputs"]:
         assert sha256_file(out / o["manifest"]) == o["sha256"]

@@ -255,9 +255,9 @@ def test_pool_workers_load_numpy_without_blas_helper_threads_unless_told(setting
 def test_the_command_starts_numpy_without_blas_helper_threads_unless_told(setting, threads):
     """The command's process has no OpenBLAS helper thread (they busy-wait, taking CPU from the
     bake's threads), unless OPENBLAS_NUM_THREADS asks for them: with 2 it has one (2 in all)."""
-    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env = {k: v for k, v in os.environ.items() if k != workers.BLAS_THREADS_ENV}
     if setting is not None:
-        env["OPENBLAS_NUM_THREADS"] = setting
+        env[workers.BLAS_THREADS_ENV] = setting
     done = subprocess.run([sys.executable, "-c", _THREADS_AT_EXIT], env=env, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr

@@ -28,17 +28,6 @@ SCENE_FORMAT = "leanbake-scene"
 SCENE_SCHEMA = "scene.schema.json"
 
 
-def scene_schema() -> dict:
-    """The scene manifest's JSON Schema shipped in the package.
-
-    Returns
-    -------
-    dict
-        The parsed ``scene.schema.json``, cached.
-    """
-    return manifest.load_schema(SCENE_SCHEMA)
-
-
 def read_scene_manifest(outdir) -> dict:
     """The scene manifest in ``outdir``, schema-validated.
 
