@@ -8,6 +8,9 @@ The commands then install handlers that unwind their work (see
 
 Before numpy is imported, the command keeps numpy's OpenBLAS from starting
 helper threads (:func:`leanbake.workers.no_blas_threads`).
+
+When the command is done, the process exits without the interpreter's
+teardown of every module (:func:`exit_without_teardown`).
 """
 
 import os
@@ -17,6 +20,49 @@ import signal
 def _interrupted_early(signum, frame):
     os.write(2, b"leanbake: interrupted; earlier outputs are untouched\n")
     os._exit(130)
+
+
+def exit_without_teardown(done: SystemExit) -> None:
+    """End the process with ``done``'s status, skipping the interpreter's teardown.
+
+    A normal exit waits for other non-daemon threads, runs the ``atexit``
+    handlers, flushes stdout and stderr, and then frees every object of every
+    module (numpy's, OpenImageIO's, click's): the last step is about 45 ms of a
+    command's run and leaves nothing behind that the kernel does not reclaim
+    at once.  This does the first three, in that order, and ends the process.
+
+    The normal exit is taken instead (``done`` is raised again) when it would
+    do something more: a non-daemon thread other than this one is alive, the
+    status is a message rather than a number, or flushing stdout or stderr
+    fails (a closed pipe is then reported as Python always reports it).
+
+    Parameters
+    ----------
+    done : SystemExit
+        How the command ended: its ``code`` is None (0) or an exit status.
+
+    Returns
+    -------
+    None
+        Only when it raises ``done``; otherwise the process has ended.
+    """
+    import atexit
+    import sys
+    import threading
+
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)  # what the interpreter's exit calls
+    me = threading.current_thread()
+    waiting = any(t is not me and not t.daemon and t.is_alive() for t in threading.enumerate())
+    if run_handlers is None or waiting or not (done.code is None or isinstance(done.code, int)):
+        raise done
+    run_handlers()  # runs each once: the normal exit, if taken below, finds none left
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+    except (OSError, ValueError):
+        raise done from None
+    os._exit(done.code or 0)
 
 
 def run() -> None:
@@ -33,7 +79,10 @@ def run() -> None:
 
     no_blas_threads()
     from leanbake.cli import main
-    main()
+    try:
+        main()
+    except SystemExit as done:
+        exit_without_teardown(done)
 
 
 if __name__ == "__main__":

@@ -262,3 +262,47 @@ def test_the_command_starts_numpy_without_blas_helper_threads_unless_told(settin
                           timeout=120)
     assert done.returncode == 0, done.stderr
     assert int(done.stderr.split()[-1]) == threads
+
+
+_EXIT_PROBE = """
+import atexit, sys, threading, time
+class Teardown:
+    def __del__(self):  # runs in the interpreter's teardown of __main__
+        sys.stderr.write("module teardown\\n")
+probe = Teardown()
+atexit.register(lambda: sys.stderr.write("atexit ran\\n"))
+if sys.argv[1] == "--thread":  # a non-daemon thread still running when the command ends
+    del sys.argv[1]
+    threading.Thread(target=lambda: (time.sleep(0.5), sys.stderr.write("thread done\\n"))).start()
+sys.argv = ['leanbake', *sys.argv[1:]]
+from leanbake.__main__ import run
+run()
+"""
+
+
+@pytest.mark.parametrize("args, status, out", [
+    (["--version"], 0, "leanbake, version"),
+    (["bake", "/nonexistent/rock.png", "-o", "/nonexistent/out", "--quiet"], 1, ""),
+    (["bake", "--no-such-option"], 2, ""),
+])
+def test_the_command_exits_with_its_status_after_atexit_handlers_without_module_teardown(args, status, out):
+    """The command's process ends without freeing every module's objects (numpy's, OpenImageIO's,
+    click's), but keeps what a normal exit does first: its status, its atexit handlers, and
+    stdout (a pipe here, so buffered) flushed."""
+    done = subprocess.run([sys.executable, "-c", _EXIT_PROBE, *args], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == status, done.stderr
+    assert done.stdout.startswith(out)
+    assert "atexit ran" in done.stderr
+    assert "module teardown" not in done.stderr
+    if status:
+        assert [line for line in done.stderr.splitlines() if line.startswith("leanbake: error:")] != []
+
+
+def test_the_command_takes_the_normal_exit_while_a_non_daemon_thread_runs():
+    """A non-daemon thread still running is waited for, as a normal exit does, before atexit."""
+    done = subprocess.run([sys.executable, "-c", _EXIT_PROBE, "--thread", "--version"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.splitlines()[:2] == ["thread done", "atexit ran"]
+    assert done.stdout.startswith("leanbake, version")
