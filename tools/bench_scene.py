@@ -35,6 +35,11 @@ prints figures and asserts nothing about speed.
 * Alternates with them two one-thread ``-j 1`` builds of the whole scene at
   once (:data:`J1_TWICE`): against one alone, what two jobs side by side cost
   on this machine with no scheduling, a reference for what ``-j 2`` loses.
+* Alternates with them a plain Python loop (:data:`LOOP`) alone and two of it
+  at once (:data:`LOOP_TWICE`): no memory or file work at all, so what two at
+  once lose is the machine's own (the hypervisor running the two virtual cores
+  on one physical core's hyperthreads, say).  It bounds what any two processes
+  can reach here, ``-j 2`` and ``make -j2`` alike.
 """
 
 from __future__ import annotations
@@ -62,6 +67,12 @@ J1, J1_ONE, J2 = "leanbake build -j 1", "leanbake build -j 1 (1 thread)", "leanb
 #: by side with no scheduling at all.  Against one such build alone it shows what running two
 #: at once costs on this machine (shared caches, memory, the host), whatever schedules them.
 J1_TWICE = "two -j 1 (1 thread) at once"
+#: A plain Python loop of about 2 s, alone and two at once: pure CPU work, no memory traffic,
+#: no files.  Two at once taking longer than one alone is what the machine itself charges.
+LOOP, LOOP_TWICE = "a Python loop alone", "two Python loops at once"
+LOOP_CODE = "s = 0\nfor i in range(20_000_000):\n    s += i\n"
+#: ``sh -c`` running its arguments twice at once and failing if either fails.
+TWICE = '"$@" & a=$!; "$@" & b=$!; wait $a && wait $b'
 
 
 def make_scene(workdir: Path, maps: int, size: int = SIZE) -> tuple[Path, list[Path]]:
@@ -133,6 +144,8 @@ def main(argv: list[str] | None = None) -> None:
         "make -j2 maketx": (["make", "-s", "-j2", "-f", makefile.name], workdir / "maketx", None),
         J1_TWICE: (["sh", "-c", '"$@" -o out_twice/a & a=$!; "$@" -o out_twice/b & b=$!; wait $a && wait $b',
                     "sh", *leanbake, "-j", "1"], workdir / "out_twice", {THREADS_ENV: "1"}),
+        LOOP: ([sys.executable, "-c", LOOP_CODE], workdir / "no_output", None),
+        LOOP_TWICE: (["sh", "-c", TWICE, "sh", sys.executable, "-c", LOOP_CODE], workdir / "no_output", None),
     }
     before = load()
     times: dict[str, list[float]] = {k: [] for k in runs}
@@ -196,6 +209,13 @@ def main(argv: list[str] | None = None) -> None:
           f"{100 * max(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE])):.0f}%): what running two jobs at "
           f"once leaves on this machine with no scheduler at all; -j 2 reaches "
           f"{100 * statistics.median(pairs[J1_ONE]) / 2 / side:.0f}% of that")
+    loop = [a / b for a, b in zip(times[LOOP], times[LOOP_TWICE])]
+    print(f"  two Python loops at once: each {1 / statistics.median(loop):.2f}x as long as one alone (rounds "
+          f"{1 / max(loop):.2f}-{1 / min(loop):.2f}x), so this machine gives two processes of pure CPU work "
+          f"{100 * statistics.median(loop):.0f}% of ideal; -j 2 reaches "
+          f"{100 * statistics.median(p / 2 / c for p, c in zip(pairs[J1_ONE], loop)):.0f}% of that, make -j2 "
+          f"{100 * statistics.median(a / b / 2 / c for a, b, c in zip(times['make -j1 maketx'], times['make -j2 maketx'], loop)):.0f}% "
+          "(medians of the per-round ratios)")
     print("  (leanbake: two EXRs, two DDS files and a manifest per map; maketx: one 6-channel half EXR)")
 
 
