@@ -67,10 +67,10 @@ J1, J1_ONE, J2 = "leanbake build -j 1", "leanbake build -j 1 (1 thread)", "leanb
 #: by side with no scheduling at all.  Against one such build alone it shows what running two
 #: at once costs on this machine (shared caches, memory, the host), whatever schedules them.
 J1_TWICE = "two -j 1 (1 thread) at once"
-#: A plain Python loop of about 2 s, alone and two at once: pure CPU work, no memory traffic,
+#: A plain Python loop of about 4 s, alone and two at once: pure CPU work, no memory traffic,
 #: no files.  Two at once taking longer than one alone is what the machine itself charges.
 LOOP, LOOP_TWICE = "a Python loop alone", "two Python loops at once"
-LOOP_CODE = "s = 0\nfor i in range(20_000_000):\n    s += i\n"
+LOOP_CODE = "s = 0\nfor i in range(40_000_000):\n    s += i\n"
 #: ``sh -c`` running its arguments twice at once and failing if either fails.
 TWICE = '"$@" & a=$!; "$@" & b=$!; wait $a && wait $b'
 
