@@ -27,7 +27,7 @@ def exit_without_teardown(done: SystemExit) -> None:
 
     A normal exit waits for other non-daemon threads, runs the ``atexit``
     handlers, flushes stdout and stderr, and then frees every object of every
-    module (numpy's, OpenImageIO's, click's): the last step is about 45 ms of a
+    module (numpy's, OpenImageIO's, click's): the last step is 40–45 ms of a
     command's run and leaves nothing behind that the kernel does not reclaim
     at once.  This does the first three, in that order, and ends the process.
 
