@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import shlex
 import statistics
 import subprocess
 import sys
@@ -71,8 +72,14 @@ J1_TWICE = "two -j 1 (1 thread) at once"
 #: no files.  Two at once taking longer than one alone is what the machine itself charges.
 LOOP, LOOP_TWICE = "a Python loop alone", "two Python loops at once"
 LOOP_CODE = "s = 0\nfor i in range(40_000_000):\n    s += i\n"
-#: ``sh -c`` running its arguments twice at once and failing if either fails.
-TWICE = '"$@" & a=$!; "$@" & b=$!; wait $a && wait $b'
+
+
+def twice(cmd: list[str], first: tuple[str, ...] = (), second: tuple[str, ...] = ()) -> list[str]:
+    """``sh -c`` running ``cmd`` twice at once, with ``first`` and ``second`` appended to each, and
+    failing if either fails."""
+    script = (f'"$@" {shlex.join(first)} & a=$!; "$@" {shlex.join(second)} & b=$!; '
+              "wait $a && wait $b")
+    return ["sh", "-c", script, "sh", *cmd]
 
 
 def make_scene(workdir: Path, maps: int, size: int = SIZE) -> tuple[Path, list[Path]]:
@@ -142,10 +149,10 @@ def main(argv: list[str] | None = None) -> None:
         J2: (leanbake + ["-o", "out_j2", "-j", "2"], workdir / "out_j2", full),
         "make -j1 maketx": (["make", "-s", "-j1", "-f", makefile.name], workdir / "maketx", None),
         "make -j2 maketx": (["make", "-s", "-j2", "-f", makefile.name], workdir / "maketx", None),
-        J1_TWICE: (["sh", "-c", '"$@" -o out_twice/a & a=$!; "$@" -o out_twice/b & b=$!; wait $a && wait $b',
-                    "sh", *leanbake, "-j", "1"], workdir / "out_twice", {THREADS_ENV: "1"}),
+        J1_TWICE: (twice(leanbake + ["-j", "1"], ("-o", "out_twice/a"), ("-o", "out_twice/b")),
+                   workdir / "out_twice", {THREADS_ENV: "1"}),
         LOOP: ([sys.executable, "-c", LOOP_CODE], workdir / "no_output", None),
-        LOOP_TWICE: (["sh", "-c", TWICE, "sh", sys.executable, "-c", LOOP_CODE], workdir / "no_output", None),
+        LOOP_TWICE: (twice([sys.executable, "-c", LOOP_CODE]), workdir / "no_output", None),
     }
     before = load()
     times: dict[str, list[float]] = {k: [] for k in runs}
