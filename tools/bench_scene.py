@@ -157,7 +157,6 @@ def main(argv: list[str] | None = None) -> None:
     before = load()
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: dict[str, list[float]] = {k: [] for k in runs}
-    pairs: dict[str, list[float]] = {J1: [], J1_ONE: []}  # per round: -j 2 throughput / -j 1's
     warm_up()
     stolen: list[float] = []
     for r in range(rounds):
@@ -171,9 +170,16 @@ def main(argv: list[str] | None = None) -> None:
             times[name].append(wall)
             cpu[name].append(used)
             stolen.append(steal)
-        for k in pairs:
-            pairs[k].append(times[k][-1] / times[J2][-1])
     after = load()
+
+    def per_round(a: str, b: str) -> list[float]:
+        """Per round, run ``a``'s wall time / run ``b``'s: b's throughput against a's."""
+        return [x / y for x, y in zip(times[a], times[b])]
+
+    pairs = {k: per_round(k, J2) for k in (J1, J1_ONE)}  # -j 2 throughput / each single job's
+    make_pairs = per_round("make -j1 maketx", "make -j2 maketx")
+    side = per_round(J1_ONE, J1_TWICE)  # two builds at once: each one's throughput / one alone's
+    loop = per_round(LOOP, LOOP_TWICE)
     med = {k: statistics.median(v) for k, v in times.items()}
     rate = {k: args.maps / m for k, m in med.items()}
     print()
@@ -204,24 +210,22 @@ def main(argv: list[str] | None = None) -> None:
     cpu_j2 = statistics.median(cpu[J2]) / args.maps
     print(f"  CPU per map: -j 2 {cpu_j2:.3f} s vs one-thread -j 1 {cpu_j1:.3f} s "
           f"({100 * (cpu_j2 / cpu_j1 - 1):+.0f}%: the per-job cost -j 2 adds, load-independent)")
-    mk = statistics.median(a / b for a, b in zip(times["make -j1 maketx"], times["make -j2 maketx"]))
+    mk = statistics.median(make_pairs)
     print(f"  make -j2 maketx throughput: {mk:.2f}x make -j1 = {100 * mk / 2:.0f}% of ideal "
           "(what the machine's load left for a second job)")
     print(f"  -j 2 scaling relative to make's under the same load: one-thread single job "
           f"{statistics.median(pairs[J1_ONE]) / mk:.2f}, full-budget single job {statistics.median(pairs[J1]) / mk:.2f}")
     print(f"  build -j 2 / make -j2 maketx wall time: {med[J2] / med['make -j2 maketx']:.2f}")
-    side = statistics.median(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE]))
-    print(f"  two one-thread builds at once: {2 * side:.2f}x the throughput of one alone = {100 * side:.0f}% of "
-          f"ideal (rounds {100 * min(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE])):.0f}-"
-          f"{100 * max(a / b for a, b in zip(times[J1_ONE], times[J1_TWICE])):.0f}%): what running two jobs at "
+    both = statistics.median(side)
+    print(f"  two one-thread builds at once: {2 * both:.2f}x the throughput of one alone = {100 * both:.0f}% of "
+          f"ideal (rounds {100 * min(side):.0f}-{100 * max(side):.0f}%): what running two jobs at "
           f"once leaves on this machine with no scheduler at all; -j 2 reaches "
-          f"{100 * statistics.median(pairs[J1_ONE]) / 2 / side:.0f}% of that")
-    loop = [a / b for a, b in zip(times[LOOP], times[LOOP_TWICE])]
+          f"{100 * statistics.median(pairs[J1_ONE]) / 2 / both:.0f}% of that")
     print(f"  two Python loops at once: each {1 / statistics.median(loop):.2f}x as long as one alone (rounds "
           f"{1 / max(loop):.2f}-{1 / min(loop):.2f}x), so this machine gives two processes of pure CPU work "
           f"{100 * statistics.median(loop):.0f}% of ideal; -j 2 reaches "
           f"{100 * statistics.median(p / 2 / c for p, c in zip(pairs[J1_ONE], loop)):.0f}% of that, make -j2 "
-          f"{100 * statistics.median(a / b / 2 / c for a, b, c in zip(times['make -j1 maketx'], times['make -j2 maketx'], loop)):.0f}% "
+          f"{100 * statistics.median(m / 2 / c for m, c in zip(make_pairs, loop)):.0f}% "
           "(medians of the per-round ratios)")
     print("  (leanbake: two EXRs, two DDS files and a manifest per map; maketx: one 6-channel half EXR)")
 
