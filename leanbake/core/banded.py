@@ -72,6 +72,10 @@ EPS = {np.dtype(np.float32): 2.0 ** -24, np.dtype(np.float64): 2.0 ** -53}
 #: numpy calls of PARALLEL_CHUNK_TEXELS on two threads, alternating, in-process: 2^19 is 2-4%
 #: faster than 2^18 at 2048² and 4096² (fewer bands, each handed over once), while 2^20 makes
 #: the first and last bands (which the threads cannot overlap) long enough to cost at 2048².
+#: On one thread (what each worker of ``build -j 2`` gets on 2 cores), one-thread builds of 16
+#: maps of 1024², alone and two at once, alternating: 2^17 and 2^16 took 13 % and 18 % longer
+#: than 2^19, and two builds at once lost no less to each other with them (the smaller working
+#: set does not make the two bakes share the caches or memory any better).
 BAND_TEXELS = 1 << 19
 TILE_ROWS = 64
 #: Bands the sinks may have queued or in hand while the next one is made (:func:`run`).
