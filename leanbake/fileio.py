@@ -550,19 +550,22 @@ class OutputSet:
             fcntl.flock(fd, fcntl.LOCK_SH)
         return tmp
 
-    def target_of(self, tmp) -> Path | None:
-        """The target a staged temporary path stands for (None: not staged here).
+    def name_targets(self, message: str) -> str:
+        """``message`` with every temporary path staged here replaced by its target: an error names
+        the output, not the file it is staged in.
 
         Parameters
         ----------
-        tmp : str or Path
-            A path :meth:`stage` returned.
+        message : str
+            Typically an error's text.
 
         Returns
         -------
-        Path or None
+        str
         """
-        return next((t for p, t in self._staged if p == str(tmp)), None)
+        for tmp, target in self._staged:
+            message = message.replace(tmp, str(target))
+        return message
 
     def path_of(self, target) -> Path:
         """Where ``target``'s bytes are now: its staged file, else ``target`` itself.

@@ -8,6 +8,7 @@ by a ``sitecustomize`` hook on PYTHONPATH, which every spawned worker imports to
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -220,6 +221,45 @@ def test_disk_full_during_exr_bake_fails_in_one_line(tmp_path, small_disk):
     assert ".tmp" not in line  # names the output, not its temporary file
     assert temps(out) == []
     assert snapshot(out) == before
+
+
+def fill(disk: Path) -> None:
+    """Write zeros to ``disk`` until it is full."""
+    fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        while True:
+            os.write(fd, bytes(1 << 16))
+    except OSError as e:
+        assert e.errno == errno.ENOSPC, e
+    finally:
+        os.close(fd)
+
+
+def test_disk_already_full_names_the_cause_and_the_output(tmp_path, small_disk):
+    """A bake onto a disk full before its first texture is opened: the EXR writer fails at its
+    header, and the one line says so (not that a level is incomplete) and names the output, not
+    its temporary file; nothing is left behind."""
+    src = height_png(tmp_path / "src.png", np.random.default_rng(7).random((64, 64)))
+    out = small_disk / "out"
+    out.mkdir()
+    fill(small_disk)
+    p = run("bake", src, "-o", out, "--name", "tex", "--format", "exr", "-q")
+    line = assert_one_line(p, 1, "no space left on device", "tex.lean1.exr", "cannot write exr")
+    assert ".tmp" not in line and "incomplete" not in line
+    assert temps(out) == []
+
+
+def test_raw_exr_writer_on_a_full_disk_raises_the_write_error(small_disk):
+    """The uncompressed EXR stream writer, opened where its header cannot be written, raises the
+    write's own error and closes its file."""
+    from leanbake.errors import OutputError
+    from leanbake.formats.exr_raw import RawExrStream
+
+    fill(small_disk)
+    path = small_disk / "t.exr"
+    with pytest.raises(OutputError, match="cannot write EXR: No space left on device"):
+        RawExrStream(path, [(64, 64), (32, 32)], ("R", "G", "B", "A"), "half", "mipmap", {})
+    assert not [f for f in os.listdir("/proc/self/fd") if os.path.realpath(f"/proc/self/fd/{f}") == str(path)]
 
 
 def test_disk_full_during_parallel_build_ends_and_closes_pipes(tmp_path, small_disk):

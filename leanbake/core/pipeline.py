@@ -255,8 +255,8 @@ def write_textures(out: OutputSet, outdir: Path, name: str, role_levels: dict[st
         try:
             registry.CONTAINERS[pf.container].write(tmp, coded.stored, pf, layout[role], wrap,
                                                     **registry.write_options(pf.container, options))
-        except LeanbakeError as e:  # name the output, not its temporary file
-            raise OutputError(str(e).replace(tmp, str(out.target_of(tmp)))) from None
+        except LeanbakeError as e:
+            raise OutputError(out.name_targets(str(e))) from None
         h, w = levels[0].shape[:2]
         record = {
             "role": role, "path": f"{name}.{role}.{pf.container}", "sha256": sha256_file(tmp),
@@ -553,12 +553,8 @@ def _banded_textures(out, outdir, name, src, options, progress, tau, precision_m
             smap.abort()
         if isinstance(e, BadInput):
             raise
-        message = str(e)
-        for f in files:  # name the outputs, not their temporary files
-            message = message.replace(str(f[2]), str(out.target_of(f[2])))
-        if smap is not None:
-            message = message.replace(smap.path, str(out.target_of(smap.path)))
-        raise OutputError(message) from None
+        # every file staged so far, a writer that failed while opening its file included
+        raise OutputError(out.name_targets(str(e))) from None
     except BaseException:
         for f in files:
             f[3].abort()

@@ -157,7 +157,7 @@ class RawExrStream:
             pwrite_all(self._fd, head, 0)
             os.ftruncate(self._fd, self.size)
         except OSError as e:
-            self.close()
+            self.abort()   # not close(): nothing is written yet, and its completeness check would hide e
             raise OutputError(f"{self.path}: cannot write EXR: {e.strerror or e}") from None
 
     def _tile_row(self, level: int, ty: int) -> np.ndarray:
