@@ -439,16 +439,22 @@ def test_sigterm_between_creating_and_recording_a_temp_file(tmp_path, rng):
 
 
 def test_lazy_command_modules_define_exactly_the_commands_named_for_them():
-    """LAZY_COMMANDS names each command of the modules imported on demand, and only those; a bake
-    in a fresh interpreter imports none of them."""
+    """LAZY_COMMANDS names each click command of the modules imported on demand, and only those
+    (a command added to a module but not to the table would be unreachable); the group finds each
+    under its name; a bake in a fresh interpreter imports none of them."""
     import importlib
     import subprocess
     import sys
 
+    import click
+
     from leanbake import cli
     for mod in set(cli.LAZY_COMMANDS.values()):
         module = importlib.import_module(f"leanbake.cli.{mod}")
-        assert {c.name for c in module.COMMANDS} == {k for k, v in cli.LAZY_COMMANDS.items() if v == mod}
+        defined = {c.name for c in vars(module).values() if isinstance(c, click.Command)}
+        assert defined == {k for k, v in cli.LAZY_COMMANDS.items() if v == mod}, mod
+    for name in cli.LAZY_COMMANDS:
+        assert cli.main.get_command(None, name).name == name
     code = ("import sys; from leanbake.cli import main; main.get_command(None, 'bake'); "
             "print(sorted(m for m in sys.modules if m.startswith('leanbake.cli.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

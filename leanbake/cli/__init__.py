@@ -5,9 +5,9 @@ traceback); 2 usage error (one line: click's errors are reformatted by :class:`O
 69 the Dask cluster is unavailable (``build --scheduler``); 75 the output directory is locked and the command must not wait (build
 ``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
 
-Commands live here (bake, info) and in the modules of :data:`LAZY_COMMANDS`, each of
-which lists its commands in ``COMMANDS``; a module is imported only when one of its commands
-runs (or help lists them), so ``bake`` does not pay for the others' imports.
+Commands live here (bake, info) and in the modules named by :data:`LAZY_COMMANDS`, the one
+list of them; a module is imported only when one of its commands runs (or help lists them),
+so ``bake`` does not pay for the others' imports.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
 
 
-#: Command name -> the module (``leanbake.cli.<module>``) whose ``COMMANDS`` define it.
+#: Command name -> the module (``leanbake.cli.<module>``) defining it, as a click command of
+#: that name (the function named so, dashes as underscores).
 LAZY_COMMANDS = {"mix": "layers", "combine": "layers", "plan": "scene", "build": "scene", "check": "scene",
                  "report": "report", "preview": "report", "shader": "shaders"}
 
@@ -47,8 +48,7 @@ class OneLineErrors(click.Group):
             import importlib
 
             module = importlib.import_module(f"leanbake.cli.{LAZY_COMMANDS[name]}")
-            for command in module.COMMANDS:
-                self.add_command(command)
+            self.add_command(getattr(module, name.replace("-", "_")), name)
         return super().get_command(ctx, name)
 
     def main(self, *args, **kwargs):

@@ -232,6 +232,3 @@ def combine(inputs, weights, outdir, name, build_record, no_lock, quiet, as_json
     if as_json:
         emit_json({"ok": True, "name": doc["name"], "textures": [t["path"] for t in doc["textures"]],
                    "weights": w, "precision": doc["precision"]})
-
-
-COMMANDS: list = [mix, combine]

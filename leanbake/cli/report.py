@@ -206,6 +206,3 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")
     if as_json:
         emit_json({"ok": True, **result})
-
-
-COMMANDS: list = [report, preview]

@@ -139,6 +139,3 @@ def check(target, scene, shaders, as_json):
         click.echo(report.summary())
     if not report.ok:
         sys.exit(CHECK_PROBLEMS)
-
-
-COMMANDS: list = [plan, build, check]

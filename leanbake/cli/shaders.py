@@ -55,6 +55,3 @@ def shader(manifest_path, lang, container, output, as_json):
                 written.append(str(material))
     if as_json and output is not None:
         emit_json({"ok": True, "lang": lang, "container": container, "files": written})
-
-
-COMMANDS: list = [shader]
