@@ -35,6 +35,10 @@ from leanbake.errors import BadInput, LeanbakeError, OutputError
 #: The advisory lock file of an output directory (never a temporary file, never an output).
 LOCK_NAME = ".leanbake.lock"
 
+#: Where Linux names a process's open descriptors: a path through ``_FD_DIR/N`` goes through
+#: directory descriptor N, wherever that directory's own path now leads.
+_FD_DIR = "/proc/self/fd"
+
 #: Names :meth:`OutputSet.stage` gives the temporary file of a target ``T``:
 #: ``.T.XXXXXXXX.tmp.EXT``, with ``XXXXXXXX`` the 8 characters of
 #: ``tempfile.mkstemp`` and ``.EXT`` the target's own suffix (``T``'s last
@@ -103,6 +107,8 @@ def require_regular_file(path, what: str = "") -> Path:
         raise BadInput(f"{path}: no such {label or 'file'}".rstrip()) from None
     except OSError as e:
         raise BadInput(f"{path}: cannot read: {e.strerror or e}") from None
+    except ValueError:  # a NUL byte: no file can have the name
+        raise BadInput(f"{str(path)!r}: not a file name (it holds a NUL byte)") from None
     kind = _file_type(mode)
     if kind is not None:
         raise BadInput(f"{path}: is {kind}, not a regular file; leanbake reads only regular files")
@@ -300,13 +306,110 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
-def ensure_dir(path) -> Path:
+class NotRealDirectory(Exception):
+    """A component of a path walked by :func:`open_dir_within` is a symlink or not a directory.
+
+    Parameters
+    ----------
+    part : str
+        That component.
+    """
+
+    def __init__(self, part: str) -> None:
+        super().__init__(part)
+        self.part = part
+
+
+def open_dir_within(root, parts, *, create: bool = False) -> int | None:
+    """A descriptor of the directory ``root/parts...``, reached from ``root`` through real directories.
+
+    Each component is opened relative to the one before with ``O_NOFOLLOW``, so no
+    symlink, whether there before or swapped in meanwhile, can lead the walk out of
+    ``root``; what is then done through the descriptor stays in that directory.
+    ``root`` itself may be a symlink (the user named it).
+
+    Parameters
+    ----------
+    root : path-like
+        The directory to start from.
+    parts : sequence of str
+        Components below ``root`` (no ``..``: callers check paths first).
+    create : bool
+        Make missing components (mode 0o777 less the umask).
+
+    Returns
+    -------
+    int or None
+        An ``O_DIRECTORY`` descriptor (the caller closes it); None when a component is
+        missing and ``create`` is false.
+
+    Raises
+    ------
+    NotRealDirectory
+        A component is a symlink or not a directory.
+    OSError
+        ``root`` cannot be opened, or a component cannot be made.
+    """
+    flags = os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC
+    dfd = os.open(root, flags)
+    try:
+        for part in parts:
+            if create:
+                with contextlib.suppress(FileExistsError):
+                    os.mkdir(part, dir_fd=dfd)
+            try:
+                nfd = os.open(part, flags | os.O_NOFOLLOW, dir_fd=dfd)
+            except FileNotFoundError:
+                if create:
+                    raise
+                os.close(dfd)
+                return None
+            except OSError as e:
+                if e.errno in (errno.ELOOP, errno.ENOTDIR):
+                    raise NotRealDirectory(part) from None
+                raise
+            os.close(dfd)
+            dfd = nfd
+    except BaseException:
+        os.close(dfd)
+        raise
+    return dfd
+
+
+def _parts_below(root: Path, path: Path) -> tuple[str, ...]:
+    """``path``'s components below ``root`` (lexically); OutputError when it is not below it."""
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        raise OutputError(f"{path}: outside the output directory {root}; not written") from None
+    if ".." in rel.parts:
+        raise OutputError(f"{path}: has a '..' component below {root}; not written")
+    return rel.parts
+
+
+def _open_output_dir(root: Path, path: Path) -> int:
+    """:func:`open_dir_within` ``root`` of ``path``, creating both (``root`` as named, symlinks
+    followed: the caller chose it), with one-line OutputErrors."""
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        return open_dir_within(root, _parts_below(root, path), create=True)
+    except NotRealDirectory as e:
+        raise OutputError(f"{path}: {e.part} is a symlink or not a directory; outputs are written "
+                          f"only through real directories of {root}") from None
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create output directory: {e.strerror or e}") from None
+
+
+def ensure_dir(path, root=None) -> Path:
     """Create ``path`` (and parents) or fail with one clear line.
 
     Parameters
     ----------
     path : str or Path
         The directory.
+    root : str or Path, optional
+        A directory ``path`` must lie in, reached from it through real directories
+        only (:func:`open_dir_within`): a scene build's OUTDIR.
 
     Returns
     -------
@@ -314,6 +417,16 @@ def ensure_dir(path) -> Path:
         ``path``, existing and writable; OutputError otherwise.
     """
     path = Path(path)
+    if root is not None:
+        fd = _open_output_dir(Path(root), path)
+        where = f"{_FD_DIR}/{fd}"
+        try:
+            writable = os.access(where, os.W_OK | os.X_OK)
+        finally:
+            os.close(fd)
+        if not writable:
+            raise OutputError(f"{path}: output directory is not writable")
+        return path
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -517,12 +630,32 @@ class OutputSet:
     ``flock`` until it is committed or removed, which marks it as live for
     :func:`stale_temps`.
 
-    Takes no parameters.
+    With ``root``, every target must lie in ``root`` and its directory is reached
+    from ``root`` through real directories only (:func:`open_dir_within`): the
+    temporary file is created, written and renamed through that directory's
+    descriptor (its ``/proc/self/fd/N`` name), so a directory swapped for a
+    symlink at any moment cannot send a write outside ``root``.
+
+    Parameters
+    ----------
+    root : str or Path, optional
+        The directory every output must stay in (a scene build's OUTDIR).
     """
 
-    def __init__(self) -> None:
-        self._staged: list[tuple[str, Path]] = []
+    def __init__(self, root=None) -> None:
+        self.root = None if root is None else Path(root)
+        self._staged: list[tuple[str, Path, str]] = []   # (temporary path, target, where it is renamed to)
         self._holds: list[int] = []
+        self._dirs: dict[Path, int] = {}                  # with root: a target directory -> its descriptor
+
+    def _directory(self, parent: Path) -> str:
+        """The path to create ``parent``'s files through: ``parent``, or with ``root`` its descriptor's name."""
+        if self.root is None:
+            ensure_dir(parent)
+            return str(parent)
+        if parent not in self._dirs:
+            self._dirs[parent] = _open_output_dir(self.root, parent)
+        return f"{_FD_DIR}/{self._dirs[parent]}"
 
     def stage(self, target) -> str:
         """A new temporary file beside ``target``, renamed onto it by :meth:`commit`.
@@ -538,14 +671,13 @@ class OutputSet:
             The temporary path (``.NAME.XXXX.tmpSUFFIX``), to write to.
         """
         target = Path(target)
-        ensure_dir(target.parent)
+        where = self._directory(target.parent)
         with signals_held():  # an interrupt cannot fall between creating the file and recording it
             try:
-                fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix,
-                                           dir=target.parent)
+                fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=where)
             except OSError as e:
                 raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
-            self._staged.append((tmp, target))
+            self._staged.append((tmp, target, os.path.join(where, target.name)))
             self._holds.append(fd)
             fcntl.flock(fd, fcntl.LOCK_SH)
         return tmp
@@ -563,7 +695,7 @@ class OutputSet:
         -------
         str
         """
-        for tmp, target in self._staged:
+        for tmp, target, _ in self._staged:
             message = message.replace(tmp, str(target))
         return message
 
@@ -580,12 +712,13 @@ class OutputSet:
         Path
         """
         target = Path(target)
-        return next((Path(p) for p, t in self._staged if t == target), target)
+        return next((Path(p) for p, t, _ in self._staged if t == target), target)
 
     def _release(self) -> None:
-        for fd in self._holds:
+        for fd in self._holds + list(self._dirs.values()):
             os.close(fd)
         self._holds.clear()
+        self._dirs.clear()
 
     def write_text(self, target, text: str) -> None:
         """Stage ``text`` (UTF-8) as ``target``; a failed write names ``target`` and the cause.
@@ -621,10 +754,10 @@ class OutputSet:
             OutputError if a rename fails.
         """
         with signals_held():
-            for tmp, target in self._staged:
+            for tmp, target, dest in self._staged:
                 try:
                     os.chmod(tmp, 0o644)
-                    replace_file(tmp, target)
+                    replace_file(tmp, dest)
                 except OSError as e:
                     raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
             self._staged.clear()
@@ -638,7 +771,7 @@ class OutputSet:
         None
         """
         with signals_held():
-            for tmp, _ in self._staged:
+            for tmp, _, _ in self._staged:
                 try:
                     os.unlink(tmp)
                 except FileNotFoundError:

@@ -26,13 +26,12 @@ from such a file goes through this module.
 
 from __future__ import annotations
 
-import errno
 import os
 import stat
 from pathlib import Path, PurePosixPath
 
 from leanbake.errors import BadInput
-from leanbake.fileio import _file_type
+from leanbake.fileio import NotRealDirectory, _file_type, open_dir_within
 
 #: Pseudo file systems whose "regular files" are not data (e.g. /proc/self/pagemap).
 PSEUDO_ROOTS = ("/proc", "/sys")
@@ -214,19 +213,13 @@ def remove_output(root, rel) -> bool:
         directory, symlink or any other non-regular file.
     """
     parts = check_relative(rel).parts
-    dfd = os.open(root, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
-        for part in parts[:-1]:
-            try:
-                nfd = os.open(part, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC, dir_fd=dfd)
-            except FileNotFoundError:
-                return False
-            except OSError as e:
-                if e.errno in (errno.ELOOP, errno.ENOTDIR):
-                    raise PathRefused(rel, f"{part} is a symlink or not a directory") from None
-                raise
-            os.close(dfd)
-            dfd = nfd
+        dfd = open_dir_within(root, parts[:-1])
+    except NotRealDirectory as e:
+        raise PathRefused(rel, f"{e.part} is a symlink or not a directory") from None
+    if dfd is None:
+        return False
+    try:
         try:
             st = os.stat(parts[-1], dir_fd=dfd, follow_symlinks=False)
         except FileNotFoundError:

@@ -279,3 +279,150 @@ def test_shader_paths_are_confined_too(built, tmp_path):
     res = json.loads(run("build", s, "-o", out, "--prune", "--json").stdout)
     assert victim.read_text() == "keep me\n"
     assert "../../victim.leanbake.glsl" in {r["path"] for r in res["refused"]}
+
+
+def tree(d):
+    """Every file under ``d`` with its bytes (symlinks not followed)."""
+    return {p.relative_to(d).as_posix(): (p.read_bytes() if p.is_file() and not p.is_symlink() else None)
+            for p in sorted(d.rglob("*"))}
+
+
+@pytest.mark.parametrize("linked", ["dds", "dds/terrain"])
+def test_build_never_writes_through_a_symlinked_target_directory(tmp_path, linked):
+    """A symlink planted in OUTDIR where a target directory goes (a whole target, or a
+    subdirectory a job writes into) is refused in one line, by the job that would write there,
+    in a worker process as in this one; the directory it points to is left as it was."""
+    s = write_scene(tmp_path)
+    out = tmp_path / "out"
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "rock.lean1.dds").write_text("keep me\n")
+    (victim / "ground.lean1.dds").write_text("keep me too\n")
+    before = tree(victim)
+    (out / linked).parent.mkdir(parents=True, exist_ok=True)
+    (out / linked).symlink_to(victim, target_is_directory=True)
+    for jobs in ("1", "2"):
+        p = run("build", s, "-o", out, "-j", jobs, "-q")
+        assert p.returncode == 1, p.stderr
+        assert p.stderr.count("\n") == 1, p.stderr
+        assert f"{linked.split('/')[-1]} is a symlink or not a directory" in p.stderr
+        assert tree(victim) == before
+        assert not [f for f in tree(out) if "tmp" in f]
+
+
+def test_staged_outputs_stay_in_a_directory_swapped_for_a_symlink(tmp_path):
+    """With a root, a file is created, written and renamed through its directory's descriptor:
+    swapping the directory for a symlink out of the root after staging changes nothing."""
+    from leanbake.fileio import OutputSet
+
+    out, victim = tmp_path / "out", tmp_path / "victim"
+    victim.mkdir()
+    with OutputSet(out) as staged:
+        tmp = staged.stage(out / "a" / "f.dds")
+        os.rename(out / "a", out / "a_moved")
+        (out / "a").symlink_to(victim, target_is_directory=True)
+        with open(tmp, "wb") as f:
+            f.write(b"bytes")
+        assert staged.path_of(out / "a" / "f.dds") == __import__("pathlib").Path(tmp)
+    assert list(victim.iterdir()) == []
+    assert (out / "a_moved" / "f.dds").read_bytes() == b"bytes"
+    assert os.listdir(out / "a_moved") == ["f.dds"]
+
+
+def test_staging_with_a_root_refuses_symlinked_and_outside_directories(tmp_path):
+    from leanbake.errors import OutputError
+    from leanbake.fileio import OutputSet, ensure_dir
+
+    out, victim = tmp_path / "out", tmp_path / "victim"
+    (out / "real").mkdir(parents=True)
+    victim.mkdir()
+    (out / "link").symlink_to(victim, target_is_directory=True)
+    with pytest.raises(OutputError, match="link is a symlink or not a directory"):
+        with OutputSet(out) as staged:
+            staged.stage(out / "link" / "sub" / "f.dds")
+    with pytest.raises(OutputError, match="outside the output directory"):
+        with OutputSet(out) as staged:
+            staged.stage(tmp_path / "f.dds")
+    with pytest.raises(OutputError, match="link is a symlink"):
+        ensure_dir(out / "link" / "deeper", out)
+    assert list(victim.iterdir()) == [] and list((out / "real").iterdir()) == []
+    assert ensure_dir(out / "real" / "x" / "y", out).is_dir()
+
+
+def test_prune_never_removes_a_lock_file_or_the_scene_manifest(built):
+    """Listed by a hostile scene manifest or a stale manifest, neither is an output."""
+    s, out = built
+    sm = out / build_mod.SCENE_MANIFEST
+    doc = json.loads(sm.read_text())
+    (out / "dds" / ".leanbake.lock").write_text("")
+    doc["outputs"][0]["files"] += [".leanbake.lock", build_mod.SCENE_MANIFEST, "dds/.leanbake.lock"]
+    sm.write_text(json.dumps(doc, indent=2))
+    stale = json.loads((out / "dds" / "rock.lean.json").read_text())
+    stale["textures"][0]["path"] = ".leanbake.lock"
+    stale["textures"][1]["path"] = "../leanbake-scene.json"
+    (out / "dds" / "stale.lean.json").write_text(json.dumps(stale, indent=2))
+    res = json.loads(run("build", s, "-o", out, "--prune", "--json").stdout)
+    assert (out / ".leanbake.lock").is_file() and (out / "dds" / ".leanbake.lock").is_file() and sm.is_file()
+    assert res["pruned"] == ["dds/stale.lean.json"]
+    refused = {(r["path"], r["reason"]) for r in res["refused"]}
+    for path in (".leanbake.lock", build_mod.SCENE_MANIFEST, "dds/.leanbake.lock"):
+        assert (path, "is a lock file or the scene manifest, never an output") in refused, refused
+    assert "../leanbake-scene.json" in {r["path"] for r in res["refused"]}  # by the '..' rule, first
+
+
+@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999", "1" * 5000])
+def test_json_numbers_no_float64_or_int_holds_are_one_line(built, number):
+    """A manifest or scene manifest holding such a number is refused like any broken file:
+    one line from info, a problem line and the summary from check, a rebuild from build."""
+    s, out = built
+    m = out / "dds" / "rock.lean.json"
+    m.write_text(m.read_text().replace('"format_version": 1', f'"format_version": {number}', 1))
+    p = run("info", m)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1 and "refused" in p.stderr, p.stderr
+    p = run("check", out)
+    assert p.returncode == 1 and "dds/rock.lean.json" in p.stdout and "problems" in p.stdout.splitlines()[-1]
+    sm = out / build_mod.SCENE_MANIFEST
+    sm.write_text(sm.read_text().replace('"format_version": 1', f'"format_version": {number}', 1))
+    p = run("build", s, "-o", out, "--json")
+    assert p.returncode == 0, p.stderr
+    assert "dds/rock" in {b["id"] for b in json.loads(p.stdout)["built"]}
+    assert run("check", out, "--scene", s).returncode == 0
+
+
+@pytest.mark.parametrize("value", ['"abc"', "-1", "null"])
+def test_analysis_cache_entries_are_checked_like_the_rest(built, value):
+    """The scene manifest's cached measurements are untrusted too: a bad entry invalidates the
+    cache (measured again), never a traceback."""
+    s, out = built
+    sm = out / build_mod.SCENE_MANIFEST
+    doc = json.loads(sm.read_text())
+    assert doc["analysis"], "the test scene caches measurements"
+    text = sm.read_text()
+    key = next(iter(doc["analysis"]))
+    doc["analysis"][key]["max_sigma_rel"] = json.loads(value)
+    sm.write_text(json.dumps(doc, indent=2))
+    for args in (("plan", s, "-o", out), ("build", s, "-o", out, "-q")):
+        p = run(*args)
+        assert p.returncode == 0, p.stderr
+    assert json.loads(sm.read_text())["analysis"] == json.loads(text)["analysis"]
+
+
+def test_a_nul_byte_in_a_scene_path_is_one_line(tmp_path):
+    s = write_scene(tmp_path)
+    s.write_text(s.read_text().replace('targets = ["dds"]', 'targets = ["x\\u0000.toml"]'))
+    assert 'x\\u0000.toml' in s.read_text()
+    for cmd in ("plan", "build"):
+        p = run(cmd, s, *(("-o", tmp_path / "out") if cmd == "build" else ()))
+        assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+        assert "NUL" in p.stderr
+
+
+def test_a_linked_layer_manifest_in_proc_is_not_read_for_shaders(built):
+    _s, out = built
+    mix = out / "dds" / "water.mix.json"
+    doc = json.loads(mix.read_text())
+    doc["layers"][0]["manifest"]["path"] = "/proc/self/environ"
+    mix.write_text(json.dumps(doc, indent=2))
+    p = run("shader", mix, "--lang", "glsl")
+    assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+    assert "is a pseudo-file" in p.stderr and "not read" in p.stderr

@@ -335,7 +335,7 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
          shininess: float | None = None, allow_unsafe: bool = False,
          loaded: Source | None = None, precision_mode: str = "global",
          tau: float = precision.DEFAULT_TAU, precision_map=None,
-         precision_map_levels: bool = False) -> dict:
+         precision_map_levels: bool = False, root=None) -> dict:
     """Bake one height or normal map into ``outdir``; returns the manifest written.
 
     Nothing in ``outdir`` changes unless every output was written completely,
@@ -382,13 +382,17 @@ def bake(source, outdir, options: BakeOptions = BakeOptions(), *, name: str | No
         An ``.exr`` for s_max per texel.
     precision_map_levels : bool
         Write every level of the precision map.
+    root : str or Path, optional
+        A directory ``outdir`` lies in, reached from it through real directories only: every
+        file is written and renamed through them (a scene build's OUTDIR; see
+        :class:`leanbake.fileio.OutputSet`).
 
     Returns
     -------
     dict
         The manifest as written (``NAME.lean.json`` in ``outdir``).
     """
-    with OutputSet() as out:
+    with OutputSet(root) as out:
         return stage_bake(out, source, outdir, options, name=name, progress=progress, build=build,
                           shininess=shininess, allow_unsafe=allow_unsafe, loaded=loaded,
                           precision_mode=precision_mode, tau=tau, precision_map=precision_map,
@@ -430,7 +434,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         precision.check_precision_map_path(precision_map)
     is_banded = takes_banded_path(options)
     src = loaded or load_source(source, options, outdir, slopes=not is_banded)
-    outdir = ensure_dir(outdir)
+    outdir = ensure_dir(outdir, out.root)
     if is_banded:
         written, stats, b_max, texel = _banded_textures(
             out, outdir, name, src, options, progress, tau,

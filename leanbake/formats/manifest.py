@@ -9,8 +9,10 @@ output: each channel is ``value = stored * scale + offset``.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
+import sys
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -306,7 +308,8 @@ def read_json(path, what: str = "manifest"):
     ------
     BadInput
         One line naming the file: missing, not a regular file, too large, too
-        deep, not UTF-8 or not valid JSON.
+        deep, not UTF-8, not valid JSON, or a number no float64 or Python int holds
+        (``NaN``, ``Infinity``, ``1e999``, an integer of over 4300 digits).
     """
     try:
         with open_regular(path) as f:  # BadInput for a missing or non-regular file
@@ -319,13 +322,37 @@ def read_json(path, what: str = "manifest"):
     if depth > MAX_JSON_DEPTH:
         raise BadInput(f"{path}: {what} nested {depth} deep, more than {MAX_JSON_DEPTH}; refused")
     try:
-        return json.loads(data.decode("utf-8"))
+        return json.loads(data.decode("utf-8"), parse_constant=_not_json, parse_float=_finite_float,
+                          parse_int=_int)
     except UnicodeDecodeError as e:
         raise BadInput(f"{path}: {what} is not UTF-8 text (byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise BadInput(f"{path}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except ValueError as e:  # from the three below
+        raise BadInput(f"{path}: {what} refused: {e}") from None
     except RecursionError:  # cannot happen below MAX_JSON_DEPTH; kept as a last guard
         raise BadInput(f"{path}: {what} nested too deep; refused") from None
+
+
+def _not_json(name: str):
+    """``NaN``, ``Infinity`` and ``-Infinity``, which Python's parser accepts but JSON does not have."""
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _int(text: str) -> int:
+    """A JSON integer, refused above the digits Python converts (``sys.get_int_max_str_digits``)."""
+    limit = sys.get_int_max_str_digits()
+    if limit and len(text.lstrip("-")) > limit:
+        raise ValueError(f"an integer of {len(text.lstrip('-'))} digits, more than {limit}")
+    return int(text)
+
+
+def _finite_float(text: str) -> float:
+    """A JSON number with a fraction or exponent, refused when it overflows float64 (1e999)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:40]} is out of float64's range")
+    return value
 
 
 def load(path) -> dict:

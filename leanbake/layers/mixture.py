@@ -507,7 +507,7 @@ def bake_image_layers(out: OutputSet, layers: list[Layer], outdir: Path, progres
 def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, name: str | None = None,
         shininess: float = precision.DEFAULT_SHININESS, report_weights: tuple[float, float] = (1.0, 1.0),
         progress: Progress | None = None, build: dict | None = None,
-        layer_build: list[dict | None] | None = None) -> dict:
+        layer_build: list[dict | None] | None = None, root=None) -> dict:
     """Bake the mixture texture of two layers into ``outdir``; returns its manifest.
 
     Image layers are baked to their own LEAN pairs too (``NAME.lean*``) so the
@@ -539,6 +539,9 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
         The mixture manifest's ``build`` record.
     layer_build : list of (dict or None), optional
         Per layer, the ``build`` record of its own pair.
+    root : str or Path, optional
+        A directory ``outdir`` lies in, reached from it through real directories only
+        (a scene build's OUTDIR; see :class:`leanbake.fileio.OutputSet`).
 
     Returns
     -------
@@ -562,14 +565,14 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
     # Decode first so bad input fails before anything is written.
     loaded = [load_layer(layer, options, outdir) for layer in layers]
     _check_sizes(loaded)
-    outdir = ensure_dir(outdir)
+    outdir = ensure_dir(outdir, root)
     progress.step(f"{name}: cross terms {loaded[0].size[0]}x{loaded[0].size[1]}")
     bf, bg = (ll.source.slopes.b for ll in loaded)
     levels_c = mixture_levels(bf, bg, options)
     approx = approximation_error(layer_levels(loaded[0], options), layer_levels(loaded[1], options),
                                  levels_c, report_weights, shininess)
     path = mix_manifest_path(outdir, name)
-    with OutputSet() as out:
+    with OutputSet(root) as out:
         linked = bake_image_layers(out, layers, outdir, progress, layer_build, loaded)
         for i, layer in enumerate(linked):
             if not layers[i].is_manifest:
@@ -628,7 +631,8 @@ def combined_slopes(loaded: list[LoadedLayer], weights: list[float]) -> tuple[np
 
 
 def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOptions = BakeOptions(), *,
-            name: str | None = None, progress: Progress | None = None, build: dict | None = None) -> dict:
+            name: str | None = None, progress: Progress | None = None, build: dict | None = None,
+            root=None) -> dict:
     """Bake one LEAN pair of the layered surface ``sum_i w_i f_i`` (kind ``combined``).
 
     ``layers``: two or more images or LEAN manifests of one size; ``weights``:
@@ -650,6 +654,9 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
         Progress lines (default quiet).
     build : dict, optional
         The manifest's ``build`` record.
+    root : str or Path, optional
+        A directory ``outdir`` lies in, reached from it through real directories only
+        (a scene build's OUTDIR; see :class:`leanbake.fileio.OutputSet`).
 
     Returns
     -------
@@ -672,14 +679,14 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     precision.check_engine(written_options)
     loaded = [load_layer(layer, options.replace(bake_roughness=None), outdir) for layer in layers]
     _check_sizes(loaded)
-    outdir = ensure_dir(outdir)
+    outdir = ensure_dir(outdir, root)
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
     roles = pipeline.lean_roles(b, options)
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     texel, _ = precision.texel_records(roles, options.pixel_formats())
     path = pipeline.manifest_path(outdir, name)
-    with OutputSet() as out:
+    with OutputSet(root) as out:
         written = pipeline.write_textures(out, outdir, name, roles, pipeline.LEAN_LAYOUT, written_options, progress)
         doc = manifest.header("combined", name, build)
         doc.update({

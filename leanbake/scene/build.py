@@ -74,16 +74,18 @@ def run_job(job: plan_mod.Job, outdir: str, scene_name: str) -> dict:
     target = outdir / job.name
     build = {"key": job.key, "scene": scene_name, "material": job.material, "target": job.target}
     quiet = Progress(quiet=True)
+    # root: every file is written through real directories of outdir (a symlinked target
+    # directory, planted or swapped in, is refused: see leanbake.fileio.OutputSet)
     if job.kind == "lean":
         return pipeline.bake(job.sources[0], target.parent, job.layer_options[0], name=target.name,
-                             progress=quiet, build=build)
+                             progress=quiet, build=build, root=outdir)
     if job.kind == "combined":
         lay = [layers_mod.Layer(s, o, n) for s, o, n in zip(job.sources, job.layer_options, job.layer_names)]
         return layers_mod.combine(lay, job.weights, target.parent, job.options, name=target.name,
-                                  progress=quiet, build=build)
+                                  progress=quiet, build=build, root=outdir)
     lay = [layers_mod.Layer(str(outdir / d), job.options) for d in job.layer_manifests]
     return layers_mod.mix(lay, target.parent, job.options, name=target.name, shininess=job.shininess,
-                          progress=quiet, build=build)
+                          progress=quiet, build=build, root=outdir)
 
 
 def _run_wave(batch: list[plan_mod.Job], outdir: Path, scene_name: str, progress: Progress,
@@ -106,7 +108,8 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str
 
     Every path comes from a manifest or the scene manifest and must pass
     :func:`leanbake.paths.confine` (inside its manifest's directory and inside
-    ``outdir``) and be a regular file.
+    ``outdir``) and be a regular file; a lock file (:data:`leanbake.fileio.LOCK_NAME`,
+    in any directory) and the scene manifest are refused, whoever lists them.
 
     Parameters
     ----------
@@ -132,6 +135,10 @@ def prunable(p: plan_mod.Plan, outdir: Path, old: dict | None) -> tuple[list[str
             full = (base_rel / paths.check_relative(rel)).as_posix()
         except paths.PathRefused as e:
             refused.append({"path": str(rel), "in": where, "reason": e.reason})
+            return None
+        if PurePath(full).name == fileio.LOCK_NAME or full == SCENE_MANIFEST:
+            refused.append({"path": str(rel), "in": where,
+                            "reason": "is a lock file or the scene manifest, never an output"})
             return None
         return full
 
@@ -286,7 +293,7 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
                     refused.append({"path": f, "in": str(outdir), "reason": e.reason})
         doc = scene_manifest(p, outdir, written)
         if todo or pruned or old != doc:
-            with OutputSet() as out:  # valid by construction (tests validate it), so not validated here
+            with OutputSet(outdir) as out:  # valid by construction (tests validate it), so not validated here
                 out.write_text(outdir / SCENE_MANIFEST, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     progress.finish()
     return {"ok": True, "scene": p.scene.name, "outdir": str(outdir),

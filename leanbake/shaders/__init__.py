@@ -29,7 +29,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from leanbake import __version__
+from leanbake import __version__, paths
 from leanbake.formats import manifest as manifest_mod
 from leanbake.core.precision import DEFAULT_SHININESS
 from leanbake.errors import BadInput
@@ -386,7 +386,8 @@ def load_with_layers(path) -> tuple[dict, list[dict] | None]:
     -------
     (dict, list of dict or None)
         The validated manifest and, for a mixture, its layers' manifests (found by
-        the relative paths it links, which must be regular files), else None.
+        the paths it links, which must be regular files, not ``/proc`` or ``/sys``
+        entries: :func:`leanbake.paths.regular_source`), else None.
         BadInput for anything missing or invalid.
     """
     doc = manifest_mod.load(path)
@@ -399,8 +400,10 @@ def load_with_layers(path) -> tuple[dict, list[dict] | None]:
         if not link:
             raise BadInput(f"{path}: layer {i} has no linked manifest; a mixture shader needs both layers' bakes")
         lp = base / link["path"]
-        if not lp.is_file():
-            raise BadInput(f"{path}: its layer manifest {lp} is missing")
+        why = paths.regular_source(lp)  # a linked layer may lie anywhere, but only a regular file is read
+        if why is not None:
+            raise BadInput(f"{path}: its layer manifest {lp} is {why}" if why == "missing"
+                           else f"{path}: its layer manifest {lp} {why}; not read")
         out.append(manifest_mod.load(lp))
     return doc, out
 
