@@ -286,6 +286,31 @@ def replace_file(src, dst) -> None:
     os.replace(src, dst)
 
 
+def unreplaceable(path) -> str | None:
+    """Why a new file may not be renamed onto ``path`` (None: nothing there, a regular file or a
+    symlink, which is replaced, never followed).
+
+    A directory cannot be, and a FIFO or device is not leanbake's to replace (``-o /dev/full``).
+
+    Parameters
+    ----------
+    path : str or Path
+        A target.
+
+    Returns
+    -------
+    str or None
+        ``"is a FIFO (named pipe), not a regular file"`` and the like.
+    """
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    if stat.S_ISREG(mode) or stat.S_ISLNK(mode):
+        return None
+    return f"is {_file_type(mode) or 'not a regular file'}, not a regular file"
+
+
 def sha256_file(path) -> str:
     """Hex sha256 of a file's bytes; only a regular file is read (a FIFO raises BadInput).
 
@@ -647,6 +672,43 @@ class OutputSet:
         self._staged: list[tuple[str, Path, str]] = []   # (temporary path, target, where it is renamed to)
         self._holds: list[int] = []
         self._dirs: dict[Path, int] = {}                  # with root: a target directory -> its descriptor
+        self._inputs: dict[str, Path] = {}   # the real path of a file this run reads -> as named
+        self._names: set[str] = set()        # the real path each target's name will have
+
+    def read_only(self, *paths) -> None:
+        """Mark ``paths``, files this run reads, as never to be written: staging one raises OutputError.
+
+        So an output option naming an input (``--precision-map`` the source, ``shader -o`` the
+        manifest) fails before anything is replaced.  An input is known by its real path
+        (symlinks followed): the name whose replacement would lose its bytes.
+
+        Parameters
+        ----------
+        *paths : str or Path
+            Input files.
+
+        Returns
+        -------
+        None
+        """
+        for p in paths:
+            with contextlib.suppress(OSError, ValueError):
+                self._inputs.setdefault(os.path.realpath(p), Path(p))
+
+    def _check_target(self, target: Path, where: str) -> None:
+        """OutputError when ``target`` is already staged here or names one of :meth:`read_only`'s files.
+
+        ``where``: the directory it is created through.  The target's own name is not followed:
+        a symlink there is replaced, so it counts as itself.
+        """
+        real = os.path.join(os.path.realpath(where), target.name)
+        if real in self._names:
+            raise OutputError(f"{target}: named twice among this run's outputs; each output needs its own name")
+        if real in self._inputs:
+            named = self._inputs[real]
+            what = "is" if str(named) == str(target) else f"is {named},"
+            raise OutputError(f"{target}: {what} an input of this run; an input is never overwritten")
+        self._names.add(real)
 
     def _directory(self, parent: Path) -> str:
         """The path to create ``parent``'s files through: ``parent``, or with ``root`` its descriptor's name."""
@@ -672,6 +734,7 @@ class OutputSet:
         """
         target = Path(target)
         where = self._directory(target.parent)
+        self._check_target(target, where)
         with signals_held():  # an interrupt cannot fall between creating the file and recording it
             try:
                 fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=where)
@@ -751,17 +814,26 @@ class OutputSet:
         Returns
         -------
         None
-            OutputError if a rename fails.
+            OutputError, with no temporary file left, when a target is something a file may
+            not replace (:func:`unreplaceable`: then nothing is renamed) or a rename fails
+            (then the targets before it are new, the rest old).
         """
         with signals_held():
-            for tmp, target, dest in self._staged:
-                try:
-                    os.chmod(tmp, 0o644)
-                    replace_file(tmp, dest)
-                except OSError as e:
-                    raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
-            self._staged.clear()
-            self._release()
+            try:
+                for _, target, dest in self._staged:  # first, so that a refusal replaces nothing
+                    why = unreplaceable(dest)
+                    if why:
+                        raise OutputError(f"{target}: {why}; not replaced")
+                while self._staged:
+                    tmp, target, dest = self._staged[0]
+                    try:
+                        os.chmod(tmp, 0o644)
+                        replace_file(tmp, dest)
+                    except OSError as e:
+                        raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
+                    self._staged.pop(0)
+            finally:
+                self.abort()  # after a failure: the files not renamed yet (none after success)
 
     def abort(self) -> None:
         """Remove every staged file (a second interrupt cannot cut this short).

@@ -681,3 +681,57 @@ def test_bake_name_must_be_a_base_name(tmp_path, name):
     assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]  # nothing written, in -o or outside
     assert_one_line(cli("mix", g, g, "-o", out, "--name-a", name, "-q"), 2, "--name-a")
     assert sorted(q.name for q in tmp_path.iterdir()) == ["g.png"]
+
+
+def small_height(tmp_path: Path, name: str = "h.png") -> Path:
+    return height_png(tmp_path / name, np.random.default_rng(3).random((16, 16)))
+
+
+def test_a_target_no_file_may_replace_fails_before_anything_is_renamed(tmp_path):
+    """A directory where a texture goes: the re-bake fails in one line, every earlier output is
+    as it was (not some new, some old) and no temporary file is left."""
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    assert cli("bake", src, "-o", out, "-q").returncode == 0
+    (out / "h.lean2.dds").unlink()
+    (out / "h.lean2.dds").mkdir()
+    before = snapshot(out)
+    p = cli("bake", src, "-o", out, "-q", "--height-scale", "3")
+    assert_one_line(p, 1, "h.lean2.dds", "is a directory, not a regular file; not replaced")
+    assert snapshot(out) == before and temps(out) == []
+
+
+def test_a_fifo_or_device_as_an_output_is_not_replaced(tmp_path):
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    assert cli("bake", src, "-o", out, "-q").returncode == 0
+    fifo = tmp_path / "f.glsl"
+    os.mkfifo(fifo)
+    p = run("shader", out / "h.lean.json", "--lang", "glsl", "-o", fifo)
+    assert_one_line(p, 1, "is a FIFO (named pipe), not a regular file; not replaced")
+    assert fifo.is_fifo() and temps(tmp_path) == []
+
+
+@pytest.mark.parametrize("case", ["own texture", "source", "shader over its manifest", "shader over a texture"])
+def test_an_output_option_naming_an_input_or_another_output_fails_first(tmp_path, case):
+    """--precision-map or shader -o naming the source, the manifest or a texture of the run: one
+    line, nothing replaced (the input's bytes are kept)."""
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    exr_src = tmp_path / "h.exr"
+    oiio.ImageBuf(np.random.default_rng(4).random((16, 16, 1)).astype(np.float32)).write(str(exr_src))
+    if case == "own texture":
+        args, victim, why = ("bake", src, "-o", out, "--precision-map", out / "h.lean1.exr"), None, "named twice"
+    elif case == "source":
+        args, victim, why = ("bake", exr_src, "-o", out, "--precision-map", exr_src), exr_src, "an input of this run"
+    else:
+        assert cli("bake", src, "-o", out, "-q").returncode == 0
+        victim = out / ("h.lean.json" if case == "shader over its manifest" else "h.lean1.exr")
+        args, why = ("shader", out / "h.lean.json", "--lang", "glsl", "-o", victim), "an input of this run"
+    before = {victim: victim.read_bytes()} if victim is not None else {}
+    p = cli(*args, "-q") if args[0] == "bake" else cli(*args)
+    assert_one_line(p, 1, why)
+    assert all(v.read_bytes() == b for v, b in before.items())
+    assert temps(tmp_path) == []
+    if case == "own texture":
+        assert not out.exists()  # failed before the directory was made

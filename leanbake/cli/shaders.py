@@ -36,7 +36,7 @@ def shader(manifest_path, lang, container, output, as_json):
         raise BadInput(f"{manifest_path}: no such file")
     doc, layers = shaders.load_with_layers(manifest_path)
     container = shaders.choose_container(doc, container)
-    shaders.texture_files(manifest_path, doc, container, layers)
+    textures = shaders.texture_files(manifest_path, doc, container, layers)  # BadInput for a missing one
     text = shaders.generate(doc, lang, container=container, layers=layers)
     written = []
     if output is None:
@@ -44,6 +44,9 @@ def shader(manifest_path, lang, container, output, as_json):
     else:
         out_path = Path(output)
         with OutputSet() as out:
+            # -o may not name the bake it describes (any container's texture)
+            out.read_only(manifest_path, *textures,
+                          *(Path(manifest_path).parent / str(t.get("path", "")) for t in doc["textures"]))
             out.write_text(out_path, text)
             written.append(str(out_path))
             if lang == "godot":

@@ -422,6 +422,7 @@ def stage_bake(out: OutputSet, source, outdir, options: BakeOptions = BakeOption
         The manifest staged.
     """
     progress = progress or Progress(quiet=True)
+    out.read_only(source)  # no output option may name the source
     name = name or default_name(source)
     why = base_name_problem(name)
     if why:

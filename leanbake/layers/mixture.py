@@ -573,6 +573,7 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
                                  levels_c, report_weights, shininess)
     path = mix_manifest_path(outdir, name)
     with OutputSet(root) as out:
+        out.read_only(*(layer.path for layer in layers))
         linked = bake_image_layers(out, layers, outdir, progress, layer_build, loaded)
         for i, layer in enumerate(linked):
             if not layers[i].is_manifest:
@@ -687,6 +688,7 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     texel, _ = precision.texel_records(roles, options.pixel_formats())
     path = pipeline.manifest_path(outdir, name)
     with OutputSet(root) as out:
+        out.read_only(*(layer.path for layer in layers))
         written = pipeline.write_textures(out, outdir, name, roles, pipeline.LEAN_LAYOUT, written_options, progress)
         doc = manifest.header("combined", name, build)
         doc.update({
