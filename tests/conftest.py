@@ -37,6 +37,17 @@ def write_image(path, pixels: np.ndarray) -> Path:
     return path
 
 
+def undecodable_error_exr(path) -> Path:
+    """A 64x64 float EXR whose ``chlist`` type name is six 0xbc bytes: OpenImageIO refuses it
+    with an error message that is not UTF-8 (its binding's ``geterror()`` cannot decode it)."""
+    path = write_image(path, np.random.default_rng(0).random((64, 64)).astype(np.float32))
+    data = bytearray(path.read_bytes())
+    i = data.index(b"chlist")
+    data[i:i + 6] = b"\xbc" * 6
+    path.write_bytes(bytes(data))
+    return path
+
+
 def height_png(path, h: np.ndarray) -> Path:
     """Heights in [0, 1] as a 16-bit PNG (exactly representable if h = k/65535)."""
     return write_image(path, np.rint(np.clip(h, 0, 1) * 65535).astype(np.uint16))

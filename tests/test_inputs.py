@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import write_image
+from conftest import undecodable_error_exr, write_image
 from leanbake.core import pipeline
 from leanbake.core import inputs
 from leanbake.options import BakeOptions
@@ -188,3 +188,33 @@ def test_progressive_decode_gives_the_bytes_of_a_whole_read(tmp_path, name, dtyp
     pipeline.bake(tmp_path / name, tmp_path / "whole", opts)
     assert digests(tmp_path / "progressive") == digests(tmp_path / "whole")
     assert len(digests(tmp_path / "whole")) == 5
+
+
+def test_an_error_message_that_is_not_utf8_is_one_line(tmp_path):
+    """A file that makes OpenImageIO's error message undecodable is refused as BadInput naming it,
+    when read for a bake (every reader) and when a scene reads its header."""
+    from leanbake.scene import scenefile
+    bad = undecodable_error_exr(tmp_path / "bad.exr")
+    with pytest.raises(BadInput, match=r"bad\.exr: cannot read image: unreadable error message \(not UTF-8\)"):
+        inputs.read_image(bad)
+    assert scenefile._image_header(bad) is None
+
+
+def test_oiio_error_never_raises():
+    """oiio_error: the last non-blank line; ``default`` when there is none; a fixed text when the
+    binding cannot decode the message."""
+    from leanbake.formats.oiio_text import UNREADABLE_MESSAGE, oiio_error
+
+    class Source:
+        def __init__(self, msg):
+            self.msg = msg
+
+        def geterror(self):
+            if isinstance(self.msg, Exception):
+                raise self.msg
+            return self.msg
+    assert oiio_error(Source("first\n  last line \n\n")) == "last line"
+    assert oiio_error(Source(""), default="") == ""
+    assert oiio_error(Source(" \n"), default="no first image") == "no first image"
+    assert oiio_error(Source(UnicodeDecodeError("utf-8", b"\xbc", 0, 1, "invalid start byte"))) \
+        == UNREADABLE_MESSAGE

@@ -24,7 +24,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from conftest import height_png
+from conftest import height_png, undecodable_error_exr
 from leanbake import fileio
 
 TIMEOUT = 60  # seconds; every subprocess here ends far sooner unless it hangs
@@ -607,6 +607,39 @@ def test_multi_part_and_deep_exr_inputs_are_refused(tmp_path):
     assert buf.write(str(deep)), buf.geterror()
     assert_one_line(cli("bake", deep, "-o", tmp_path / "out", "-q"), 1, "deep")
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------
+# Hostile file names and OpenImageIO error messages
+# --------------------------------------------------------------------------
+
+def _every_reader(src: Path, tmp_path: Path, out: Path) -> dict:
+    """{command: argv} of every command that reads ``src`` (directly, or as a scene's source)."""
+    other = height_png(tmp_path / "other.png", np.random.default_rng(4).random((16, 16)))
+    scene = tmp_path / "scene.toml"
+    scene.write_text(f'[scene]\nname = "s"\ntargets = ["exr"]\n[materials.m]\nlayers = [{{ source = {json.dumps(src.name)} }}]\n')
+    out.mkdir(exist_ok=True)
+    return {"bake": ("bake", src, "-o", out / "b", "-q"),
+            "info": ("info", src),
+            "mix": ("mix", src, other, "-o", out / "m", "-q"),
+            "combine": ("combine", src, other, "--weights", "1,1", "-o", out / "c", "-q"),
+            "preview": ("preview", src, "-o", out / "p.png", "-q", "--width", "32", "--height", "16",
+                        "--supersample", "1"),
+            "report": ("report", src, "-q", "--gpu-timing", "off"),
+            "plan": ("plan", scene),
+            "build": ("build", scene, "-o", out / "s", "-q"),
+            "check --scene": ("check", out, "--scene", scene)}
+
+
+def test_an_error_message_that_is_not_utf8_is_one_line(tmp_path):
+    """An EXR whose OpenImageIO error message is not UTF-8: one line, exit 1, from every command
+    that reads it (``check --scene``: 3, an unreadable scene), never a traceback.  A scene
+    names the source whose header it cannot read."""
+    bad = undecodable_error_exr(tmp_path / "bad.exr")
+    for command, argv in _every_reader(bad, tmp_path, tmp_path / "out").items():
+        in_scene = command in ("plan", "build", "check --scene")
+        assert_one_line(run(*argv), 3 if command == "check --scene" else 1, "bad.exr",
+                        "cannot read image header" if in_scene else "unreadable error message (not UTF-8)")
 
 
 # --------------------------------------------------------------------------

@@ -34,6 +34,7 @@ import OpenImageIO as oiio
 from leanbake.core import maths
 from leanbake.errors import BadInput
 from leanbake.formats import registry
+from leanbake.formats.oiio_text import oiio_error
 from leanbake.fileio import require_regular_file
 
 MAX_SIDE = registry.MAX_SIDE  # the smallest container limit per side (DDS, DirectXTex)
@@ -423,21 +424,20 @@ def _check_single_image(path: str, inp, spec) -> None:
             parts += 1
         raise BadInput(f"{path}: holds {parts} images (parts or pages); leanbake reads single-image "
                        "files only, extract the one to bake")
-    inp.geterror()  # seeking past the last image is not an error
+    oiio_error(inp)  # seeking past the last image is not an error: discard it
 
 
 def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -> SourceImage:
     require_regular_file(path)  # a FIFO or device would block or never end
     inp = oiio.ImageInput.open(path, _open_config())
     if inp is None:
-        msg = oiio.geterror().strip().splitlines()
-        raise BadInput(f"{path}: cannot read image: {msg[-1] if msg else 'unknown format'}")
+        raise BadInput(f"{path}: cannot read image: {oiio_error(default='unknown format')}")
     handed_over = False
     try:
         spec = inp.spec()
         _check_single_image(path, inp, spec)
         if not inp.seek_subimage(0, 0):
-            raise BadInput(f"{path}: cannot read image: {inp.geterror() or 'no first image'}")
+            raise BadInput(f"{path}: cannot read image: {oiio_error(inp, default='no first image')}")
         spec = inp.spec()
         w, h, c = spec.width, spec.height, spec.nchannels
         if w <= 0 or h <= 0:
@@ -462,12 +462,9 @@ def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -
             return img
         data = inp.read_image(0, 0, 0, c, oiio.UNKNOWN if native else
                               oiio.FLOAT if pixel_type != "double" else oiio.DOUBLE)
-        if data is None:
-            msg = inp.geterror().strip().splitlines()
-            raise BadInput(f"{path}: cannot read pixels: {msg[-1] if msg else 'truncated or corrupt'}")
-        err = inp.geterror().strip()
-        if err:
-            raise BadInput(f"{path}: cannot read pixels: {err.splitlines()[-1]}")
+        err = oiio_error(inp, default="")
+        if data is None or err:
+            raise BadInput(f"{path}: cannot read pixels: {err or 'truncated or corrupt'}")
         raw = np.asarray(data).reshape(h, w, c)
     finally:
         if not handed_over:
@@ -520,10 +517,9 @@ class _RowDecoder:
                     raise BadInput(f"{self.path}: closed after {self.next} of {h} rows were decoded")
                 y0, y1 = self.next, min(h, max(rows, self.next + self.chunk))
                 data = self.inp.read_scanlines(0, 0, y0, y1, 0, 0, c, oiio.UNKNOWN)
-                err = self.inp.geterror().strip()
+                err = oiio_error(self.inp, default="")
                 if data is None or err:
-                    msg = err.splitlines()
-                    self.error = f"{self.path}: cannot read pixels: {msg[-1] if msg else 'truncated or corrupt'}"
+                    self.error = f"{self.path}: cannot read pixels: {err or 'truncated or corrupt'}"
                     continue
                 self.raw[y0:y1] = np.asarray(data).reshape(y1 - y0, w, c)
                 self.next = y1

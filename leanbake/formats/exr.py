@@ -18,6 +18,7 @@ from leanbake.formats import exr_raw
 from leanbake.formats.dds import MAX_LEVELS, MAX_SIDE  # one limit for every container
 from leanbake.errors import BadInput, OutputError
 from leanbake.fileio import write_probe
+from leanbake.formats.oiio_text import oiio_error
 from leanbake.paths import regular_source
 
 TILE = 64
@@ -55,14 +56,15 @@ def _spec(shape: tuple[int, int, int], channel_names: tuple[str, ...], pixel_typ
 BAND_TILE_ROWS = 4
 
 
-def _write_failure(path: str, what: str, oiio_error: str) -> OutputError:
+def _write_failure(path: str, what: str, message: str) -> OutputError:
     """The one-line error of a failed write, naming the operating-system cause when there is one.
 
     OpenImageIO reports only "File output failed"; the cause (no space left
-    on device, quota exceeded, I/O error) is found by writing to the file again.
+    on device, quota exceeded, I/O error) is found by writing to the file again;
+    ``message`` (OpenImageIO's own, from :func:`oiio_error`) is the fallback.
     """
     cause = write_probe(path)
-    detail = cause or (oiio_error.strip().splitlines() or ["unknown error"])[-1]
+    detail = cause or message
     return OutputError(f"{path}: cannot write {what}: {detail}")
 
 
@@ -218,7 +220,7 @@ class ExrStreamWriter:
         self._next_row = 0
         self._out = oiio.ImageOutput.create(self.path)
         if self._out is None:
-            raise OutputError(f"{self.path}: cannot create an EXR writer: {oiio.geterror()}")
+            raise OutputError(f"{self.path}: cannot create an EXR writer: {oiio_error()}")
         self._open(0, "Create")
 
     def _open(self, level: int, mode: str) -> None:
@@ -231,7 +233,7 @@ class ExrStreamWriter:
         for key, value in self._attributes.items():
             spec.attribute(key, str(value))
         if not self._out.open(self.path, spec, mode):
-            raise _write_failure(self.path, f"EXR level {level}", self._out.geterror())
+            raise _write_failure(self.path, f"EXR level {level}", oiio_error(self._out))
 
     def write_rows(self, level: int, r0: int, rows: np.ndarray) -> None:
         """Rows r0 .. r0 + n of ``level`` as (n, w, C) in the file's pixel dtype.
@@ -266,7 +268,7 @@ class ExrStreamWriter:
         for y in range(0, rows.shape[0], band):
             part = rows[y:y + band]
             if not self._out.write_tiles(0, w, r0 + y, r0 + y + part.shape[0], 0, 1, part):
-                raise _write_failure(self.path, f"EXR level {level}", self._out.geterror())
+                raise _write_failure(self.path, f"EXR level {level}", oiio_error(self._out))
 
     def close(self) -> None:
         """Append the kept levels and close the file.
@@ -288,7 +290,7 @@ class ExrStreamWriter:
             raise
         out, self._out = self._out, None
         if not out.close():
-            raise _write_failure(self.path, "EXR", out.geterror())
+            raise _write_failure(self.path, "EXR", oiio_error(out))
 
     def abort(self) -> None:
         """Close without completing (the caller removes the partial file).
@@ -362,29 +364,6 @@ class ExrImage:
             Texels.
         """
         return self.levels[0].shape[0]
-
-
-def oiio_error(obj=None) -> str:
-    """The last OpenImageIO error (of ``obj`` or global) as one line; never raises.
-
-    A hostile file can put bytes that are not UTF-8 into the message.
-
-    Parameters
-    ----------
-    obj : object, optional
-        An OpenImageIO ImageInput/ImageOutput; None for the global error.
-
-    Returns
-    -------
-    str
-        The message's last line, or a fixed text when there is none or it cannot be decoded.
-    """
-    try:
-        msg = obj.geterror() if obj is not None else oiio.geterror()
-    except (UnicodeDecodeError, TypeError, ValueError):
-        return "unreadable error message (not UTF-8)"
-    lines = [x for x in str(msg).strip().splitlines() if x.strip()]
-    return lines[-1] if lines else "unknown error"
 
 
 def _attributes(spec) -> dict:

@@ -38,6 +38,7 @@ from leanbake.core import pipeline
 from leanbake.scene import presets
 from leanbake.core import precision
 from leanbake.formats import registry
+from leanbake.formats.oiio_text import oiio_error
 from leanbake import shaders as shaders_mod
 from leanbake.options import DEFAULTS, LAYER_FIELDS, OPTION_FIELDS, SOURCE_FIELDS, BakeOptions, choices_text
 from leanbake.errors import BadInput
@@ -311,7 +312,7 @@ def _image_header(path: Path) -> tuple[int, int, int, int] | None:
     """(width, height, channels, bytes per channel) of an image file, from its header; None if unreadable."""
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        oiio.geterror()
+        oiio_error()  # discard it: the caller reports the file as unreadable
         return None
     try:
         spec = inp.spec()
