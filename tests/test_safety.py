@@ -53,7 +53,7 @@ def run(*args, timeout: float = TIMEOUT, env=None) -> subprocess.CompletedProces
     """``python -m leanbake ARGS`` with a hard timeout: a hang fails the test."""
     try:
         return subprocess.run([sys.executable, "-m", "leanbake", *map(str, args)], capture_output=True,
-                              text=True, timeout=timeout, env=env)
+                              text=True, errors="surrogateescape", timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         pytest.fail(f"leanbake {' '.join(map(str, args))} hung for {timeout} s")
 
@@ -613,12 +613,14 @@ def test_multi_part_and_deep_exr_inputs_are_refused(tmp_path):
 # Hostile file names and OpenImageIO error messages
 # --------------------------------------------------------------------------
 
-def _every_reader(src: Path, tmp_path: Path, out: Path) -> dict:
-    """{command: argv} of every command that reads ``src`` (directly, or as a scene's source)."""
-    other = height_png(tmp_path / "other.png", np.random.default_rng(4).random((16, 16)))
-    scene = tmp_path / "scene.toml"
-    scene.write_text(f'[scene]\nname = "s"\ntargets = ["exr"]\n[materials.m]\nlayers = [{{ source = {json.dumps(src.name)} }}]\n')
+def _every_reader(src: Path, out: Path) -> dict:
+    """{command: argv} of every command that reads ``src`` (directly, or as the source of a scene
+    beside it), writing into ``out`` (made here, holding the second layer ``out/other.png``)."""
     out.mkdir(exist_ok=True)
+    other = height_png(out / "other.png", np.random.default_rng(4).random((16, 16)))
+    scene = src.parent / "scene.toml"
+    scene.write_text('[scene]\nname = "s"\ntargets = ["exr"]\n[materials.m]\n'
+                     f'layers = [{{ source = {json.dumps(src.name)} }}]\n')
     return {"bake": ("bake", src, "-o", out / "b", "-q"),
             "info": ("info", src),
             "mix": ("mix", src, other, "-o", out / "m", "-q"),
@@ -636,10 +638,53 @@ def test_an_error_message_that_is_not_utf8_is_one_line(tmp_path):
     that reads it (``check --scene``: 3, an unreadable scene), never a traceback.  A scene
     names the source whose header it cannot read."""
     bad = undecodable_error_exr(tmp_path / "bad.exr")
-    for command, argv in _every_reader(bad, tmp_path, tmp_path / "out").items():
+    for command, argv in _every_reader(bad, tmp_path / "out").items():
         in_scene = command in ("plan", "build", "check --scene")
         assert_one_line(run(*argv), 3 if command == "check --scene" else 1, "bad.exr",
                         "cannot read image header" if in_scene else "unreadable error message (not UTF-8)")
+
+
+#: A file name byte that is not UTF-8, as Python names it (a surrogate escape).
+NOT_UTF8 = os.fsdecode(b"\xff")
+NOT_UTF8_LINE = "file name is not valid UTF-8; OpenImageIO cannot open it"
+
+
+def test_an_input_name_that_is_not_utf8_is_one_line(tmp_path):
+    """A source whose name (or directory) is not UTF-8, which OpenImageIO's binding cannot take:
+    one line naming it (the byte shown as \\xff), exit 1, from every command that reads it."""
+    folder = tmp_path / f"in{NOT_UTF8}"
+    folder.mkdir()
+    src = height_png(tmp_path / "h.png", np.random.default_rng(5).random((16, 16))).rename(folder / "h.png")
+    out = tmp_path / "out"
+    for command, argv in _every_reader(src, out).items():
+        if command == "info":  # no image reader: info refuses the format itself
+            continue
+        assert_one_line(run(*argv), 3 if command == "check --scene" else 1, "in\\xff/h.png", NOT_UTF8_LINE)
+    bad_name = folder / f"h{NOT_UTF8}.png"
+    bad_name.write_bytes(src.read_bytes())
+    assert_one_line(run("bake", bad_name, "-o", out / "b", "-q"), 1, "in\\xff/h\\xff.png", NOT_UTF8_LINE)
+    assert [p.name for p in out.rglob("*")] == ["other.png"]
+
+
+def test_an_output_name_that_is_not_utf8_is_one_line(tmp_path):
+    """An output directory that is not UTF-8: the uncompressed bake writes it; ``check`` and
+    ``info`` then report each EXR in one line (check: exit 1, never 3), and a compressed bake
+    (written through OpenImageIO) and a preview PNG are refused in one line, leaving nothing."""
+    src = height_png(tmp_path / "h.png", np.random.default_rng(6).random((16, 16)))
+    out = tmp_path / f"out{NOT_UTF8}"
+    assert run("bake", src, "-o", out, "-q").returncode == 0
+    before = snapshot(out)
+    p = run("check", out)
+    assert p.returncode == 1 and "Traceback" not in p.stderr and not p.stderr.strip(), p.stderr
+    assert sum(NOT_UTF8_LINE in line for line in p.stdout.splitlines()) == 2, p.stdout  # lean1, lean2 .exr
+    assert_one_line(run("info", out / "h.lean1.exr"), 1, "out\\xff/h.lean1.exr", NOT_UTF8_LINE)
+    assert_one_line(run("bake", src, "-o", out, "-q", "--height-scale", "2", "--exr-compression", "zip"),
+                    1, NOT_UTF8_LINE)
+    assert snapshot(out) == before and temps(out) == []
+    png = tmp_path / f"p{NOT_UTF8}.png"
+    assert_one_line(run("preview", src, "-o", png, "-q", "--width", "32", "--height", "16", "--supersample", "1"),
+                    1, "p\\xff.png", NOT_UTF8_LINE)
+    assert not png.exists()
 
 
 # --------------------------------------------------------------------------

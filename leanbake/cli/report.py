@@ -187,8 +187,11 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
     from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
+    from leanbake.errors import OutputError
+    from leanbake.formats.oiio_text import oiio_path
 
     options, extra = resolve_options(kwargs)
+    oiio_path(output, OutputError)  # the PNG is written through OpenImageIO: refuse its name before rendering
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
                    else {"shininess": precision.DEFAULT_SHININESS})[0]
     progress = Progress(quiet=quiet, json_lines=as_json)

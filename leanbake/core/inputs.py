@@ -34,7 +34,7 @@ import OpenImageIO as oiio
 from leanbake.core import maths
 from leanbake.errors import BadInput
 from leanbake.formats import registry
-from leanbake.formats.oiio_text import oiio_error
+from leanbake.formats.oiio_text import oiio_error, oiio_path
 from leanbake.fileio import require_regular_file
 
 MAX_SIDE = registry.MAX_SIDE  # the smallest container limit per side (DDS, DirectXTex)
@@ -429,7 +429,7 @@ def _check_single_image(path: str, inp, spec) -> None:
 
 def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -> SourceImage:
     require_regular_file(path)  # a FIFO or device would block or never end
-    inp = oiio.ImageInput.open(path, _open_config())
+    inp = oiio.ImageInput.open(oiio_path(path), _open_config())
     if inp is None:
         raise BadInput(f"{path}: cannot read image: {oiio_error(default='unknown format')}")
     handed_over = False

@@ -147,14 +147,17 @@ def generated_source(encoding: str) -> str:
 
     from leanbake import shaders
     from leanbake.core import pipeline
+    from leanbake.errors import OutputError
+    from leanbake.formats.oiio_text import oiio_path
     from leanbake.options import BakeOptions
 
     with tempfile.TemporaryDirectory(prefix="leanbake-cost-") as tmp:
         src = Path(tmp) / "h.png"
         y, x = np.mgrid[0:16, 0:16]
         h = np.rint((0.5 + 0.25 * np.sin(x / 2.5) * np.cos(y / 3.5)) * 65535).astype(np.uint16)[..., None]
-        out = oiio.ImageOutput.create(str(src))
-        out.open(str(src), oiio.ImageSpec(16, 16, 1, oiio.UINT16))
+        name = oiio_path(src, OutputError)  # TMPDIR may have any name
+        out = oiio.ImageOutput.create(name)
+        out.open(name, oiio.ImageSpec(16, 16, 1, oiio.UINT16))
         out.write_image(h)
         out.close()
         opt = BakeOptions(**_CONTAINER_OF[encoding])

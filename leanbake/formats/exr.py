@@ -18,7 +18,7 @@ from leanbake.formats import exr_raw
 from leanbake.formats.dds import MAX_LEVELS, MAX_SIDE  # one limit for every container
 from leanbake.errors import BadInput, OutputError
 from leanbake.fileio import write_probe
-from leanbake.formats.oiio_text import oiio_error
+from leanbake.formats.oiio_text import oiio_error, oiio_path
 from leanbake.paths import regular_source
 
 TILE = 64
@@ -218,7 +218,7 @@ class ExrStreamWriter:
         self.sizes = [(max(1, width >> k), max(1, height >> k)) for k in range(levels)]
         self.pending = [np.zeros((h, w, c), self.dtype) for w, h in self.sizes[1:]]
         self._next_row = 0
-        self._out = oiio.ImageOutput.create(self.path)
+        self._out = oiio.ImageOutput.create(oiio_path(self.path, OutputError))
         if self._out is None:
             raise OutputError(f"{self.path}: cannot create an EXR writer: {oiio_error()}")
         self._open(0, "Create")
@@ -394,8 +394,9 @@ class ExrReader:
     Raises
     ------
     BadInput
-        One line, for any file OpenImageIO cannot read or whose header is
-        not a half or float texture of at most MAX_SIDE per side.
+        One line, for any file OpenImageIO cannot read (or whose name it
+        cannot take, see :func:`oiio_path`) or whose header is not a half
+        or float texture of at most MAX_SIDE per side.
     """
 
     def __init__(self, path):
@@ -403,7 +404,7 @@ class ExrReader:
         reason = regular_source(self.path)
         if reason is not None:
             raise BadInput(f"{path}: cannot read EXR: {'no such file' if reason == 'missing' else reason}")
-        inp = oiio.ImageInput.open(self.path)
+        inp = oiio.ImageInput.open(oiio_path(self.path))
         if inp is None:
             raise BadInput(f"{path}: cannot read EXR: {oiio_error()}")
         self._inp = inp

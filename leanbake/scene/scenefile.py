@@ -38,7 +38,7 @@ from leanbake.core import pipeline
 from leanbake.scene import presets
 from leanbake.core import precision
 from leanbake.formats import registry
-from leanbake.formats.oiio_text import oiio_error
+from leanbake.formats.oiio_text import oiio_error, oiio_path
 from leanbake import shaders as shaders_mod
 from leanbake.options import DEFAULTS, LAYER_FIELDS, OPTION_FIELDS, SOURCE_FIELDS, BakeOptions, choices_text
 from leanbake.errors import BadInput
@@ -309,8 +309,11 @@ class Scene:
 
 
 def _image_header(path: Path) -> tuple[int, int, int, int] | None:
-    """(width, height, channels, bytes per channel) of an image file, from its header; None if unreadable."""
-    inp = oiio.ImageInput.open(str(path))
+    """(width, height, channels, bytes per channel) of an image file, from its header; None if unreadable.
+
+    BadInput for a file name OpenImageIO cannot take (not valid UTF-8).
+    """
+    inp = oiio.ImageInput.open(oiio_path(path))
     if inp is None:
         oiio_error()  # discard it: the caller reports the file as unreadable
         return None
