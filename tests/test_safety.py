@@ -529,6 +529,36 @@ def test_fifos_and_devices_are_refused_before_opening(tmp_path):
     assert not out.exists()
 
 
+def test_directories_as_inputs_are_refused_in_one_line(tmp_path):
+    """A directory given where a command reads a file (image, manifest, scene, precision map):
+    the project's own one line, as for a directory a scene names, exit 1 (``check --scene``: 3,
+    an unreadable scene), not click's usage error (exit 2)."""
+    dirs = {ext: tmp_path / f"adir.{ext}" for ext in ("png", "json", "toml", "exr")}
+    for d in dirs.values():
+        d.mkdir()
+    src = height_png(tmp_path / "h.png", np.random.default_rng(7).random((16, 16)))
+    baked = tmp_path / "baked"
+    assert cli("bake", src, "-o", baked, "-q").returncode == 0
+    out = tmp_path / "out"
+    png, scene = dirs["png"], dirs["toml"]
+    refused = "is a directory, not a regular file; leanbake reads only regular files"
+    cases = [("bake", png, "-o", out, "-q"), ("bake", png, src, "-o", out, "-q"), ("info", png),
+             ("shader", dirs["json"], "--lang", "glsl"),
+             ("mix", png, src, "-o", out, "-q"), ("mix", src, png, "-o", out, "-q"),
+             ("combine", src, png, "--weights", "1,1", "-o", out, "-q"),
+             ("report", png, "-q", "--gpu-timing", "off"),
+             ("preview", png, "-o", tmp_path / "p.png", "-q"),
+             ("preview", src, "-o", tmp_path / "p.png", "-q", "--precision-map", dirs["exr"]),
+             ("plan", scene), ("build", scene, "-o", out, "-q"), ("check", baked, "--scene", scene)]
+    for argv in cases:
+        d = next(a for a in argv if a in dirs.values())
+        assert_one_line(cli(*argv), 3 if argv[0] == "check" else 1, f"{d}: {refused}")
+    named = tmp_path / "scene.toml"
+    named.write_text('[materials.m]\nlayers = [{ source = "adir.png" }]\n')
+    assert_one_line(cli("build", named, "-o", out, "-q"), 1, "scene.toml:2", f"'adir.png': {refused}")
+    assert not out.exists() and not (tmp_path / "p.png").exists()
+
+
 # --------------------------------------------------------------------------
 # Alpha, multi-part and deep inputs
 # --------------------------------------------------------------------------

@@ -21,8 +21,8 @@ import click
 from leanbake import __version__
 from leanbake.core import pipeline, precision
 from leanbake.formats import info as info_mod, manifest
-from leanbake.cli.util import (bake_options, build_record_option, check_name_option, command_lock, emit_json, fail,
-                               json_option, no_lock_option, quiet_option, resolve_options,
+from leanbake.cli.util import (INPUT_FILE, bake_options, build_record_option, check_name_option, command_lock,
+                               emit_json, fail, json_option, no_lock_option, quiet_option, resolve_options,
                                usage_fail, user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
@@ -82,7 +82,7 @@ def main():
 
 
 @main.command()
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("inputs", nargs=-1, required=True, type=INPUT_FILE)
 @click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--name", help="Output base name (one input only) [the input's file name].")
 @bake_options
@@ -192,7 +192,7 @@ def summary(outdir, doc: dict) -> dict:
 
 
 @main.command()
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("file", type=INPUT_FILE)
 @json_option
 @user_errors
 def info(file, as_json):

@@ -14,7 +14,7 @@ from leanbake.layers import mixture as layers_mod
 from leanbake.core import precision
 from leanbake.options import LAYER_FIELDS, OPTION_FIELDS
 from leanbake.formats import manifest
-from leanbake.cli.util import (click_type, option_flag, option_help, bake_options, build_record_option,
+from leanbake.cli.util import (INPUT_FILE, click_type, option_flag, option_help, bake_options, build_record_option,
                                check_name_option, command_lock, emit_json, json_option, no_lock_option,
                                parse_floats, quiet_option, resolve_options, user_errors)
 from leanbake.errors import BadInput
@@ -148,8 +148,8 @@ def format_report(rep: dict) -> str:
 
 
 @click.command()
-@click.argument("a", type=click.Path(dir_okay=False))
-@click.argument("b", type=click.Path(dir_okay=False))
+@click.argument("a", type=INPUT_FILE)
+@click.argument("b", type=INPUT_FILE)
 @click.option("-o", "--outdir", type=click.Path(file_okay=False),
               help="Output directory (optional with --report: then nothing is written).")
 @click.option("--name", help="Base name of the mixture [A_B_mix].")
@@ -201,7 +201,7 @@ def mix(a, b, outdir, name, report, report_weights, shininess, build_record, no_
 
 
 @click.command()
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("inputs", nargs=-1, required=True, type=INPUT_FILE)
 @click.option("--weights", required=True, metavar="T,U[,...]", help="One weight per layer, e.g. 0.7,0.3.")
 @click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("--name", help="Base name of the combined LEAN pair [A_B_combined].")

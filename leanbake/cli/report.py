@@ -7,8 +7,8 @@ from pathlib import Path
 import click
 
 from leanbake.core import pipeline, precision
-from leanbake.cli.util import (bake_options, emit_json, json_option, parse_floats, quiet_option, resolve_options,
-                              usage_fail, user_errors)
+from leanbake.cli.util import (INPUT_FILE, bake_options, emit_json, json_option, parse_floats, quiet_option,
+                               resolve_options, usage_fail, user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -80,7 +80,7 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
 
 
 @click.command()
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("inputs", nargs=-1, required=True, type=INPUT_FILE)
 @click.option("--shininess", "-s", type=float, multiple=True,
               help="Blinn-Phong exponent(s) to evaluate; repeat for several [preset's, else 1000 and 10000].")
 @click.option("-o", "--outdir", type=click.Path(file_okay=False),
@@ -167,7 +167,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
 
 
 @click.command()
-@click.argument("input_path", metavar="INPUT", type=click.Path(dir_okay=False))
+@click.argument("input_path", metavar="INPUT", type=INPUT_FILE)
 @click.option("--shininess", "-s", type=float, help="Blinn-Phong exponent [preset's, else 1000].")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output PNG.")
 @click.option("--width", type=click.IntRange(16, 4096), default=320, show_default=True, help="Panel width.")
@@ -176,7 +176,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
               help="Ground truth: n x n sub-samples per pixel.")
 @click.option("--gpu", is_flag=True,
               help="Shade on the GPU (OpenGL on EGL) through the generated GLSL instead of numpy.")
-@click.option("--precision-map", type=click.Path(dir_okay=False), metavar="FILE.exr",
+@click.option("--precision-map", type=INPUT_FILE, metavar="FILE.exr",
               help="Overlay a `bake --precision-map` of INPUT: texels with s_max < s in red on the LEAN panel.")
 @bake_options
 @quiet_option
@@ -188,10 +188,13 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
     from leanbake.errors import OutputError
+    from leanbake.fileio import require_regular_file
     from leanbake.formats.oiio_text import oiio_path
 
     options, extra = resolve_options(kwargs)
     oiio_path(output, OutputError)  # the PNG is written through OpenImageIO: refuse its name before rendering
+    if precision_map is not None:
+        require_regular_file(precision_map)  # before rendering, in the words of every other input
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
                    else {"shininess": precision.DEFAULT_SHININESS})[0]
     progress = Progress(quiet=quiet, json_lines=as_json)

@@ -18,7 +18,7 @@ import click
 from leanbake.scene import build as build_mod, scene_manifest
 from leanbake.scene import check as check_mod
 from leanbake.scene import plan as plan_mod
-from leanbake.cli.util import emit_json, json_option, lock_wait_message, quiet_option, user_errors
+from leanbake.cli.util import INPUT_FILE, emit_json, json_option, lock_wait_message, quiet_option, user_errors
 from leanbake.progress import Progress
 from leanbake.scene.distributed import WORKER_TIMEOUT  # that module imports Dask only when used
 
@@ -29,7 +29,7 @@ def _langs(text: str | None):
 
 
 @click.command()
-@click.argument("scene", type=click.Path(dir_okay=False))
+@click.argument("scene", type=INPUT_FILE)
 @click.option("-o", "--outdir", type=click.Path(file_okay=False),
               help="Also show which outputs in OUTDIR are up to date (and reuse its cached measurements).")
 @click.option("--shaders", metavar="LIST",
@@ -64,7 +64,7 @@ def plan(scene, outdir, shaders, as_jobs, as_json):
 
 
 @click.command()
-@click.argument("scene", type=click.Path(dir_okay=False))
+@click.argument("scene", type=INPUT_FILE)
 @click.option("-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output directory.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), help="Parallel worker processes [number of cores].")
 @click.option("--prune", is_flag=True, help="Remove outputs the plan no longer contains.")
@@ -115,7 +115,7 @@ CHECK_CLEAN, CHECK_PROBLEMS, CHECK_USAGE, CHECK_FAILED = 0, 1, 2, 3
 
 @click.command()
 @click.argument("target", type=click.Path())
-@click.option("--scene", type=click.Path(dir_okay=False), help="Also check OUTDIR against this scene's plan.")
+@click.option("--scene", type=INPUT_FILE, help="Also check OUTDIR against this scene's plan.")
 @click.option("--shaders", metavar="LIST",
               help="Shading languages with --scene: the ones `build --shaders` was given (see docs/shaders.md).")
 @json_option

@@ -7,13 +7,13 @@ from pathlib import Path
 import click
 
 from leanbake import shaders
-from leanbake.cli.util import emit_json, json_option, user_errors
+from leanbake.cli.util import INPUT_FILE, emit_json, json_option, user_errors
 from leanbake.errors import BadInput
-from leanbake.fileio import OutputSet
+from leanbake.fileio import OutputSet, require_regular_file
 
 
 @click.command()
-@click.argument("manifest_path", metavar="MANIFEST", type=click.Path(dir_okay=False))
+@click.argument("manifest_path", metavar="MANIFEST", type=INPUT_FILE)
 @click.option("--lang", required=True, metavar="LANG",
               help=f"Shading language: {', '.join([*shaders.LANGUAGES, *shaders.ALIASES])}.")
 @click.option("--container", metavar="NAME",
@@ -32,8 +32,7 @@ def shader(manifest_path, lang, container, output, as_json):
     arguments in every language (see docs/shaders.md).
     """
     lang = shaders.language(lang)
-    if not Path(manifest_path).is_file():
-        raise BadInput(f"{manifest_path}: no such file")
+    require_regular_file(manifest_path)
     doc, layers = shaders.load_with_layers(manifest_path)
     container = shaders.choose_container(doc, container)
     textures = shaders.texture_files(manifest_path, doc, container, layers)  # BadInput for a missing one

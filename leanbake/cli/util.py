@@ -23,6 +23,12 @@ from leanbake import fileio
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.options import OPTION_FIELDS, BakeOptions
 
+#: The click type of every parameter naming a file a command reads.  Click checks nothing
+#: (its ``dir_okay=False`` would refuse a directory as a usage error, exit 2): the command
+#: refuses a directory, FIFO or device itself (:func:`leanbake.fileio.require_regular_file`,
+#: one line, exit 1), the same way for a file given on the command line and one a scene names.
+INPUT_FILE = click.Path()
+
 
 def parse_floats(text: str, what: str, example: str = "0.7,0.3") -> list[float]:
     """Finite numbers separated by commas (empty items ignored), or BadInput naming ``what``.
