@@ -108,6 +108,27 @@ def test_quiet_is_silent(heights, tmp_path):
     assert (p.returncode, p.stdout, p.stderr) == (0, "", "")
 
 
+
+@pytest.mark.parametrize("scale,slope_filter", [("1e200", "central"), ("1.7e308", "sobel")])
+def test_slopes_past_float_range_are_clamped_quietly(heights, tmp_path, scale, slope_filter):
+    """--height-scale so large that slopes square (or sum, for sobel) past float range: every
+    texel but flat ones is clamped to n.z = 0.01, and no NumPy warning reaches stderr, with
+    --quiet or --json; the textures hold no NaN (check is clean)."""
+    for mode in ("--quiet", "--json"):
+        out = tmp_path / f"out{mode}"
+        p = run_cli("bake", heights, "-o", out, mode, "--height-scale", scale,
+                    "--slope-filter", slope_filter, "--max-clamped", "1")
+        assert p.returncode == 0, p.stderr
+        assert "Warning" not in p.stderr
+        if mode == "--json":
+            assert all(json.loads(ln) for ln in p.stderr.splitlines())
+        else:
+            assert p.stderr == ""
+        doc = json.loads((out / "rock.lean.json").read_text())
+        assert doc["stats"]["clamped_texels"] == 20 * 24
+        assert run_cli("check", out).returncode == 0
+
+
 @pytest.mark.parametrize("args", [
     ["bake", "x.png"],                                  # missing -o
     ["bake", "x.png", "-o", "o", "--kind", "bump"],     # bad choice

@@ -96,6 +96,28 @@ def test_clamp_slopes_limits_length_and_counts(rng):
     assert maths.normals_from_slopes(out)[over][:, 2] == pytest.approx(0.01)
 
 
+
+@pytest.mark.parametrize("planes", [False, True])
+def test_huge_and_infinite_slopes_clamp_to_max_slope_without_warnings(planes):
+    """Slopes far past MAX_SLOPE (1e200, 1.7e308: their squares overflow) and infinite ones are
+    scaled back to length MAX_SLOPE, with no NumPy warning: a finite slope keeps its direction,
+    an infinite one the direction of its infinite components; the count is every such texel."""
+    m = maths.MAX_SLOPE
+    b = np.array([[[1e200, -1e200], [1.7e308, 0.0], [np.inf, 5.0]],
+                  [[-np.inf, np.inf], [0.0, -np.inf], [3.0, -4.0]]])
+    expect = np.array([[[m / np.sqrt(2), -m / np.sqrt(2)], [m, 0.0], [m, 0.0]],
+                       [[-m / np.sqrt(2), m / np.sqrt(2)], [0.0, -m], [3.0, -4.0]]])
+    with np.errstate(all="raise"):
+        if planes:
+            p = np.ascontiguousarray(np.moveaxis(b, -1, 0))
+            count = maths.clamp_slope_planes(p)
+            out = np.moveaxis(p, 0, -1)
+        else:
+            out, count = maths.clamp_slopes(b)
+    assert count == 5
+    np.testing.assert_allclose(out, expect, rtol=1e-15, atol=0)
+
+
 def test_symmetric_2x2_eigen_and_norm_match_numpy(rng):
     s = rng.standard_normal((200, 3))
     mats = np.stack([np.stack([s[:, 0], s[:, 1]], -1), np.stack([s[:, 1], s[:, 2]], -1)], -2)

@@ -97,9 +97,10 @@ def slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: str = 
     ndarray
         (H, W, 2) float64 texel-space slopes (b.x, b.y), height per texel.
     """
-    h = np.asarray(h, dtype=np.float64) * float(height_scale)
-    dh_dcol = _derivative(h, 1, edge, slope_filter)
-    dh_drow = _derivative(h, 0, edge, slope_filter)
+    with np.errstate(over="ignore"):   # a slope past float range is inf; clamp_slopes scales it back
+        h = np.asarray(h, dtype=np.float64) * float(height_scale)
+        dh_dcol = _derivative(h, 1, edge, slope_filter)
+        dh_drow = _derivative(h, 0, edge, slope_filter)
     bx = -dh_dcol
     # gl: +y is up (decreasing row), so dh/dy = -dh/drow and b.y = +dh/drow.
     by = dh_drow if normal_y == "gl" else -dh_drow
@@ -176,29 +177,62 @@ def band_slopes_from_height(h: np.ndarray, height_scale: float = 1.0, *, edge: s
     """
     if slope_filter not in SLOPE_FILTERS:
         raise ValueError(f"unknown slope filter {slope_filter!r}")
-    h = np.multiply(h, float(height_scale), dtype=np.float64)   # converted, then scaled: one pass
-    b = np.empty((2, h.shape[0] - 2, h.shape[1])) if out is None else out
-    if slope_filter == "sobel":
-        dcol = _col_derivative(h, edge)
-        np.negative(0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:]), out=b[0])
-        del dcol
-    else:   # -(d * 0.5) as d * -0.5, of the band's own rows only
-        _col_derivative(h[1:-1], edge, -0.5, out=b[0])
-    drow = np.subtract(h[2:], h[:-2], out=b[1])
-    drow *= 0.5
-    if slope_filter == "sobel":
-        b[1] = 0.25 * (_shift_cols(drow, -1, edge) + 2.0 * drow + _shift_cols(drow, 1, edge))
+    with np.errstate(over="ignore"):   # a slope past float range is inf; clamp_slope_planes scales it back
+        h = np.multiply(h, float(height_scale), dtype=np.float64)   # converted, then scaled: one pass
+        b = np.empty((2, h.shape[0] - 2, h.shape[1])) if out is None else out
+        if slope_filter == "sobel":
+            dcol = _col_derivative(h, edge)
+            np.negative(0.25 * (dcol[:-2] + 2.0 * dcol[1:-1] + dcol[2:]), out=b[0])
+            del dcol
+        else:   # -(d * 0.5) as d * -0.5, of the band's own rows only
+            _col_derivative(h[1:-1], edge, -0.5, out=b[0])
+        drow = np.subtract(h[2:], h[:-2], out=b[1])
+        drow *= 0.5
+        if slope_filter == "sobel":
+            b[1] = 0.25 * (_shift_cols(drow, -1, edge) + 2.0 * drow + _shift_cols(drow, 1, edge))
     # gl: +y is up (decreasing row), so dh/dy = -dh/drow and b.y = +dh/drow.
     if normal_y != "gl":
         np.negative(b[1], out=b[1])
     return b
 
 
+def _scaled_to_length(bx: np.ndarray, by: np.ndarray, max_slope: float) -> tuple[np.ndarray, np.ndarray]:
+    """(k,) slopes ``bx, by``, each longer than ``max_slope``, scaled back to that length.
+
+    A slope with an infinite component keeps the direction of its infinite
+    components (inf, y) -> (max_slope, 0) and (inf, inf) -> max_slope (1, 1) / sqrt 2,
+    so a slope past float range is clamped, not NaN.  ``np.hypot`` does not
+    overflow, so finite slopes of any size give no warning.
+
+    Parameters
+    ----------
+    bx, by : ndarray
+        (k,) float64 texel-space slope components with hypot(bx, by) > max_slope.
+    max_slope : float
+        The length to scale to (dimensionless).
+
+    Returns
+    -------
+    tuple of ndarray
+        (k,) float64 (b.x, b.y), each of length ``max_slope`` (to rounding).
+    """
+    length = np.hypot(bx, by)
+    inf = np.isinf(length)
+    if inf.any():   # only the infinite components give the direction
+        bx, by, length = bx.copy(), by.copy(), length.copy()
+        for c in (bx, by):
+            c[inf] = np.where(np.isinf(c[inf]), np.copysign(1.0, c[inf]), 0.0)
+        length[inf] = np.hypot(bx[inf], by[inf])
+    factor = max_slope / length
+    return bx * factor, by * factor
+
+
 def clamp_slope_planes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> int:
     """:func:`clamp_slopes` in place on planes (2, ...) = (b.x, b.y); returns the number clamped.
 
     The same test and scaling (``hypot > max_slope``), evaluated only where
-    b.x^2 + b.y^2 comes near max_slope^2.
+    max(|b.x|, |b.y|) comes near max_slope / sqrt 2 (no square is taken, so
+    slopes of any size, inf included, give no overflow warning).
 
     Parameters
     ----------
@@ -213,17 +247,14 @@ def clamp_slope_planes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> int:
     int
         The number of texels whose slope was scaled back.
     """
-    near = b[0] * b[0]
-    near += b[1] * b[1]
-    cand = np.flatnonzero(near > (max_slope * (1 - 1e-9)) ** 2)
+    near = np.abs(b[0])
+    np.maximum(near, np.abs(b[1]), out=near)   # hypot > m implies max(|x|, |y|) > m / sqrt 2
+    cand = np.flatnonzero(near > max_slope * (1 - 1e-9) / math.sqrt(2.0))
     if not cand.size:
         return 0
     bx, by = b[0].reshape(-1), b[1].reshape(-1)
-    length = np.hypot(bx[cand], by[cand])
-    over = cand[length > max_slope]
-    factor = max_slope / length[length > max_slope]
-    bx[over] *= factor
-    by[over] *= factor
+    over = cand[np.hypot(bx[cand], by[cand]) > max_slope]
+    bx[over], by[over] = _scaled_to_length(bx[over], by[over], max_slope)
     return int(over.size)
 
 
@@ -232,6 +263,8 @@ def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarra
 
     This is the same as clamping n.z to ``NZ_MIN`` and renormalizing n.xy.
     Returns the clamped (H, W, 2) slopes and the number of texels clamped.
+    An infinite slope keeps the direction of its infinite components
+    (see :func:`_scaled_to_length`); no slope gives a NumPy warning.
 
     Parameters
     ----------
@@ -247,12 +280,12 @@ def clamp_slopes(b: np.ndarray, max_slope: float = MAX_SLOPE) -> tuple[np.ndarra
     count : int
         The number of texels clamped.
     """
-    length = np.hypot(b[..., 0], b[..., 1])
-    over = length > max_slope
+    over = np.hypot(b[..., 0], b[..., 1]) > max_slope
     count = int(np.count_nonzero(over))
     if count:
         b = b.copy()
-        b[over] *= (max_slope / length[over])[:, None]
+        x, y = _scaled_to_length(b[over][:, 0], b[over][:, 1], max_slope)
+        b[over] = np.stack([x, y], axis=-1)
     return b, count
 
 
