@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import OpenImageIO as oiio
+import pytest
 
 from conftest import height_png, run_cli
 from leanbake.evaluation import evaluate
@@ -88,3 +90,79 @@ def test_panel_errors_remove_the_truths_own_noise_and_cover_the_exact_error():
         assert naive - exact > 3 * fig["ci95"] or count == 256
         cis.append(fig["ci95"])
     assert cis[1] < 0.5 * cis[0]
+
+
+def test_panel_errors_are_scale_free_and_none_for_an_unresolved_truth():
+    """The relative error sqrt(mean((X - T)^2) / mean(T^2)) and its ci95 do not change when every
+    radiance is scaled by c, down to c = 1e-150 (where mean(T^2)^2 and the radiance^4 variances underflow to 0).  A truth
+    whose mean square is within its own noise has no relative error: a black truth, or one whose
+    every lit pixel is lit by one sub-sample of four (its variance estimate is then exactly
+    truth^2): value and ci95 are None."""
+    rng = np.random.default_rng(5)
+    H, W, count = 20, 30, 16
+    T = 1.0 + rng.random((H, W))
+    X = T + 0.2 * rng.standard_normal((H, W))
+    samples = T + rng.normal(0.0, 0.5, (count, H, W))
+    sums = np.stack([samples[k::preview.TRUTH_SUBSETS].sum(0) for k in range(preview.TRUTH_SUBSETS)])
+    figs = {}
+    for c in (1.0, 1e-150):
+        truth, var = preview.truth_from_subsets(sums * c, count)
+        figs[c] = preview.panel_errors({"x": X * c, "truth": truth, "truth_var": var}, ["x"])["x"]
+    assert figs[1.0]["value"] > 0
+    for key in ("value", "ci95"):
+        assert figs[1e-150][key] == pytest.approx(figs[1.0][key], rel=1e-9)
+
+    glints = np.zeros((preview.TRUTH_SUBSETS, H, W))
+    glints[rng.integers(0, preview.TRUTH_SUBSETS, (H, W)), np.arange(H)[:, None], np.arange(W)] = 5.0
+    for sums in (np.zeros_like(glints), glints, glints * 1e-300):
+        truth, var = preview.truth_from_subsets(sums, preview.TRUTH_SUBSETS)
+        fig = preview.panel_errors({"x": X, "truth": truth, "truth_var": var}, ["x"])["x"]
+        assert fig == {"value": None, "ci95": None}
+
+
+def _random_heights(path):
+    """64 x 64 16-bit random heights: at --height-scale 100 the truth's glints are one sub-sample each."""
+    from conftest import write_image
+    return write_image(path, (np.random.default_rng(0).random((64, 64)) * 65535).astype(np.uint16))
+
+
+def test_preview_of_an_unresolved_truth_writes_null_figures_and_a_warning(tmp_path):
+    src = _random_heights(tmp_path / "r.png")
+    out = tmp_path / "p.png"
+    p = run_cli("preview", src, "-o", out, "--json", "--width", "64", "--height", "32", "--supersample", "2",
+                "--height-scale", "100")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert set(doc["rmse_vs_truth"].values()) == {None}
+    assert any("not resolved" in w for w in doc["warnings"])
+    lines = [json.loads(ln) for ln in p.stderr.splitlines()]   # --json: stderr is JSON lines only
+    assert any("not resolved" in ln.get("warning", "") for ln in lines)
+    assert any("plain n/a" in ln.get("message", "") for ln in lines)
+    assert out.read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_failed_preview_keeps_the_earlier_png(tmp_path, monkeypatch):
+    """The PNG is staged and renamed only once everything is computed: an error while computing
+    the figures leaves the earlier preview as it was, and no temporary file."""
+    src = _random_heights(tmp_path / "r.png")
+    out = tmp_path / "p.png"
+    out.write_bytes(b"earlier preview")
+    surface = evaluate.Surface("r", maths.slopes_from_height(np.random.default_rng(0).random((16, 16))))
+
+    def broken(images, keys):
+        raise ZeroDivisionError("figures")
+    monkeypatch.setattr(preview, "panel_errors", broken)
+    with pytest.raises(ZeroDivisionError):
+        preview.preview(surface, 100.0, BakeOptions(), out, width=16, height=16, supersample=1)
+    assert out.read_bytes() == b"earlier preview"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png", "r.png"]
+
+
+def test_preview_to_a_file_name_that_is_not_utf8(tmp_path):
+    src = _random_heights(tmp_path / "r.png")
+    name = os.fsdecode(b"p\xff.png")
+    p = run_cli("preview", src, "-o", tmp_path / name, "-q", "--width", "32", "--height", "16",
+                "--supersample", "1")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
+    assert [q.name for q in tmp_path.iterdir() if q.name.startswith(".")] == []

@@ -208,7 +208,8 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     for line in result["warnings"]:  # shown even with --quiet
         progress.warning(line)
     ci = result["rmse_vs_truth_ci95"]
-    errs = ", ".join(f"{k} {v:.3g} ± {ci[k]:.2g}" for k, v in result["rmse_vs_truth"].items())
+    errs = ", ".join(f"{k} {preview_mod.describe_figure({'value': v, 'ci95': ci[k]})}"
+                     for k, v in result["rmse_vs_truth"].items())
     progress.message(f"leanbake: wrote {output} (relative RMS error vs ground truth: {errs})")
     if as_json:
         emit_json({"ok": True, **result})

@@ -28,6 +28,7 @@ white) and a 1/2.2 display gamma.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import OpenImageIO as oiio
@@ -36,6 +37,7 @@ from leanbake.evaluation import techniques
 from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
+from leanbake.fileio import OutputSet
 
 CAMERA_HEIGHT = 1.0
 PITCH_DEG = 20.0
@@ -244,6 +246,53 @@ def truth_from_subsets(sums: np.ndarray, count: int) -> tuple[np.ndarray, np.nda
     return truth, sigma2 / count
 
 
+#: The truth's noise-corrected mean square must exceed this fraction of its raw mean square for
+#: a relative error to exist: below it the two terms cancel to rounding (a pixel with one lit
+#: sub-sample of four has variance estimate exactly truth^2, so an unresolved truth gives 0).
+RESOLVED_FRACTION = 1e-9
+
+
+def relative_figure(e2: float, v_e2: float, n2: float, v_n2: float) -> dict:
+    """sqrt(e2 / n2) with its delta-method ci95, or ``None`` for both when it does not exist.
+
+    sd = 0.5 / r * sqrt(v_e2 / n2^2 + r^4 v_n2 / n2^2) for r = sqrt(e2 / n2), computed as
+    0.5 / r * hypot(sqrt(v_e2) / n2, r^2 sqrt(v_n2) / n2): n2 is divided out before any
+    square is taken, so a tiny n2 neither underflows to a division by zero nor overflows.
+
+    Parameters
+    ----------
+    e2, v_e2 : float
+        The squared error's mean and the variance of that mean (radiance^2, radiance^4).
+    n2, v_n2 : float
+        The truth's mean square and its variance, the same units; ``n2 <= 0`` means the truth
+        is not resolved.
+
+    Returns
+    -------
+    dict
+        ``{"value", "ci95"}``, dimensionless; both ``None`` when n2 <= 0 or either is past
+        float range (JSON ``null``).
+    """
+    none = {"value": None, "ci95": None}
+    if not n2 > 0:
+        return none
+    rel2 = e2 / n2
+    value = math.sqrt(rel2)
+    if value > 0:
+        sd = 0.5 / value * math.hypot(math.sqrt(v_e2) / n2, rel2 * math.sqrt(v_n2) / n2)
+    else:
+        sd = math.sqrt(math.sqrt(v_e2) / n2)
+    ci95 = 1.96 * sd
+    return {"value": value, "ci95": ci95} if math.isfinite(value) and math.isfinite(ci95) else none
+
+
+def describe_figure(figure: dict) -> str:
+    """``VALUE ± CI95`` of a :func:`relative_figure` for a message, ``n/a`` when it does not exist."""
+    if figure["value"] is None:
+        return "n/a"
+    return f"{figure['value']:.3g} ± {figure['ci95']:.2g}"
+
+
 def panel_errors(images: dict, keys) -> dict[str, dict]:
     """Each panel's relative RMS error against the truth, corrected for the truth's own noise, with ci95.
 
@@ -251,7 +300,10 @@ def panel_errors(images: dict, keys) -> dict[str, dict]:
     (``truth_var``), so mean((X - T')^2) over-states mean((X - T)^2) by mean(v), and mean(T'^2)
     over-states mean(T^2) by the same.  Both are subtracted.  The ci95 is the delta method on
     the ratio, with Var(mean((X - T')^2)) ~ 4 mean((X - T)^2 v) / P^2 over P pixels (the
-    truth's noise is independent from pixel to pixel).
+    truth's noise is independent from pixel to pixel).  Radiances are first divided by the
+    brightest pixel's (the ratios do not change).  When mean(T'^2) - mean(v) is not above
+    :data:`RESOLVED_FRACTION` of mean(T'^2) (a black truth, or every lit pixel lit by one
+    sub-sample) there is no relative error: value and ci95 are ``None``.
 
     Parameters
     ----------
@@ -263,25 +315,27 @@ def panel_errors(images: dict, keys) -> dict[str, dict]:
     Returns
     -------
     dict
-        key -> ``{"value", "ci95"}``, dimensionless.
+        key -> ``{"value", "ci95"}``, dimensionless (see :func:`relative_figure`).
     """
     truth, var = images["truth"], images["truth_var"]
+    keys = list(keys)
+    # in units of the brightest pixel: the figures are ratios, a dim truth's radiance^4 terms
+    # would underflow and a bright panel's squares over a dim truth's peak could overflow
+    peak = max(float(np.max(np.abs(images[k]))) for k in ["truth", *keys])
+    unit = peak if peak > 0 else 1.0
+    truth, var = truth / unit, var / unit ** 2
     P = truth.size
-    norm2 = max(float(np.mean(truth ** 2) - np.mean(var)), 1e-300)
+    m2 = float(np.mean(truth ** 2))
+    norm2 = m2 - float(np.mean(var))
+    if not norm2 > RESOLVED_FRACTION * m2:
+        norm2 = 0.0
+    v_n2 = 4.0 * float(np.sum(truth ** 2 * var)) / P ** 2
     out = {}
     for k in keys:
-        d2 = (images[k] - truth) ** 2
+        d2 = (images[k] / unit - truth) ** 2
         e2 = max(float(np.mean(d2 - var)), 0.0)
         v_e2 = 4.0 * float(np.sum(np.maximum(d2 - var, 0.0) * var)) / P ** 2 + 2.0 * float(np.sum(var ** 2)) / P ** 2
-        v_n2 = 4.0 * float(np.sum(truth ** 2 * var)) / P ** 2
-        rel2 = e2 / norm2
-        # delta method for sqrt(e2 / n2)
-        value = math.sqrt(rel2)
-        if value > 0:
-            sd = 0.5 / value * math.sqrt(v_e2 / norm2 ** 2 + rel2 ** 2 * v_n2 / norm2 ** 2)
-        else:
-            sd = math.sqrt(math.sqrt(v_e2) / norm2)
-        out[k] = {"value": value, "ci95": 1.96 * sd}
+        out[k] = relative_figure(e2, v_e2, norm2, v_n2)
     return out
 
 
@@ -473,13 +527,18 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
     return np.concatenate(cols[:-1], axis=1)
 
 
-def write_png(path, rgb: np.ndarray) -> None:
-    """Write (H, W, 3) values in [0, 1] as an 8-bit PNG with OpenImageIO.
+def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
+    """Stage (H, W, 3) values in [0, 1] as an 8-bit PNG ``path`` in ``outputs`` (OpenImageIO).
+
+    OpenImageIO is given the staged file's descriptor name (``/proc/self/fd/N``), not its
+    path, so a file name that is not UTF-8 is written like any other.
 
     Parameters
     ----------
+    outputs : OutputSet
+        Where the PNG is staged; it replaces ``path`` when the set commits.
     path : str or Path
-        The PNG to write.
+        The PNG's final name.
     rgb : ndarray
         (H, W, 3) display values in [0, 1] (clipped).
 
@@ -488,19 +547,22 @@ def write_png(path, rgb: np.ndarray) -> None:
     None
         OutputError on a failed write.
     """
-    path = str(path)
     data = np.ascontiguousarray(np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     h, w = data.shape[:2]
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise OutputError(f"{path}: cannot create an image writer: {oiio.geterror().strip()}")
-    spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
-    spec.attribute("oiio:ColorSpace", "sRGB")
-    if not out.open(path, spec) or not out.write_image(data):
-        err = out.geterror().strip()
+    fd = os.open(outputs.stage(path), os.O_WRONLY)
+    try:
+        out = oiio.ImageOutput.create("png")
+        if out is None:
+            raise OutputError(f"{path}: cannot create an image writer: {oiio.geterror().strip()}")
+        spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
+        spec.attribute("oiio:ColorSpace", "sRGB")
+        if not out.open(f"/proc/self/fd/{fd}", spec) or not out.write_image(data):
+            err = out.geterror().strip()
+            out.close()
+            raise OutputError(f"{path}: cannot write: {err}")
         out.close()
-        raise OutputError(f"{path}: cannot write: {err}")
-    out.close()
+    finally:
+        os.close(fd)
 
 
 def preview(surface: techniques.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
@@ -539,7 +601,9 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
     -------
     dict
         ``path``, ``shininess``, panel size, ``renderer``, ``rmse_vs_truth``
-        (dimensionless) and, with a precision map, ``flagged_pixels``.
+        (dimensionless; ``None`` for a truth not resolved, see :func:`panel_errors`),
+        ``warnings`` and, with a precision map, ``flagged_pixels``.  The PNG is
+        staged and replaces ``path`` only once everything is computed.
     """
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
@@ -551,13 +615,21 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
         images = render(surface, s, options, width, height, supersample)
     if smax is not None:
         images["flagged"] = flagged_pixels(smax, s, width, height)
-    write_png(path, compose(images))
     figures = panel_errors(images, [k for k, _ in PANELS[:3]])
+    rgb = compose(images)
+    with OutputSet() as out:   # everything is computed: only the write itself can fail now
+        write_png(out, path, rgb)
     errs = {k: f["value"] for k, f in figures.items()}
-    loose = [k for k, f in figures.items() if not f["ci95"] <= CI_TARGET * max(f["value"], 1e-12)]
+    unresolved = [k for k, f in figures.items() if f["value"] is None]
+    loose = [k for k, f in figures.items()
+             if f["value"] is not None and not f["ci95"] <= CI_TARGET * max(f["value"], 1e-12)]
     warnings = [f"the ground truth is not converged at --supersample {supersample}: "
-                + ", ".join(f"{k} {figures[k]['value']:.3g} ± {figures[k]['ci95']:.2g}" for k in loose)
+                + ", ".join(f"{k} {describe_figure(figures[k])}" for k in loose)
                 + f" (ci95 above {CI_TARGET:.0%}); raise --supersample"] if loose else []
+    if unresolved:
+        warnings.append(f"the ground truth is not resolved at --supersample {supersample}: its mean "
+                        "square is within its own noise, so there is no relative error for "
+                        + ", ".join(unresolved) + "; raise --supersample")
     return {"path": str(path), "shininess": s, "panel_width": width, "panel_height": height,
             "renderer": "gpu" if gpu else "numpy", "rmse_vs_truth": errs,
             "rmse_vs_truth_ci95": {k: f["ci95"] for k, f in figures.items()}, "warnings": warnings,
