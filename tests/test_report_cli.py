@@ -91,3 +91,16 @@ def test_report_bad_input_is_one_line(tmp_path, rng):
         assert p.returncode == 1, (args, p.stderr)
         assert p.stderr.count("\n") == 1 and p.stderr.startswith("leanbake: error:"), p.stderr
         assert "Traceback" not in p.stderr
+
+
+def test_report_of_a_1x1_map(tmp_path):
+    """A 1x1 map has one level and one slope: every technique's lobe is that texel's own lobe
+    (exact up to rounding), and the shaders are timed on level 0, the only level."""
+    one = height_png(tmp_path / "one.png", np.full((1, 1), 0.3))
+    p = run_cli("report", one, "--json", "-q", "--gpu-timing", "off", *FAST)
+    assert p.returncode == 0, p.stderr
+    (surface,) = json.loads(p.stdout)["surfaces"]
+    assert (surface["width"], surface["height"], len(surface["levels"])) == (1, 1, 1)
+    for r in surface["results"]:
+        assert r["lobe_overall"] < 1e-12 and r["mean_overall"] == r["cov_overall"] == 0, r["technique"]
+        assert 0 < r["shade_time"]["median"] < float("inf")

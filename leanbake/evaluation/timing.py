@@ -82,8 +82,8 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encodin
 
     Times decode (stored texels -> values), decode-to-lobe and
     :func:`leanbake.evaluation.shading.log_ndf` at ``pixels`` (texel,
-    half-vector) pairs drawn from level-1 texels of a 256 x 256 crop, once to
-    warm up and then ``repeats`` times.  Returns {"median", "q1", "q3",
+    half-vector) pairs drawn from level-1 texels of a 256 x 256 crop (level 0
+    of a 1 x 1 map, which has no level 1), once to warm up and then ``repeats`` times.  Returns {"median", "q1", "q3",
     "iqr", "repeats"} in ms per 10^6 pixels: this machine, under its load.
 
     Parameters
@@ -116,7 +116,7 @@ def shading_time(tech: Technique, ev: Evaluation, pixels: int = 1 << 18, encodin
     stored, ranges = {}, {}
     for role, levels in roles.items():
         coded = encode_levels(levels, enc, keep_decoded=False)
-        lv = coded.stored[1]
+        lv = coded.stored[min(1, len(coded.stored) - 1)]   # level 1; a 1x1 map's only level
         flat = lv.reshape(-1, lv.shape[-1])
         stored[role] = flat[rng.integers(0, len(flat), pixels)]
         ranges[role] = (coded.scale, coded.offset)
