@@ -60,6 +60,7 @@ layers = [{{ name = "warp", source = "sx.png", height_scale = 3 }}, {{ name = "w
 
 def write_scene(d, text=None, targets='["dds"]'):
     make_sources(d)
+    (d / "hostile.toml").write_text("bake = 5\n")   # a preset whose [bake] is not a table
     p = d / "scene.toml"
     p.write_text(text if text is not None else SCENE.format(targets=targets))
     return p
@@ -124,6 +125,7 @@ BAD = [
     ("weights = [1.0, -0.5]", "weights = [1.0]", ["expected 2 numbers"], 20),
     ("relative_motion = true", "", ["exactly one of"], None),
     ('targets = ["dds"]', 'targets = ["playstation"]', ["unknown target"], 3),
+    ('targets = ["dds"]', 'targets = ["hostile.toml"]', ["hostile.toml: bake must be a table"], 3),
     ("[materials.rock]", "[materials.rock", ["invalid TOML"], None),
     ("tolerance = 0.01", "tolerance = 0.01\nshininess = inf", ["scene.shininess", "finite"], 5),
     ("weights = [1.0, -0.5]", "weights = [nan, -0.5]", ["expected 2 numbers"], 20),

@@ -18,6 +18,68 @@ from leanbake.fileio import open_regular
 OPTION_NAMES = set(OPTION_FIELDS)
 #: Preset keys that are not bake options but are understood elsewhere.
 EXTRA_KEYS = {"shininess"}
+#: The TOML type names of the values tomllib gives, for messages.
+_TOML_TYPES = ((bool, "a boolean"), (int, "an integer"), (float, "a float"), (str, "a string"),
+               (list, "an array"), (dict, "a table"))
+
+
+def _toml_type(value) -> str:
+    """``value``'s TOML type for a message: ``a boolean``, ``an array`` (bool before int: a bool is an int)."""
+    return next((name for t, name in _TOML_TYPES if isinstance(value, t)), "a date or time")
+
+
+def value_kind(key: str) -> str:
+    """What a ``[bake]`` key holds, from its :class:`BakeOptions` annotation.
+
+    Parameters
+    ----------
+    key : str
+        An option name or an extra key (``shininess``).
+
+    Returns
+    -------
+    str
+        ``number`` (a float field or ``shininess``), ``list`` (a tuple of names) or ``string``.
+    """
+    if key in EXTRA_KEYS:
+        return "number"
+    annotation = str(OPTION_FIELDS[key].type)
+    return "list" if annotation.startswith("tuple") else "number" if "float" in annotation else "string"
+
+
+def _checked_value(where: str, key: str, value):
+    """A ``[bake]`` value of the right TOML type, in its Python form; BadInput naming the file and key.
+
+    A number is an integer or float, never a boolean (``true`` is not 1); a list is an array of
+    strings or, as ``--format`` and ``--shaders`` take them, one comma-separated string.
+
+    Parameters
+    ----------
+    where : str
+        The preset, for the message.
+    key : str
+        The key.
+    value
+        Its value as tomllib read it.
+
+    Returns
+    -------
+    float, str or tuple of str
+    """
+    kind = value_kind(key)
+    if kind == "number" and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if kind == "string" and isinstance(value, str):
+        return value
+    if kind == "list":
+        if isinstance(value, str):
+            return tuple(x.strip() for x in value.split(",") if x.strip())
+        if isinstance(value, list) and all(isinstance(x, str) for x in value):
+            return tuple(value)
+        expected = "an array of strings (or one comma-separated string)"
+    else:
+        expected = "a number" if kind == "number" else "a string"
+    raise BadInput(f"{where}: [bake] {key} must be {expected}, not {_toml_type(value)}")
 
 
 def available() -> list[str]:
@@ -62,7 +124,9 @@ def load(name_or_path: str) -> dict:
     Returns
     -------
     dict
-        Option name -> value; BadInput for unreadable TOML or unknown keys.
+        Option name -> value (numbers as float, lists as tuples of str); BadInput for
+        unreadable TOML, a ``bake`` that is not a table, unknown keys or a value of the
+        wrong type (see :func:`_checked_value`).
     """
     where, text = _read(name_or_path)
     try:
@@ -70,10 +134,12 @@ def load(name_or_path: str) -> dict:
     except tomllib.TOMLDecodeError as e:
         raise BadInput(f"{where}: invalid TOML: {e}") from None
     table = doc.get("bake", {})
+    if not isinstance(table, dict):
+        raise BadInput(f"{where}: bake must be a table ([bake] and key = value lines), not {_toml_type(table)}")
     unknown = set(table) - OPTION_NAMES - EXTRA_KEYS
     if unknown:
         raise BadInput(f"{where}: unknown key(s) in [bake]: {', '.join(sorted(unknown))}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    return {k: _checked_value(where, k, v) for k, v in table.items()}
 
 
 def resolve(preset: str | None, overrides: dict) -> tuple[BakeOptions, dict]:
