@@ -182,6 +182,36 @@ def test_combine_matches_direct_bake(tmp_path):
             assert np.abs(a[n] - b[n]).max() <= bc[n] + bd[n] + 1e-12, (k, n)
 
 
+
+def test_combine_applies_max_clamped_to_the_combined_surface(tmp_path, rng):
+    """Each layer is gentle, but the weighted sum is steeper than n.z = 0.01 everywhere (and past
+    float range at weights 1e308): combine fails as bake does, in one line, before writing;
+    with --max-clamped 1 it bakes, counting the texels where |t b_a + u b_b| > MAX_SLOPE,
+    with no NumPy warning."""
+    h = {n: np.rint((0.5 + 0.4 * rng.random((16, 16))) * 65535) / 65535 for n in ("a", "b")}
+    for n in h:
+        height_png(tmp_path / f"{n}.png", h[n])
+    out = tmp_path / "o"
+    for w, weights in ((1e4, "1e4,1e4"), (1e308, "1e308,1e308")):
+        with np.errstate(over="ignore"):
+            b = w * maths.slopes_from_height(h["a"]) + w * maths.slopes_from_height(h["b"])
+        steep = int(np.count_nonzero(np.hypot(b[..., 0], b[..., 1]) > maths.MAX_SLOPE))
+        assert steep > 0.9 * 256
+        p = run_cli("combine", tmp_path / "a.png", tmp_path / "b.png", "--weights", weights, "-o", out, "-q")
+        assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+        assert p.stderr.startswith("leanbake: error: a_b_combined (the combined surface): ")
+        assert "were clamped, above the 1% allowed by --max-clamped" in p.stderr
+        assert not list(out.glob("a_b_combined*")), list(out.iterdir())
+        p = run_cli("combine", tmp_path / "a.png", tmp_path / "b.png", "--weights", weights, "-o", out, "-q",
+                    "--max-clamped", "1")
+        assert (p.returncode, p.stderr) == (0, ""), p.stderr
+        stats = json.loads((out / "a_b_combined.lean.json").read_text())["stats"]
+        assert (stats["clamped_texels"], stats["texels"]) == (steep, 256)
+        assert run_cli("check", out).returncode == 0
+        for f in out.glob("a_b_combined*"):
+            f.unlink()
+
+
 def test_combine_normal_layers_add_slopes(tmp_path, rng):
     """For normal maps the slopes add: combine(n1, n2; t, u) has B = t b1 + u b2 at level 0."""
     b1 = rng.normal(0, 0.3, (16, 16, 2))

@@ -33,7 +33,7 @@ import numpy as np
 from leanbake import paths
 from leanbake.core import pipeline
 from leanbake.formats import manifest
-from leanbake.core import maths, precision
+from leanbake.core import inputs, maths, precision
 from leanbake import shaders as shaders_mod
 from leanbake.options import BakeOptions
 from leanbake.errors import BadInput
@@ -627,7 +627,8 @@ def combined_slopes(loaded: list[LoadedLayer], weights: list[float]) -> tuple[np
     clamped : int
         Texels clamped.
     """
-    b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))
+    with np.errstate(over="ignore"):   # a sum past float range is inf; clamp_slopes scales it back
+        b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))
     return maths.clamp_slopes(b)
 
 
@@ -638,6 +639,8 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
 
     ``layers``: two or more images or LEAN manifests of one size; ``weights``:
     one real number per layer.  Writes ``NAME.lean1/.lean2`` and ``NAME.lean.json``.
+    Like a bake, it fails (BadInput, nothing written) when more than
+    ``options.max_clamped`` of the combined surface's texels are clamped.
 
     Parameters
     ----------
@@ -683,6 +686,9 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
     outdir = ensure_dir(outdir, root)
     progress.step(f"{name}: combining {len(loaded)} layers")
     b, clamped = combined_slopes(loaded, weights)
+    # bake's --max-clamped check on the sum; each layer's invalid texels were checked as it loaded
+    inputs.check_clamp_counts(f"{name} (the combined surface)", int(b.shape[0] * b.shape[1]), clamped, 0,
+                              options.max_clamped)
     roles = pipeline.lean_roles(b, options)
     b_max = float(np.abs(b).max())  # the mean slope never exceeds level 0's
     texel, _ = precision.texel_records(roles, options.pixel_formats())
