@@ -1,10 +1,13 @@
 """``python -m leanbake`` and the ``leanbake`` command.
 
-SIGINT and SIGTERM are handled from the first instant: while the command
-line is still being imported (about a second), an interrupt prints the one
-line every interrupt prints and exits 130 (nothing has been written yet).
-The commands then install handlers that unwind their work (see
-:func:`leanbake.cli.util.user_errors`).
+The interrupt signals (SIGINT, SIGTERM, SIGHUP: :data:`leanbake.errors.INTERRUPT_SIGNALS`)
+are handled from this module's first instant (the interpreter's own start-up, some 20 ms,
+comes before it): while the command line is still being imported, an interrupt prints the
+one line every interrupt prints and exits 130 (nothing has been written yet).  The commands
+then install handlers that unwind their work (see :func:`leanbake.cli.util.user_errors`).
+
+A standard descriptor closed by the caller (``2>&-``) is opened on ``/dev/null`` first
+(:func:`open_closed_std_fds`).
 
 Before numpy is imported, the command keeps numpy's OpenBLAS from starting
 helper threads (:func:`leanbake.workers.no_blas_threads`).
@@ -16,10 +19,42 @@ teardown of every module (:func:`exit_without_teardown`).
 import os
 import signal
 
+from leanbake.errors import INTERRUPT_SIGNALS
+
 
 def _interrupted_early(signum, frame):
-    os.write(2, b"leanbake: interrupted; earlier outputs are untouched\n")
+    try:
+        os.write(2, b"leanbake: interrupted; earlier outputs are untouched\n")
+    except OSError:  # a terminal that hung up
+        pass
     os._exit(130)
+
+
+def open_closed_std_fds() -> None:
+    """Open ``/dev/null`` on each of descriptors 0, 1 and 2 that the caller closed (``2>&-``).
+
+    Otherwise the first file leanbake opens would take the number, a library's message to
+    "stderr" would be written into it, and Python's ``sys.stderr`` would be None (every
+    progress line an error).  A run with stderr closed thus runs and prints nothing there.
+
+    Returns
+    -------
+    None
+    """
+    import sys
+
+    for fd, name, mode in ((0, "stdin", "r"), (1, "stdout", "w"), (2, "stderr", "w")):
+        try:
+            os.fstat(fd)
+            continue
+        except OSError:
+            pass
+        null = os.open(os.devnull, os.O_RDWR)  # the lowest free number: fd, as those below are open
+        if null != fd:
+            os.dup2(null, fd)
+            os.close(null)
+        if getattr(sys, name) is None:
+            setattr(sys, name, open(fd, mode, closefd=False))
 
 
 def exit_without_teardown(done: SystemExit) -> None:
@@ -73,8 +108,9 @@ def run() -> None:
     None
         Exits the process with the command's status.
     """
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in INTERRUPT_SIGNALS:
         signal.signal(sig, _interrupted_early)
+    open_closed_std_fds()
     from leanbake.workers import no_blas_threads  # does not import numpy
 
     no_blas_threads()

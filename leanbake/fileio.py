@@ -30,7 +30,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from leanbake.errors import BadInput, LeanbakeError, OutputError
+from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError, OutputError
 
 #: The advisory lock file of an output directory (never a temporary file, never an output).
 LOCK_NAME = ".leanbake.lock"
@@ -462,7 +462,7 @@ def ensure_dir(path, root=None) -> Path:
 
 
 #: Signals held back while files are created and recorded, or renamed into place.
-HELD_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+HELD_SIGNALS = frozenset(INTERRUPT_SIGNALS)
 
 #: Nesting depth of :func:`signals_held` in the main thread (only the outermost block acts).
 _held_depth = 0
@@ -475,7 +475,8 @@ def _deliver(signum: int) -> None:
 
 @contextlib.contextmanager
 def signals_held():
-    """Hold SIGINT and SIGTERM back (in the main thread; a no-op elsewhere) until the block ends.
+    """Hold the interrupt signals (:data:`HELD_SIGNALS`) back (in the main thread; a no-op
+    elsewhere) until the block ends.
 
     An interrupt that arrives meanwhile takes effect right after the block.
     Two things hold it back, because blocking alone is not enough:
@@ -807,7 +808,7 @@ class OutputSet:
     def commit(self) -> None:
         """Rename every staged file into place, in the order staged.
 
-        SIGINT and SIGTERM are held back during the renames, so an
+        The interrupt signals are held back during the renames, so an
         interruption cannot leave a mix of old and new outputs; it takes
         effect right after.
 

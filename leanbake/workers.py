@@ -6,8 +6,9 @@ call per worker at a time, and knows which call each worker runs.  So:
 * **A worker that dies mid-job** (the OOM killer's SIGKILL) ends the run with
   :class:`WorkerDied`, one line naming the job and the signal; the other
   workers are stopped (their jobs cancelled) before it is raised.
-* **Ctrl-C / SIGTERM.** Workers ignore SIGINT (the parent owns the
-  terminal's interrupt); the parent stops them with SIGTERM, on which a
+* **Ctrl-C / SIGTERM / SIGHUP.** Workers ignore SIGINT and SIGHUP from their first
+  instant (:data:`TERMINAL_SIGNALS`: the parent owns the terminal's signals); the parent
+  stops them with SIGTERM, on which a
   worker unwinds its job (an :class:`~leanbake.fileio.OutputSet` removes its
   temporary files) and exits with status 130 without a traceback.  Workers
   that do not end within :data:`STOP_SECONDS` are killed; a killed writer's
@@ -368,6 +369,10 @@ def _on_sigterm(signum, frame):
     raise _Stopped
 
 
+def _exit_at_once(signum, frame):
+    os._exit(130)
+
+
 def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
     """Ask Linux to send ``sig`` to this process when its parent dies; False where unsupported.
 
@@ -397,19 +402,23 @@ def _worker_main(conn, parent_pid: int, threads: int, preload: tuple[str, ...] =
     interpreter's teardown: it holds no state worth tearing down, and the
     parent waits for its exit.
     """
-    no_blas_threads()  # before set_thread_budget imports OpenImageIO, and with it numpy
-    set_thread_budget(threads)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _on_sigterm)
-    set_parent_death_signal(signal.SIGTERM)
+    for sig in TERMINAL_SIGNALS:  # ignored since exec already (see WorkerPool); for any other start
+        signal.signal(sig, signal.SIG_IGN)
     try:
-        # Started with SIGINT and SIGTERM blocked (see WorkerPool): deliver them now, inside
-        # the block that turns a SIGTERM into a quiet exit.
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)
+        # Until the first job a SIGTERM ends the worker at once, quietly, with 130: it has
+        # written nothing, and an exception raised inside an import would reach the
+        # libraries being imported (numpy turns it into an ImportError, a class body into a
+        # RuntimeError), not this block.  (Before this line the default action ends it.)
+        signal.signal(signal.SIGTERM, _exit_at_once)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # in case a start held them back
+        set_parent_death_signal(signal.SIGTERM)
         if os.getppid() != parent_pid:  # the parent died before the death signal was set
             raise _Stopped
+        no_blas_threads()  # before set_thread_budget imports OpenImageIO, and with it numpy
+        set_thread_budget(threads)
         for name in preload:
             importlib.import_module(name)
+        signal.signal(signal.SIGTERM, _on_sigterm)  # from here: unwind the job, then exit 130
         while True:
             try:
                 msg = conn.recv()
@@ -451,6 +460,37 @@ def _death(exitcode: int | None) -> str:
     return f"exited with status {exitcode}"
 
 
+#: The terminal's signals, which the parent owns (it stops its workers with SIGTERM): a worker
+#: ignores them from its first instant.
+TERMINAL_SIGNALS = (signal.SIGINT, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def _ignored_by_children():
+    """Ignore :data:`TERMINAL_SIGNALS` while workers are spawned, so that they start ignoring them.
+
+    An ignored signal stays ignored through ``exec``, and Python then leaves it so; a Ctrl-C
+    to the process group while a worker's interpreter is still starting (its ``site``
+    imports) therefore cannot print a KeyboardInterrupt traceback there.  Ignoring a signal
+    discards one pending in this process, so a pending one is raised again afterwards (inside
+    :func:`leanbake.fileio.signals_held` it then takes effect when that block ends).
+
+    Yields
+    ------
+    None
+    """
+    sigs = [s for s in TERMINAL_SIGNALS if signal.getsignal(s) is not None]  # None: not Python's to set
+    pending = signal.sigpending() & set(sigs)
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in sigs}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for s in sorted(pending):
+            signal.raise_signal(s)
+
+
 class _Worker:
     def __init__(self, ctx, parent_pid: int, threads: int, preload: tuple[str, ...]) -> None:
         self.conn, child = ctx.Pipe(duplex=True)
@@ -490,7 +530,7 @@ class WorkerPool:
         from multiprocessing import get_context  # only process pools need it: not imported by a bake
 
         ctx = get_context("spawn")
-        with signals_held():  # workers start with them blocked, until their handlers are in place
+        with signals_held(), _ignored_by_children():
             try:
                 for _ in range(self.size):
                     self.workers.append(_Worker(ctx, os.getpid(), self.threads, self.preload))

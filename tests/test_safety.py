@@ -279,12 +279,13 @@ def test_disk_full_during_parallel_build_ends_and_closes_pipes(tmp_path, small_d
 # --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("sig, count, group", [(signal.SIGINT, 1, True), (signal.SIGINT, 2, True),
-                                               (signal.SIGTERM, 1, True), (signal.SIGINT, 1, False)],
-                         ids=["ctrl-c", "ctrl-c-twice", "sigterm-group", "sigint-parent-only"])
+                                               (signal.SIGTERM, 1, True), (signal.SIGINT, 1, False),
+                                               (signal.SIGHUP, 1, True)],
+                         ids=["ctrl-c", "ctrl-c-twice", "sigterm-group", "sigint-parent-only", "sighup-group"])
 def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig, count, group):
-    """Ctrl-C (once, or twice 0.1 s apart) or SIGTERM to the build's process group, or SIGINT to
-    the parent alone (``timeout -s INT``), while two workers hold staged textures: exit 130
-    promptly, one line, no worker tracebacks, no temp files."""
+    """Ctrl-C (once, or twice 0.1 s apart), SIGTERM or SIGHUP (a closed terminal) to the build's
+    process group, or SIGINT to the parent alone (``timeout -s INT``), while two workers hold
+    staged textures: exit 130 promptly, one line, no worker tracebacks, no temp files."""
     env, pids = held
     scene = write_scene(tmp_path)
     out = tmp_path / "out"
@@ -843,3 +844,37 @@ def test_an_output_option_naming_an_input_or_another_output_fails_first(tmp_path
     assert temps(tmp_path) == []
     if case == "own texture":
         assert not out.exists()  # failed before the directory was made
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGTERM], ids=["sighup", "sigterm"])
+def test_an_interrupted_bake_exits_130_and_leaves_no_temporary_file(tmp_path, held, sig):
+    """A bake held with its textures staged, then SIGHUP (its terminal closed) or SIGTERM: one
+    line, exit 130, the staged files removed."""
+    env, pids = held
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 1 and len(temps(out)) >= 2, "the bake to stage textures")
+        os.kill(proc.pid, sig)
+        _, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 130, err
+    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
+    assert temps(out) == []
+
+
+def test_a_run_with_stderr_closed_works_and_writes_nothing_into_its_outputs(tmp_path):
+    """``2>&-``: the bake runs (exit 0, its JSON result on stdout, the outputs checked clean); the
+    descriptor is held by /dev/null, so no output file took its number."""
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    cmd = f'exec "$0" -m leanbake bake "$1" -o "$2" --json 2>&-'
+    p = subprocess.run(["bash", "-c", cmd, sys.executable, str(src), str(out)], capture_output=True,
+                       text=True, timeout=TIMEOUT)
+    assert p.returncode == 0, p.stdout
+    assert json.loads(p.stdout)["ok"] is True
+    assert run("check", out).returncode == 0

@@ -306,3 +306,52 @@ def test_the_command_takes_the_normal_exit_while_a_non_daemon_thread_runs():
     assert done.returncode == 0, done.stderr
     assert done.stderr.splitlines()[:2] == ["thread done", "atexit ran"]
     assert done.stdout.startswith("leanbake, version")
+
+
+def _ignored(pid: int) -> int:
+    """The SigIgn mask of process ``pid`` (/proc/PID/status), as an int: bit s-1 for signal s."""
+    line = next(x for x in open(f"/proc/{pid}/status") if x.startswith("SigIgn:"))
+    return int(line.split()[1], 16)
+
+
+def test_workers_ignore_the_terminals_signals_from_their_first_instant():
+    """SIGINT and SIGHUP are ignored through exec, before the worker's interpreter has imported
+    anything (a Ctrl-C to the process group during that start-up cannot raise there), and the
+    parent's own handlers are as they were."""
+    before = {s: signal.getsignal(s) for s in workers.TERMINAL_SIGNALS}
+    pool = workers.WorkerPool(1, preload=())
+    with pool:
+        pid = pool.workers[0].proc.pid
+        mask = _ignored(pid)  # read at once: the worker may not have reached its own code yet
+        for s in workers.TERMINAL_SIGNALS:
+            assert mask >> (s - 1) & 1, f"{signal.Signals(s).name} not ignored in the new worker"
+        assert not mask >> (signal.SIGTERM - 1) & 1  # SIGTERM stops it
+    assert {s: signal.getsignal(s) for s in workers.TERMINAL_SIGNALS} == before
+
+
+SLOW_IMPORT = '''
+import time
+try:
+    time.sleep(30)
+except BaseException as e:  # as numpy's import does: whatever interrupts it becomes an ImportError
+    raise ImportError("interrupted import") from e
+'''
+
+
+def test_a_worker_stopped_while_it_imports_exits_130_quietly(tmp_path, monkeypatch):
+    """SIGTERM before the first job, during an import that wraps whatever interrupts it (numpy's
+    does): the worker exits 130 and prints nothing, instead of a traceback from the import."""
+    (tmp_path / "leanbake_slow_import.py").write_text(SLOW_IMPORT)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    code = ("import sys, time; sys.path.insert(0, sys.argv[1])\n"
+            "from leanbake import workers\n"
+            "pool = workers.WorkerPool(1, preload=['leanbake_slow_import'])\n"
+            "with pool:\n"
+            "    time.sleep(3)\n"  # the worker is well inside the slow import
+            "    w = pool.workers[0].proc\n"
+            "    w.terminate(); w.join(20)\n"
+            "    print(w.exitcode)\n"
+            "    pool.terminate()\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert p.stdout.strip() == "130", (p.stdout, p.stderr)
+    assert p.stderr == ""

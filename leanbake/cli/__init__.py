@@ -3,7 +3,7 @@
 Exit codes: 0 success; 1 bad input or failed bake (one line on stderr, no
 traceback); 2 usage error (one line: click's errors are reformatted by :class:`OneLineErrors`);
 69 the Dask cluster is unavailable (``build --scheduler``); 75 the output directory is locked and the command must not wait (build
-``--no-wait``); 130 interrupted (SIGINT or SIGTERM).  See ``docs/safety.md``.
+``--no-wait``); 130 interrupted (SIGINT, SIGTERM or SIGHUP).  See ``docs/safety.md``.
 
 Commands live here (bake, info) and in the modules named by :data:`LAZY_COMMANDS`, the one
 list of them; a module is imported only when one of its commands runs (or help lists them),

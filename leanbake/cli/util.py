@@ -20,7 +20,7 @@ import click
 
 from leanbake.scene import presets
 from leanbake import fileio
-from leanbake.errors import BadInput, LeanbakeError
+from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError
 from leanbake.options import OPTION_FIELDS, BakeOptions
 
 #: The click type of every parameter naming a file a command reads.  Click checks nothing
@@ -70,7 +70,7 @@ def emit_json(doc) -> None:
     click.echo(json.dumps(doc, indent=2, allow_nan=False))
 
 
-def _on_sigterm(signum, frame):
+def _on_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
@@ -117,13 +117,14 @@ def command_lock(outdir, no_lock: bool = False):
 
 def _interrupted(as_json: bool):
     """Exit 130 after an interrupt: one line, and no later signal can change the exit."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in INTERRUPT_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    if as_json:
-        emit_json({"ok": False, "error": "interrupted"})
-    click.echo("leanbake: interrupted; earlier outputs are untouched", err=True)
-    sys.stdout.flush()
-    sys.stderr.flush()
+    with contextlib.suppress(OSError, ValueError):  # a terminal that hung up (SIGHUP) cannot be written
+        if as_json:
+            emit_json({"ok": False, "error": "interrupted"})
+        click.echo("leanbake: interrupted; earlier outputs are untouched", err=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
     os._exit(130)  # not sys.exit: interpreter shutdown must not wait on anything
 
 
@@ -132,7 +133,7 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
 
     Exit status: ``code`` (1) for a :class:`LeanbakeError` (or its
     ``exit_code``, e.g. 75 when the output directory is locked and the command
-    must not wait) or an OSError, 130 for SIGINT or SIGTERM.  ``internal=True``
+    must not wait) or an OSError, 130 for an interrupt (SIGINT, SIGTERM or SIGHUP).  ``internal=True``
     also turns an unexpected exception into one line with status ``code``, for
     commands (``check``) whose exit status must keep its documented meaning
     whatever happens.
@@ -156,8 +157,8 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # unwind: staged files are removed
-        signal.signal(signal.SIGTERM, _on_sigterm)
+        for sig in INTERRUPT_SIGNALS:  # unwind: staged files are removed
+            signal.signal(sig, _on_interrupt)
         as_json = kwargs.get("as_json", False)
         try:
             return fn(*args, **kwargs)
