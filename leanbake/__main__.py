@@ -1,7 +1,8 @@
 """``python -m leanbake`` and the ``leanbake`` command.
 
-The interrupt signals (SIGINT, SIGTERM, SIGHUP: :data:`leanbake.errors.INTERRUPT_SIGNALS`)
-are handled from this module's first instant (the interpreter's own start-up, some 20 ms,
+The interrupt signals (SIGINT, SIGTERM, SIGHUP: :data:`leanbake.errors.INTERRUPT_SIGNALS`,
+less any the caller started it with ignored, as ``nohup`` does SIGHUP) are handled from this
+module's first instant (the interpreter's own start-up, some 20 ms,
 comes before it): while the command line is still being imported, an interrupt prints the
 one line every interrupt prints and exits 130 (nothing has been written yet).  The commands
 then install handlers that unwind their work (see :func:`leanbake.cli.util.user_errors`).
@@ -19,7 +20,7 @@ teardown of every module (:func:`exit_without_teardown`).
 import os
 import signal
 
-from leanbake.errors import INTERRUPT_SIGNALS
+from leanbake.errors import handled_interrupts
 
 
 def _interrupted_early(signum, frame):
@@ -108,7 +109,7 @@ def run() -> None:
     None
         Exits the process with the command's status.
     """
-    for sig in INTERRUPT_SIGNALS:
+    for sig in handled_interrupts():  # one ignored by the caller (nohup) stays ignored
         signal.signal(sig, _interrupted_early)
     open_closed_std_fds()
     from leanbake.workers import no_blas_threads  # does not import numpy

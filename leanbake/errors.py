@@ -12,6 +12,21 @@ import signal
 #: (the parent owns the terminal) and are stopped with SIGTERM.
 INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
+#: Those of them the process was started with ignored (``nohup`` ignores SIGHUP; a shell's
+#: background job, SIGINT): they stay ignored, as the caller asked.  Taken when this module is
+#: first imported, which the command does before it installs any handler.
+IGNORED_AT_START = frozenset(s for s in INTERRUPT_SIGNALS if signal.getsignal(s) == signal.SIG_IGN)
+
+
+def handled_interrupts() -> tuple:
+    """The :data:`INTERRUPT_SIGNALS` a command handles: all but :data:`IGNORED_AT_START`.
+
+    Returns
+    -------
+    tuple of signal.Signals
+    """
+    return tuple(s for s in INTERRUPT_SIGNALS if s not in IGNORED_AT_START)
+
 
 class LeanbakeError(Exception):
     """A user-facing failure: one clear line naming the file and the problem.

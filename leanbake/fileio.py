@@ -528,11 +528,13 @@ def signals_held():
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # pending ones reach the real handlers
-        _held_depth = 0
-        for sig in dict.fromkeys(caught):
-            _deliver(sig)
+        _held_depth = 0  # before the unblock: a pending signal's handler may raise there
+        try:
+            if blocked:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # pending ones reach the real handlers
+        finally:
+            for sig in dict.fromkeys(caught):
+                _deliver(sig)
 
 
 def write_probe(path, size: int = 1 << 20) -> str | None:

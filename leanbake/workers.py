@@ -366,6 +366,9 @@ class _Stopped(BaseException):
 
 
 def _on_sigterm(signum, frame):
+    # once: a second SIGTERM (a group's, then the parent's) must not cut the unwinding short,
+    # nor raise again in the exit's own handler; a worker that does not end is killed
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise _Stopped
 
 

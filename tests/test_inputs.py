@@ -5,9 +5,10 @@ reconstruction, renormalization, n.z clamping and its counts, the Y conventions,
 from __future__ import annotations
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
 
-from conftest import undecodable_error_exr, write_image
+from conftest import run_cli, undecodable_error_exr, write_image
 from leanbake.core import pipeline
 from leanbake.core import inputs
 from leanbake.options import BakeOptions
@@ -218,3 +219,22 @@ def test_oiio_error_never_raises():
     assert oiio_error(Source(" \n"), default="no first image") == "no first image"
     assert oiio_error(Source(UnicodeDecodeError("utf-8", b"\xbc", 0, 1, "invalid start byte"))) \
         == UNREADABLE_MESSAGE
+
+
+@pytest.mark.parametrize("extra", [(), ("--mip-filter", "tent"), ("--slope-filter", "sobel")])
+def test_heights_past_float64_after_the_height_scale_are_one_line(tmp_path, extra):
+    """A float height map whose heights times the scale overflow: inf - inf would be a NaN slope
+    no clamping repairs, so the bake refuses in one line, and just inside the range it bakes."""
+    from leanbake.core.inputs import MAX_SCALED_HEIGHT
+    path = tmp_path / "plateau.exr"
+    h = np.full((8, 8, 1), 2.0, np.float32)
+    h[2:5, 2:5] = 1.0
+    oiio.ImageBuf(h).write(str(path))
+    scale = 1.01 * MAX_SCALED_HEIGHT / 2.0
+    p = run_cli("bake", path, "-o", tmp_path / "o", "--kind", "height", "--height-scale", repr(scale),
+                "--max-clamped", "1", "--format", "exr", "-q", *extra)
+    assert p.returncode == 1 and p.stderr.count("\n") == 1, p.stderr
+    assert "exceed float64's range" in p.stderr and not (tmp_path / "o").exists()
+    p = run_cli("bake", path, "-o", tmp_path / "ok", "--kind", "height", "--height-scale", repr(scale / 1.02),
+                "--max-clamped", "1", "--format", "exr", "-q", *extra)
+    assert p.returncode == 0 and p.stderr == "", p.stderr

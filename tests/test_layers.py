@@ -184,16 +184,18 @@ def test_combine_matches_direct_bake(tmp_path):
 
 
 def test_combine_applies_max_clamped_to_the_combined_surface(tmp_path, rng):
-    """Each layer is gentle, but the weighted sum is steeper than n.z = 0.01 everywhere (and past
-    float range at weights 1e308): combine fails as bake does, in one line, before writing;
+    """Each layer is gentle, but the weighted sum is steeper than n.z = 0.01 everywhere (up to
+    the largest weight combine takes): combine fails as bake does, in one line, before writing;
     with --max-clamped 1 it bakes, counting the texels where |t b_a + u b_b| > MAX_SLOPE,
-    with no NumPy warning."""
+    with no NumPy warning.  A weight above that largest one is refused in one line."""
     h = {n: np.rint((0.5 + 0.4 * rng.random((16, 16))) * 65535) / 65535 for n in ("a", "b")}
     for n in h:
         height_png(tmp_path / f"{n}.png", h[n])
     out = tmp_path / "o"
-    for w, weights in ((1e4, "1e4,1e4"), (1e308, "1e308,1e308")):
-        with np.errstate(over="ignore"):
+    top = layers.max_combine_weight(2)
+    assert 1e305 < top < 1e307  # float64's largest / (2 * about 100 * 2)
+    for w, weights in ((1e4, "1e4,1e4"), (top, f"{top!r},{top!r}")):
+        with np.errstate(all="raise"):
             b = w * maths.slopes_from_height(h["a"]) + w * maths.slopes_from_height(h["b"])
         steep = int(np.count_nonzero(np.hypot(b[..., 0], b[..., 1]) > maths.MAX_SLOPE))
         assert steep > 0.9 * 256
@@ -210,6 +212,8 @@ def test_combine_applies_max_clamped_to_the_combined_surface(tmp_path, rng):
         assert run_cli("check", out).returncode == 0
         for f in out.glob("a_b_combined*"):
             f.unlink()
+    p = run_cli("combine", tmp_path / "a.png", tmp_path / "b.png", "--weights", f"{2 * top!r},1", "-o", out, "-q")
+    assert p.returncode == 1 and p.stderr.count("\n") == 1 and "must be at most" in p.stderr, p.stderr
 
 
 def test_combine_normal_layers_add_slopes(tmp_path, rng):
@@ -318,3 +322,17 @@ def test_bad_layers(tmp_path):
     assert p.returncode == 1 and "roughness" in p.stderr
     p = run_cli("combine", tmp_path / "a.png", tmp_path / "a.png", "--weights", "1,2,3", "-o", tmp_path / "o")
     assert p.returncode == 1 and "3 weights for 2 layers" in p.stderr
+
+
+def test_mix_of_two_images_writes_every_shader(tmp_path):
+    """The layers' pairs are baked in the same output set as the mixture: their manifests are
+    still staged when the mixture's shader reads them."""
+    rng = np.random.default_rng(11)
+    a = height_png(tmp_path / "a.png", rng.random((16, 16)))
+    b = height_png(tmp_path / "b.png", rng.random((16, 16)))
+    out = tmp_path / "out"
+    p = run_cli("mix", a, b, "-o", out, "--shaders", "glsl", "-q")
+    assert p.returncode == 0, p.stderr
+    assert {f.name for f in out.glob("*.leanbake.glsl")} == {"a.leanbake.glsl", "b.leanbake.glsl",
+                                                              "a_b_mix.leanbake.glsl"}
+    assert run_cli("check", out).returncode == 0

@@ -543,7 +543,8 @@ def test_directories_as_inputs_are_refused_in_one_line(tmp_path):
     out = tmp_path / "out"
     png, scene = dirs["png"], dirs["toml"]
     refused = "is a directory, not a regular file; leanbake reads only regular files"
-    cases = [("bake", png, "-o", out, "-q"), ("bake", png, src, "-o", out, "-q"), ("info", png),
+    cases = [("bake", png, "-o", out, "-q"), ("bake", png, src, "-o", out, "-q"),
+             ("bake", src, png, "-o", out, "-q"), ("info", png),
              ("shader", dirs["json"], "--lang", "glsl"),
              ("mix", png, src, "-o", out, "-q"), ("mix", src, png, "-o", out, "-q"),
              ("combine", src, png, "--weights", "1,1", "-o", out, "-q"),
@@ -557,7 +558,7 @@ def test_directories_as_inputs_are_refused_in_one_line(tmp_path):
     named = tmp_path / "scene.toml"
     named.write_text('[materials.m]\nlayers = [{ source = "adir.png" }]\n')
     assert_one_line(cli("build", named, "-o", out, "-q"), 1, "scene.toml:2", f"'adir.png': {refused}")
-    assert not out.exists() and not (tmp_path / "p.png").exists()
+    assert not out.exists() and not (tmp_path / "p.png").exists()  # bake SRC DIR: nothing baked first
 
 
 # --------------------------------------------------------------------------
@@ -700,7 +701,8 @@ def test_an_input_name_that_is_not_utf8_is_one_line(tmp_path):
 def test_an_output_name_that_is_not_utf8_is_one_line(tmp_path):
     """An output directory that is not UTF-8: the uncompressed bake writes it; ``check`` and
     ``info`` then report each EXR in one line (check: exit 1, never 3), and a compressed bake
-    (written through OpenImageIO) and a preview PNG are refused in one line, leaving nothing."""
+    (written through OpenImageIO) is refused in one line, leaving nothing; a preview PNG (written
+    through its staged file's descriptor) is written."""
     src = height_png(tmp_path / "h.png", np.random.default_rng(6).random((16, 16)))
     out = tmp_path / f"out{NOT_UTF8}"
     assert run("bake", src, "-o", out, "-q").returncode == 0
@@ -713,9 +715,9 @@ def test_an_output_name_that_is_not_utf8_is_one_line(tmp_path):
                     1, NOT_UTF8_LINE)
     assert snapshot(out) == before and temps(out) == []
     png = tmp_path / f"p{NOT_UTF8}.png"
-    assert_one_line(run("preview", src, "-o", png, "-q", "--width", "32", "--height", "16", "--supersample", "1"),
-                    1, "p\\xff.png", NOT_UTF8_LINE)
-    assert not png.exists()
+    p = run("preview", src, "-o", png, "-q", "--width", "32", "--height", "16", "--supersample", "1")
+    assert p.returncode == 0 and not p.stderr, p.stderr
+    assert png.read_bytes().startswith(b"\x89PNG") and temps(tmp_path) == []
 
 
 # --------------------------------------------------------------------------
@@ -878,3 +880,42 @@ def test_a_run_with_stderr_closed_works_and_writes_nothing_into_its_outputs(tmp_
     assert p.returncode == 0, p.stdout
     assert json.loads(p.stdout)["ok"] is True
     assert run("check", out).returncode == 0
+
+
+def test_signals_held_still_holds_after_a_held_interrupt_was_delivered():
+    """A signal held by one block is delivered when it ends (KeyboardInterrupt there), and the
+    next block holds again: unwinding an interrupt (removing staged files, stopping workers)
+    cannot itself be cut short."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        for _ in range(2):
+            reached_end = False
+            with pytest.raises(KeyboardInterrupt):
+                with fileio.signals_held():
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.05)
+                    reached_end = True  # held: the block ran to its end
+            assert reached_end and fileio._held_depth == 0
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_a_signal_the_caller_ignores_stays_ignored(tmp_path, held):
+    """Started with SIGHUP ignored (``nohup``): a SIGHUP during the bake changes nothing, and the
+    bake ends normally."""
+    env, pids = held
+    env = dict(env, LEANBAKE_TEST_HOLD_SECONDS="2")
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 1, "the bake to stage its textures")
+        os.kill(proc.pid, signal.SIGHUP)
+        _, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 0 and err == "", err
+    assert (out / "h.lean.json").is_file() and temps(out) == []

@@ -355,3 +355,43 @@ def test_a_worker_stopped_while_it_imports_exits_130_quietly(tmp_path, monkeypat
     p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert p.stdout.strip() == "130", (p.stdout, p.stderr)
     assert p.stderr == ""
+
+
+SLOW_UNWIND = '''
+import pathlib, time
+
+def job(marker):
+    try:
+        time.sleep(30)
+    finally:  # unwinding that takes a while, as removing staged files can
+        time.sleep(1.0)
+        pathlib.Path(marker).write_text("unwound")
+'''
+
+
+def test_a_second_sigterm_does_not_cut_a_workers_unwinding_short(tmp_path):
+    """SIGTERM to the process group and then the parent's own SIGTERM: the worker unwinds its
+    job to the end once, exits 130 and prints nothing."""
+    (tmp_path / "leanbake_slow_unwind.py").write_text(SLOW_UNWIND)
+    marker = tmp_path / "marker"
+    code = ("import os, signal, sys, threading, time; sys.path.insert(0, sys.argv[1])\n"
+            "from leanbake import workers\n"
+            "import leanbake_slow_unwind as m\n"
+            "pool = workers.WorkerPool(1, preload=['leanbake_slow_unwind'])\n"
+            "with pool:\n"
+            "    def run():\n"
+            "        try:\n"
+            "            pool.run([('j', m.job, (sys.argv[2],))])\n"
+            "        except workers.WorkerDied:\n"  # the job's worker was stopped: expected here
+            "            pass\n"
+            "    t = threading.Thread(target=run, daemon=True)\n"
+            "    t.start(); time.sleep(3)\n"
+            "    w = pool.workers[0].proc\n"
+            "    os.kill(w.pid, signal.SIGTERM); time.sleep(0.3); os.kill(w.pid, signal.SIGTERM)\n"
+            "    w.join(20)\n"
+            "    print(w.exitcode)\n"
+            "    pool.terminate()\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(marker)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.stdout.strip() == "130", (p.stdout, p.stderr)
+    assert p.stderr == "" and marker.read_text() == "unwound"

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import click
 
-from leanbake import __version__
+from leanbake import __version__, fileio
 from leanbake.core import pipeline, precision
 from leanbake.formats import info as info_mod, manifest
 from leanbake.cli.util import (INPUT_FILE, bake_options, build_record_option, check_name_option, command_lock,
@@ -133,6 +133,8 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
     if dupes:
         raise LeanbakeError(f"several inputs would write the same outputs: {', '.join(dupes)}; "
                             "bake them into different directories or use --name")
+    for path in inputs:  # every input a regular file before the first is baked
+        fileio.require_regular_file(path)
     progress = Progress(quiet=quiet, total=len(inputs), json_lines=as_json)
     with command_lock(outdir, no_lock):
         results = [_bake_one(path, n, outdir, options, progress, shininess, allow_unsafe, checks, build_record)

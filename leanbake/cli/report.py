@@ -187,12 +187,9 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
     from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
-    from leanbake.errors import OutputError
     from leanbake.fileio import require_regular_file
-    from leanbake.formats.oiio_text import oiio_path
 
     options, extra = resolve_options(kwargs)
-    oiio_path(output, OutputError)  # the PNG is written through OpenImageIO: refuse its name before rendering
     if precision_map is not None:
         require_regular_file(precision_map)  # before rendering, in the words of every other input
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra

@@ -20,7 +20,7 @@ import click
 
 from leanbake.scene import presets
 from leanbake import fileio
-from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError
+from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError, handled_interrupts
 from leanbake.options import OPTION_FIELDS, BakeOptions
 
 #: The click type of every parameter naming a file a command reads.  Click checks nothing
@@ -157,7 +157,7 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        for sig in INTERRUPT_SIGNALS:  # unwind: staged files are removed
+        for sig in handled_interrupts():  # unwind: staged files are removed
             signal.signal(sig, _on_interrupt)
         as_json = kwargs.get("as_json", False)
         try:

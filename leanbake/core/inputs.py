@@ -476,6 +476,41 @@ def _read_image(path: str, memory_need: MemoryNeed, progressive: bool = False) -
     return SourceImage(path, raw, pixel_type, tuple(spec.channelnames), spec.alpha_channel)
 
 
+#: Largest |height| x height scale a bake differentiates: a slope filter adds up to eight
+#: scaled heights (sobel's weights), and every sum must stay inside float64.
+MAX_SCALED_HEIGHT = float(np.finfo(np.float64).max) / 8
+
+
+def check_height_range(img: "SourceImage", height_scale: float, path) -> None:
+    """Refuse a float height map whose heights times ``height_scale`` leave float64's range.
+
+    An integer map's heights lie in [0, 1], so only float maps are checked (one pass, in
+    bands of rows).  Past the range a difference of two infinite heights is NaN, a slope no
+    clamping can repair.
+
+    Parameters
+    ----------
+    img : SourceImage
+        A decoded height map; its first channel is the height.
+    height_scale : float
+        Height per unit of the source, in texels.
+    path : str or Path
+        The input, for the message.
+
+    Returns
+    -------
+    None
+        BadInput, one line, when max |height| x |height_scale| > :data:`MAX_SCALED_HEIGHT`.
+    """
+    raw = img.raw
+    if raw.dtype.kind != "f" or raw.size == 0:
+        return
+    peak = max(float(np.max(np.abs(raw[r:r + 256, :, 0]))) for r in range(0, raw.shape[0], 256))
+    if peak * abs(float(height_scale)) > MAX_SCALED_HEIGHT:
+        raise BadInput(f"{path}: heights up to {peak:.4g} times --height-scale {height_scale:.4g} exceed "
+                       f"float64's range for slopes ({MAX_SCALED_HEIGHT:.4g}); lower the height scale")
+
+
 _INTEGER_DTYPES = {"uint8": np.dtype(np.uint8), "uint16": np.dtype(np.uint16), "uint32": np.dtype(np.uint32),
                    "uint": np.dtype(np.uint32)}
 

@@ -138,6 +138,8 @@ def load_source(path, options: BakeOptions, base_dir, *, slopes: bool = True) ->
     # a bake (no slopes now) decodes a one-channel map's rows beside its statistics pass
     img = inputs.read_image(path, inputs.in_memory_need if slopes else memory_need(options), progressive=not slopes)
     kind = inputs.detect_kind(img, options.kind)
+    if kind == "height":
+        inputs.check_height_range(img, options.height_scale, path)
     h, w, c = img.shape
     record = {"path": manifest.relpath(path, base_dir), "sha256": sha256_file(path), "kind": kind,
               "kind_requested": options.kind, "width": w, "height": h, "channels": c,

@@ -591,7 +591,8 @@ def mix(layers: list[Layer], outdir, options: BakeOptions = BakeOptions(), *, na
             "approximation": approx,
         })
         doc.update(precision.engine_entry(written_options, None, 0.0, doc["precision"]))
-        layer_docs = [manifest.load(ll.manifest_path) for ll in loaded] if options.shaders else None
+        # a layer baked here is staged, not yet renamed into place: read it where it is now
+        layer_docs = [manifest.load(out.path_of(ll.manifest_path)) for ll in loaded] if options.shaders else None
         shaders_mod.stage(out, outdir, doc, options.shaders, layers=layer_docs)
         manifest.stage(out, path, doc)
     progress.step(f"{name}: done")
@@ -627,9 +628,28 @@ def combined_slopes(loaded: list[LoadedLayer], weights: list[float]) -> tuple[np
     clamped : int
         Texels clamped.
     """
-    with np.errstate(over="ignore"):   # a sum past float range is inf; clamp_slopes scales it back
-        b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))
+    b = sum(w * ll.source.slopes.b for w, ll in zip(weights, loaded))  # finite: max_combine_weight
     return maths.clamp_slopes(b)
+
+
+def max_combine_weight(layers: int) -> float:
+    """The largest |weight| :func:`combine` takes with ``layers`` layers.
+
+    Each layer's slopes are clamped to :data:`leanbake.core.maths.MAX_SLOPE`, so at this bound
+    the weighted sum of ``layers`` of them stays inside float64 (with a factor 2 to spare for
+    rounding): no slope is infinite, and none is ``inf - inf`` = NaN.
+
+    Parameters
+    ----------
+    layers : int
+        Layers combined (>= 1).
+
+    Returns
+    -------
+    float
+        float64's largest value / (2 * MAX_SLOPE * layers).
+    """
+    return float(np.finfo(np.float64).max) / (2.0 * maths.MAX_SLOPE * max(1, layers))
 
 
 def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOptions = BakeOptions(), *,
@@ -673,6 +693,10 @@ def combine(layers: list[Layer], weights: list[float], outdir, options: BakeOpti
         raise BadInput(f"{len(weights)} weights for {len(layers)} layers; give one weight per layer")
     if not all(np.isfinite(w) for w in weights):
         raise BadInput(f"weights {weights} must be finite numbers")
+    limit = max_combine_weight(len(layers))
+    if any(abs(w) > limit for w in weights):
+        raise BadInput(f"weights {weights}: each |weight| must be at most {limit:.4g} with {len(layers)} layers, "
+                       "or the combined slopes leave float64's range")
     progress = progress or Progress(quiet=True)
     if name is None:
         name = "_".join(pipeline.default_name(ly.path) for ly in layers) + "_combined"
