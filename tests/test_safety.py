@@ -121,6 +121,20 @@ def held(tmp_path):
     return env, pids
 
 
+def assert_interrupted(proc: subprocess.Popen, err: str, out: Path) -> None:
+    """Ended as an interrupt must: exit 130, its one line, no temporary file under ``out``."""
+    assert proc.returncode == 130, err
+    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
+    assert temps(out) == []
+
+
+def start_bake(src, out, env, **popen) -> subprocess.Popen:
+    """``leanbake bake SRC -o OUT -q`` in its own process group."""
+    return subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True, **popen)
+
+
 def start_build(scene, out, env, *extra) -> subprocess.Popen:
     """A build in its own process group (as a shell job is), for group signals."""
     return subprocess.Popen([sys.executable, "-m", "leanbake", "build", str(scene), "-o", str(out), *extra],
@@ -298,9 +312,7 @@ def test_interrupted_parallel_build_exits_130_with_one_line(tmp_path, held, sig,
         _, err = finish(proc, timeout=30)
     finally:
         kill_group(proc)
-    assert proc.returncode == 130, err
-    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
-    assert temps(out) == []
+    assert_interrupted(proc, err, out)
 
 
 @pytest.mark.parametrize("delay", [0.3, 0.7])
@@ -855,18 +867,14 @@ def test_an_interrupted_bake_exits_130_and_leaves_no_temporary_file(tmp_path, he
     env, pids = held
     src = small_height(tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+    proc = start_bake(src, out, env)
     try:
         wait_for(lambda: len(list(pids.iterdir())) >= 1 and len(temps(out)) >= 2, "the bake to stage textures")
         os.kill(proc.pid, sig)
         _, err = finish(proc, timeout=30)
     finally:
         kill_group(proc)
-    assert proc.returncode == 130, err
-    assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
-    assert temps(out) == []
+    assert_interrupted(proc, err, out)
 
 
 def test_a_run_with_stderr_closed_works_and_writes_nothing_into_its_outputs(tmp_path):
@@ -907,10 +915,7 @@ def test_a_signal_the_caller_ignores_stays_ignored(tmp_path, held):
     env = dict(env, LEANBAKE_TEST_HOLD_SECONDS="2")
     src = small_height(tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    proc = start_bake(src, out, env, preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
     try:
         wait_for(lambda: len(list(pids.iterdir())) >= 1, "the bake to stage its textures")
         os.kill(proc.pid, signal.SIGHUP)
