@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import pytest
 
@@ -370,19 +371,36 @@ def test_prune_never_removes_a_lock_file_or_the_scene_manifest(built):
     assert "../leanbake-scene.json" in {r["path"] for r in res["refused"]}  # by the '..' rule, first
 
 
-@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999", "1" * 5000])
-def test_json_numbers_no_float64_or_int_holds_are_one_line(built, number):
-    """A manifest or scene manifest holding such a number is refused like any broken file:
-    one line from info, a problem line and the summary from check, a rebuild from build."""
+@pytest.mark.parametrize("number, why", [("NaN", "NaN is not a JSON number"),
+                                         ("Infinity", "Infinity is not a JSON number"),
+                                         ("-Infinity", "-Infinity is not a JSON number"),
+                                         ("1e999", "out of float64's range"),
+                                         ("1" * 5000, "an integer of 5000 digits, more than 4300")])
+def test_json_numbers_no_float64_or_int_holds_are_refused_by_the_reader(tmp_path, number, why):
+    """Python's parser takes NaN and Infinity (JSON has neither), makes 1e999 inf and fails on a
+    5000-digit integer with a ValueError: the reader refuses each in one BadInput line."""
+    from leanbake.errors import BadInput
+    from leanbake.formats import manifest
+    f = tmp_path / "m.json"
+    f.write_text(f'{{"a": [1, {number}]}}')
+    with pytest.raises(BadInput, match=re.escape(why)):
+        manifest.read_json(f)
+    f.write_text('{"a": [1e-320, -0.0, 18446744073709551616, 1.7976931348623157e308]}')  # all in range
+    assert manifest.read_json(f)["a"][2] == 2 ** 64
+
+
+def test_json_numbers_no_float64_holds_are_one_line_in_every_command(built):
+    """Such a number in a manifest or the scene manifest: one line from info, a problem line and
+    the summary from check, a rebuild from build."""
     s, out = built
     m = out / "dds" / "rock.lean.json"
-    m.write_text(m.read_text().replace('"format_version": 1', f'"format_version": {number}', 1))
+    m.write_text(m.read_text().replace('"format_version": 1', '"format_version": NaN', 1))
     p = run("info", m)
     assert p.returncode == 1 and p.stderr.count("\n") == 1 and "refused" in p.stderr, p.stderr
     p = run("check", out)
     assert p.returncode == 1 and "dds/rock.lean.json" in p.stdout and "problems" in p.stdout.splitlines()[-1]
     sm = out / build_mod.SCENE_MANIFEST
-    sm.write_text(sm.read_text().replace('"format_version": 1', f'"format_version": {number}', 1))
+    sm.write_text(sm.read_text().replace('"format_version": 1', '"format_version": ' + "1" * 5000, 1))
     p = run("build", s, "-o", out, "--json")
     assert p.returncode == 0, p.stderr
     assert "dds/rock" in {b["id"] for b in json.loads(p.stdout)["built"]}
