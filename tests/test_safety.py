@@ -128,18 +128,29 @@ def assert_interrupted(proc: subprocess.Popen, err: str, out: Path) -> None:
     assert temps(out) == []
 
 
+def as_from_a_terminal() -> None:
+    """In a child before exec: SIGINT, SIGTERM and SIGHUP at their defaults, as a command typed
+    at a terminal starts.  The test run itself may have them ignored (``nohup``, a background
+    job of a shell without job control), and leanbake keeps a signal it starts with ignored."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def start_bake(src, out, env, **popen) -> subprocess.Popen:
-    """``leanbake bake SRC -o OUT -q`` in its own process group."""
+    """``leanbake bake SRC -o OUT -q`` in its own process group, started as from a terminal
+    (:func:`as_from_a_terminal`, unless ``preexec_fn`` is given)."""
+    popen.setdefault("preexec_fn", as_from_a_terminal)
     return subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True, **popen)
 
 
 def start_build(scene, out, env, *extra) -> subprocess.Popen:
-    """A build in its own process group (as a shell job is), for group signals."""
+    """A build in its own process group (as a shell job is), for group signals, started as from a
+    terminal (:func:`as_from_a_terminal`)."""
     return subprocess.Popen([sys.executable, "-m", "leanbake", "build", str(scene), "-o", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=as_from_a_terminal)
 
 
 def wait_for(cond, what: str, timeout: float = TIMEOUT):
@@ -915,7 +926,10 @@ def test_a_signal_the_caller_ignores_stays_ignored(tmp_path, held):
     env = dict(env, LEANBAKE_TEST_HOLD_SECONDS="2")
     src = small_height(tmp_path)
     out = tmp_path / "out"
-    proc = start_bake(src, out, env, preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    def as_from_nohup():
+        as_from_a_terminal()
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    proc = start_bake(src, out, env, preexec_fn=as_from_nohup)
     try:
         wait_for(lambda: len(list(pids.iterdir())) >= 1, "the bake to stage its textures")
         os.kill(proc.pid, signal.SIGHUP)
