@@ -38,6 +38,7 @@ from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
 from leanbake.fileio import OutputSet
+from leanbake.formats.oiio_text import oiio_error
 
 CAMERA_HEIGHT = 1.0
 PITCH_DEG = 20.0
@@ -553,11 +554,11 @@ def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
     try:
         out = oiio.ImageOutput.create("png")
         if out is None:
-            raise OutputError(f"{path}: cannot create an image writer: {oiio.geterror().strip()}")
+            raise OutputError(f"{path}: cannot create an image writer: {oiio_error()}")
         spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
         spec.attribute("oiio:ColorSpace", "sRGB")
         if not out.open(f"/proc/self/fd/{fd}", spec) or not out.write_image(data):
-            err = out.geterror().strip()
+            err = oiio_error(out)
             out.close()
             raise OutputError(f"{path}: cannot write: {err}")
         out.close()
