@@ -388,7 +388,9 @@ def test_a_second_sigterm_does_not_cut_a_workers_unwinding_short(tmp_path):
             "    t.start(); time.sleep(3)\n"
             "    w = pool.workers[0].proc\n"
             "    os.kill(w.pid, signal.SIGTERM); time.sleep(0.3); os.kill(w.pid, signal.SIGTERM)\n"
-            "    w.join(20)\n"
+            # the pool's thread reaps the worker when it sees it end: wait for that thread, not
+            # for the process alongside it (two threads reaping one child race: one gets None)
+            "    t.join(20); w.join(20)\n"
             "    print(w.exitcode)\n"
             "    pool.terminate()\n")
     p = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(marker)], capture_output=True, text=True,
