@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
-
-import os
 
 import numpy as np
 import OpenImageIO as oiio
@@ -18,6 +17,11 @@ from hypothesis import settings
 settings.register_profile("ci", derandomize=True, print_blob=True)
 if os.environ.get("CI"):
     settings.load_profile("ci")
+
+# The command lines these tests start (several hundred) run from cached bytecode, as an
+# installed package does: a shell's PYTHONDONTWRITEBYTECODE would have each of them compile
+# leanbake's modules again, about 0.1 s a run and 40 % of the suite's time.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 TYPES = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16, np.float16: oiio.HALF, np.float32: oiio.FLOAT}
 
