@@ -35,9 +35,29 @@ from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError, OutputEr
 #: The advisory lock file of an output directory (never a temporary file, never an output).
 LOCK_NAME = ".leanbake.lock"
 
-#: Where Linux names a process's open descriptors: a path through ``_FD_DIR/N`` goes through
-#: directory descriptor N, wherever that directory's own path now leads.
+#: Where Linux names a process's open descriptors (see :func:`fd_name`).
 _FD_DIR = "/proc/self/fd"
+
+
+def fd_name(fd: int) -> str:
+    """The name of this process's open descriptor ``fd``, ``/proc/self/fd/N``.
+
+    A path through it reaches the file or directory the descriptor holds, wherever its own
+    path now leads and whatever bytes that path has: it is how a file is handed to a
+    library that takes only a UTF-8 name (OpenImageIO), and how a directory reached with
+    :func:`open_dir_within` is written through.
+
+    Parameters
+    ----------
+    fd : int
+        An open descriptor of this process.
+
+    Returns
+    -------
+    str
+        Its name under ``/proc/self/fd``.
+    """
+    return f"{_FD_DIR}/{fd}"
 
 #: Names :meth:`OutputSet.stage` gives the temporary file of a target ``T``:
 #: ``.T.XXXXXXXX.tmp.EXT``, with ``XXXXXXXX`` the 8 characters of
@@ -444,7 +464,7 @@ def ensure_dir(path, root=None) -> Path:
     path = Path(path)
     if root is not None:
         fd = _open_output_dir(Path(root), path)
-        where = f"{_FD_DIR}/{fd}"
+        where = fd_name(fd)
         try:
             writable = os.access(where, os.W_OK | os.X_OK)
         finally:
@@ -720,7 +740,7 @@ class OutputSet:
             return str(parent)
         if parent not in self._dirs:
             self._dirs[parent] = _open_output_dir(self.root, parent)
-        return f"{_FD_DIR}/{self._dirs[parent]}"
+        return fd_name(self._dirs[parent])
 
     def stage(self, target) -> str:
         """A new temporary file beside ``target``, renamed onto it by :meth:`commit`.

@@ -187,11 +187,8 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     """Render a receding plane: plain normal map, Toksvig, LEAN and the ground truth side by side."""
     from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
-    from leanbake.fileio import require_regular_file
 
     options, extra = resolve_options(kwargs)
-    if precision_map is not None:
-        require_regular_file(precision_map)  # before rendering, in the words of every other input
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
                    else {"shininess": precision.DEFAULT_SHININESS})[0]
     progress = Progress(quiet=quiet, json_lines=as_json)

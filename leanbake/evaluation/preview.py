@@ -37,6 +37,7 @@ from leanbake.evaluation import techniques
 from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
+from leanbake import fileio
 from leanbake.fileio import OutputSet
 from leanbake.formats.oiio_text import oiio_error
 
@@ -449,11 +450,9 @@ def read_precision_map(path, size: tuple[int, int]) -> np.ndarray:
     ndarray
         (H, W) float64 safe Blinn-Phong exponent per texel (+inf: unbounded).
     """
-    from pathlib import Path
     from leanbake.formats import exr
 
-    if not Path(path).is_file():
-        raise BadInput(f"{path}: not a regular file")
+    fileio.require_regular_file(path)  # in the words of every other input: nothing else is opened
     img = exr.read_exr(str(path))
     if img.attributes.get("leanbake:semantics") != "texel_safe_shininess" or img.levels[0].shape[2] != 1:
         raise BadInput(f"{path}: not a leanbake precision map (bake --precision-map)")
@@ -531,7 +530,7 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
 def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
     """Stage (H, W, 3) values in [0, 1] as an 8-bit PNG ``path`` in ``outputs`` (OpenImageIO).
 
-    OpenImageIO is given the staged file's descriptor name (``/proc/self/fd/N``), not its
+    OpenImageIO is given the staged file's descriptor name (:func:`leanbake.fileio.fd_name`), not its
     path, so a file name that is not UTF-8 is written like any other.
 
     Parameters
@@ -557,7 +556,7 @@ def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
             raise OutputError(f"{path}: cannot create an image writer: {oiio_error()}")
         spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
         spec.attribute("oiio:ColorSpace", "sRGB")
-        if not out.open(f"/proc/self/fd/{fd}", spec) or not out.write_image(data):
+        if not out.open(fileio.fd_name(fd), spec) or not out.write_image(data):
             err = oiio_error(out)
             out.close()
             raise OutputError(f"{path}: cannot write: {err}")
