@@ -901,6 +901,25 @@ def test_a_run_with_stderr_closed_works_and_writes_nothing_into_its_outputs(tmp_
     assert run("check", out).returncode == 0
 
 
+def test_a_reader_that_stops_reading_stdout_is_one_line_and_exit_1(tmp_path):
+    """``leanbake bake --json | true``: stdout is a pipe nobody reads. The JSON result cannot be
+    printed: one line on stderr, exit 1, and the outputs, committed before it, complete."""
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before anything is written
+    try:
+        p = subprocess.run([sys.executable, "-m", "leanbake", "bake", src, "-o", out, "--json", "-q"],
+                           stdout=w, stderr=subprocess.PIPE, text=True, timeout=TIMEOUT)
+    finally:
+        os.close(w)
+    assert p.returncode == 1, p.stderr
+    assert p.stderr.splitlines() == ["leanbake: error: standard output or error is a closed pipe: the rest of "
+                                     "the report was not printed (outputs are written only whole: each is "
+                                     "complete or untouched)"], p.stderr
+    assert run("check", out).returncode == 0
+
+
 def test_signals_held_still_holds_after_a_held_interrupt_was_delivered():
     """A signal held by one block is delivered when it ends (KeyboardInterrupt there), and the
     next block holds again: unwinding an interrupt (removing staged files, stopping workers)

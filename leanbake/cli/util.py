@@ -166,6 +166,9 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
             _interrupted(as_json)
         except LeanbakeError as e:
             fail(str(e), as_json, getattr(e, "exit_code", code))
+        except BrokenPipeError:  # whoever read stdout (or stderr) stopped reading
+            fail("standard output or error is a closed pipe: the rest of the report was not printed "
+                 "(outputs are written only whole: each is complete or untouched)", False, code)
         except OSError as e:
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
@@ -196,9 +199,13 @@ def fail(message: str, as_json: bool = False, code: int = 1):
         Raises SystemExit.
     """
     message = " ".join(message.split())  # always one line
+    # the line first: stdout may be the stream that failed; a stream that cannot take its
+    # line (a closed pipe) does not change the exit status
+    with contextlib.suppress(OSError):
+        click.echo(f"leanbake: error: {message}", err=True)
     if as_json:
-        emit_json({"ok": False, "error": message})
-    click.echo(f"leanbake: error: {message}", err=True)
+        with contextlib.suppress(OSError):
+            emit_json({"ok": False, "error": message})
     sys.exit(code)
 
 
