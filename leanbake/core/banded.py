@@ -963,10 +963,13 @@ def _bands(height: int, width: int) -> list[tuple[int, int]]:
 
     :func:`band_rows` rows each, except that the first two and the last two bands taper to a
     quarter and a half of that where those are whole tile rows (TILE_ROWS), on maps tall
-    enough for them; every band but the last starts and ends on a tile row.  The first band is made before any sink can start and the last ones are
-    written after the last band is made, so on two threads one of them idles while they run:
-    short ones shorten that.  Measured on fresh processes, alternating, on 2 cores: 6 % off a
-    2048^2 bake, 4 % off 1024^2 and 4096^2.  Outputs do not depend on the banding.
+    enough for them; every band but the last starts and ends on a tile row.  The first band
+    is made before any sink can start and the last ones are written after the last band is
+    made, so on two threads one of them idles while they run: short ones shorten that.
+    Measured on fresh processes, alternating, on 2 cores: 6 % off a 2048^2 bake, 4 % off
+    1024^2 and 4096^2.  Half and integer outputs do not depend on the banding; float32 ones
+    can differ in the last bits at levels smaller than a band, whose float64 sums are carried
+    from band to band (inside ``max_error``, see docs/benchmarks.md).
 
     Parameters
     ----------
