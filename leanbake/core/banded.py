@@ -967,9 +967,10 @@ def _bands(height: int, width: int) -> list[tuple[int, int]]:
     is made before any sink can start and the last ones are written after the last band is
     made, so on two threads one of them idles while they run: short ones shorten that.
     Measured on fresh processes, alternating, on 2 cores: 6 % off a 2048^2 bake, 4 % off
-    1024^2 and 4096^2.  Half and integer outputs do not depend on the banding; float32 ones
-    can differ in the last bits at levels smaller than a band, whose float64 sums are carried
-    from band to band (inside ``max_error``, see docs/benchmarks.md).
+    1024^2 and 4096^2.  Level-0 texels do not depend on the banding; levels smaller than a
+    band are float64 sums carried from band to band, whose last bits can (float32 output
+    shows them; inside ``max_error``, see docs/benchmarks.md).  The bench maps' and the
+    sample scene's outputs are byte-identical to those of even bands.
 
     Parameters
     ----------
