@@ -97,6 +97,27 @@ def test_banded_values_within_an_eighth_of_a_step_of_float64(tmp_path, map_name,
     pixels, scale = MAPS[map_name]
     img = inputs.read_image(write_image(tmp_path / "h.png", pixels))
     options = BakeOptions(height_scale=scale, max_clamped=1.0, **OPTIONS[opt_name])
+    assert_within_bounds_of_float64(img, options, f"{map_name} {opt_name}")
+
+
+@pytest.mark.parametrize("opt_name", OPTIONS)
+def test_tapered_bands_within_an_eighth_of_a_step_of_float64(tmp_path, monkeypatch, opt_name):
+    """A map of many bands, the first two and last two tapered, its height not a whole number of
+    tile rows (the last band takes the rest): every level within the bounds of the float64
+    whole-map pipeline, as for the one-band maps above."""
+    w, h = 45, 1000
+    monkeypatch.setattr(banded, "BAND_TEXELS", 256 * w)   # bands of 256 rows
+    sizes = [r1 - r0 for r0, r1 in banded._bands(h, w)]
+    assert sizes[:2] == [64, 128] and sizes[-2:] == [128, 64 + 40] and max(sizes) == 256, sizes
+    pixels = np.where(checker(w, h, 3) > 0, extremes(w, h, np.random.default_rng(5)), 0).astype(np.uint16)
+    img = inputs.read_image(write_image(tmp_path / "h.png", pixels))
+    options = BakeOptions(height_scale=500.0, max_clamped=1.0, **OPTIONS[opt_name])
+    assert_within_bounds_of_float64(img, options, f"tapered {opt_name}")
+
+
+def assert_within_bounds_of_float64(img, options, what: str) -> None:
+    """Every level of every role, in every encoding's working type, within 1/8 of that encoding's
+    step and within the proven bound (banded.pipeline_error) of the float64 whole-map pipeline."""
     ref = reference(img, "height", options)
     base = banded.bases(options)
     for name in ENCODING_NAMES:
@@ -112,11 +133,30 @@ def test_banded_values_within_an_eighth_of_a_step_of_float64(tmp_path, map_name,
             assert len(got[role]) == len(ref[role])
             for k, (g, r) in enumerate(zip(got[role], ref[role])):
                 diff = np.abs(g - r).reshape(-1, 4).max(axis=0)
-                where = f"{map_name} {opt_name} {name} {role} level {k}"
+                where = f"{what} {name} {role} level {k}"
                 assert np.all(diff <= step / 8), f"{where}: {diff} vs step/8 {step / 8}"
                 # float64 slack: the reference's own rounding (sums of up to 4^15 terms)
                 assert np.all(diff <= proven + 1e-13 * np.maximum(np.abs(lo), np.abs(hi))), \
                     f"{where}: {diff} above the proven bound {proven}"
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(1, 20000), st.integers(1, 20000))
+def test_bands_cover_the_map_on_tile_rows_and_taper_at_both_ends(height, width):
+    """Property: the bands are contiguous and cover rows 0 .. height; each but the last starts and
+    ends on a tile row; none is longer than band_rows; on a map of at least six bands' worth, the
+    first and last are at most a quarter of a band plus a tile row (the last takes the rows past
+    the last whole tile row), the second and second-last at most half."""
+    step, tile = banded.band_rows(width), banded.TILE_ROWS
+    bands = banded._bands(height, width)
+    assert bands[0][0] == 0 and bands[-1][1] == height
+    assert all(a[1] == b[0] for a, b in zip(bands, bands[1:]))
+    assert all(0 < r1 - r0 <= step for r0, r1 in bands)
+    assert all(r0 % tile == 0 for r0, _ in bands)
+    if step >= 4 * tile and height >= 6 * step:
+        sizes = [r1 - r0 for r0, r1 in bands]
+        assert sizes[0] <= step // 4 and sizes[-1] < step // 4 + tile
+        assert sizes[1] <= step // 2 and sizes[-2] <= step // 2
 
 
 def test_gentle_map_keeps_float32_through_the_complement_of_nz(tmp_path):

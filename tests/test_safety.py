@@ -920,6 +920,30 @@ def test_a_reader_that_stops_reading_stdout_is_one_line_and_exit_1(tmp_path):
     assert run("check", out).returncode == 0
 
 
+def test_a_closed_pipe_is_told_from_open_ones_on_stdout_and_stderr(tmp_path):
+    """std_pipe_closed() is true only while stdout or stderr is a pipe without a reader: a broken
+    pipe elsewhere (a worker's connection) keeps its own message."""
+    code = ("import sys; from pathlib import Path; from leanbake.cli.util import std_pipe_closed\n"
+            "Path(sys.argv[1]).write_text(str(std_pipe_closed()))")
+    answer = tmp_path / "answer"
+
+    def ask(stdout, stderr) -> str:
+        subprocess.run([sys.executable, "-c", code, answer], stdout=stdout, stderr=stderr, timeout=TIMEOUT,
+                       check=True)
+        return answer.read_text()
+
+    broken_r, broken_w = os.pipe()
+    os.close(broken_r)
+    try:
+        assert ask(broken_w, subprocess.DEVNULL) == "True"
+        assert ask(subprocess.DEVNULL, broken_w) == "True"
+    finally:
+        os.close(broken_w)
+    assert ask(subprocess.PIPE, subprocess.PIPE) == "False"
+    with open(tmp_path / "log", "w") as f:
+        assert ask(f, subprocess.DEVNULL) == "False"
+
+
 def test_signals_held_still_holds_after_a_held_interrupt_was_delivered():
     """A signal held by one block is delivered when it ends (KeyboardInterrupt there), and the
     next block holds again: unwinding an interrupt (removing staged files, stopping workers)

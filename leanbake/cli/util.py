@@ -166,10 +166,10 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
             _interrupted(as_json)
         except LeanbakeError as e:
             fail(str(e), as_json, getattr(e, "exit_code", code))
-        except BrokenPipeError:  # whoever read stdout (or stderr) stopped reading
-            fail("standard output or error is a closed pipe: the rest of the report was not printed "
-                 "(outputs are written only whole: each is complete or untouched)", False, code)
         except OSError as e:
+            if isinstance(e, BrokenPipeError) and std_pipe_closed():  # whoever read them stopped
+                fail("standard output or error is a closed pipe: the rest of the report was not printed "
+                     "(outputs are written only whole: each is complete or untouched)", False, code)
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
         except (click.exceptions.Exit, click.ClickException):
@@ -179,6 +179,25 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
                 raise
             fail(f"internal error: {type(e).__name__}: {e}", as_json, code)
     return wrapper
+
+
+def std_pipe_closed() -> bool:
+    """Whether stdout or stderr is a pipe whose reader has gone (so a write fails with EPIPE).
+
+    Asked of the descriptors themselves (``poll`` with no wait: the write end of a pipe
+    without readers reports POLLERR), so a broken pipe elsewhere (a worker's connection)
+    is not mistaken for them.
+
+    Returns
+    -------
+    bool
+    """
+    import select
+
+    poller = select.poll()
+    for fd in (1, 2):
+        poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _, events in poller.poll(0))
 
 
 def fail(message: str, as_json: bool = False, code: int = 1):

@@ -40,6 +40,7 @@ until level 0 is written.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -983,6 +984,7 @@ def _bands(height: int, width: int) -> list[tuple[int, int]]:
         Half-open row ranges covering 0 .. height.
     """
     step = band_rows(width)
+    # a quarter and a half of a band, rounded down to whole tile rows (none below one)
     taper = sorted({t // TILE_ROWS * TILE_ROWS for t in (step // 4, step // 2)} - {0})
     if not taper or height < 2 * sum(taper) + TILE_ROWS:
         return [(r0, min(height, r0 + step)) for r0 in range(0, height, step)]
@@ -991,7 +993,7 @@ def _bands(height: int, width: int) -> list[tuple[int, int]]:
     middle = aligned - 2 * sum(taper)
     sizes = taper + [step] * (middle // step) + ([middle % step] if middle % step else []) + taper[::-1]
     sizes[-1] += height - aligned
-    edges = np.cumsum([0] + sizes).tolist()
+    edges = list(itertools.accumulate(sizes, initial=0))
     return list(zip(edges[:-1], edges[1:]))
 
 
