@@ -8,7 +8,7 @@ one line every interrupt prints and exits 130 (nothing has been written yet).  T
 then install handlers that unwind their work (see :func:`leanbake.cli.util.user_errors`).
 
 A standard descriptor closed by the caller (``2>&-``) is opened on ``/dev/null`` first
-(:func:`open_closed_std_fds`).
+(:func:`open_closed_std_fds`); a closed stdout refuses the report, which fails the command.
 
 Before numpy is imported, the command keeps numpy's OpenBLAS from starting
 helper threads (:func:`leanbake.workers.no_blas_threads`).
@@ -17,18 +17,38 @@ When the command is done, the process exits without the interpreter's
 teardown of every module (:func:`exit_without_teardown`).
 """
 
+import errno
+import io
 import os
 import signal
 
-from leanbake.errors import handled_interrupts
+from leanbake.errors import INTERRUPTED, StdoutClosed, handled_interrupts
+
+_INTERRUPTED_LINE = f"leanbake: {INTERRUPTED}\n".encode()
 
 
 def _interrupted_early(signum, frame):
     try:
-        os.write(2, b"leanbake: interrupted; earlier outputs are untouched\n")
+        os.write(2, _INTERRUPTED_LINE)
     except OSError:  # a terminal that hung up
         pass
     os._exit(130)
+
+
+class ClosedStdout(io.TextIOBase):
+    """``sys.stdout`` when the caller closed descriptor 1: every write raises :class:`StdoutClosed`.
+
+    A command's report (its JSON result, a plan, a check's findings) is what stdout is for, so
+    losing it is a failure, as writing to a closed descriptor is for any Unix tool (one line,
+    exit 1), not a silent success.  A command that prints nothing there still succeeds.
+    """
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        """Refuse ``text``: raises :class:`~leanbake.errors.StdoutClosed` (EBADF)."""
+        raise StdoutClosed(errno.EBADF, "standard output is closed")
 
 
 def open_closed_std_fds() -> None:
@@ -36,7 +56,8 @@ def open_closed_std_fds() -> None:
 
     Otherwise the first file leanbake opens would take the number, a library's message to
     "stderr" would be written into it, and Python's ``sys.stderr`` would be None (every
-    progress line an error).  A run with stderr closed thus runs and prints nothing there.
+    progress line an error).  A run with stderr closed thus runs and prints nothing there;
+    with stdout closed, ``sys.stdout`` is a :class:`ClosedStdout`, which refuses the report.
 
     Returns
     -------
@@ -54,7 +75,9 @@ def open_closed_std_fds() -> None:
         if null != fd:
             os.dup2(null, fd)
             os.close(null)
-        if getattr(sys, name) is None:
+        if fd == 1:
+            sys.stdout = ClosedStdout()
+        elif getattr(sys, name) is None:
             setattr(sys, name, open(fd, mode, closefd=False))
 
 

@@ -17,6 +17,9 @@ INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 #: first imported, which the command does before it installs any handler.
 IGNORED_AT_START = frozenset(s for s in INTERRUPT_SIGNALS if signal.getsignal(s) == signal.SIG_IGN)
 
+#: What an interrupted command says (after ``leanbake: ``), before it exits 130.
+INTERRUPTED = "interrupted; earlier outputs are untouched"
+
 
 def handled_interrupts() -> tuple:
     """The :data:`INTERRUPT_SIGNALS` a command handles: all but :data:`IGNORED_AT_START`.
@@ -55,4 +58,12 @@ class OutputError(LeanbakeError):
     ----------
     message : str
         One line for stderr, naming the file and the problem.
+    """
+
+
+class StdoutClosed(OSError):
+    """A write to a standard output the caller closed (``>&-``): the report is lost.
+
+    Raised by the stand-in :class:`sys.stdout` of :func:`leanbake.__main__.open_closed_std_fds`;
+    the command line turns it into one line on stderr and exit status 1, as for a closed pipe.
     """

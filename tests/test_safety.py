@@ -136,11 +136,11 @@ def as_from_a_terminal() -> None:
         signal.signal(sig, signal.SIG_DFL)
 
 
-def start_bake(src, out, env, **popen) -> subprocess.Popen:
-    """``leanbake bake SRC -o OUT -q`` in its own process group, started as from a terminal
+def start_bake(src, out, env, *extra, **popen) -> subprocess.Popen:
+    """``leanbake bake SRC -o OUT -q EXTRA`` in its own process group, started as from a terminal
     (:func:`as_from_a_terminal`, unless ``preexec_fn`` is given)."""
     popen.setdefault("preexec_fn", as_from_a_terminal)
-    return subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q"],
+    return subprocess.Popen([sys.executable, "-m", "leanbake", "bake", str(src), "-o", str(out), "-q", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True, **popen)
 
@@ -903,7 +903,7 @@ def test_a_run_with_stderr_closed_works_and_writes_nothing_into_its_outputs(tmp_
 
 def test_a_reader_that_stops_reading_stdout_is_one_line_and_exit_1(tmp_path):
     """``leanbake bake --json | true``: stdout is a pipe nobody reads. The JSON result cannot be
-    printed: one line on stderr, exit 1, and the outputs, committed before it, complete."""
+    printed: one (JSON) line on stderr, exit 1, and the outputs, committed before it, complete."""
     src = small_height(tmp_path)
     out = tmp_path / "out"
     r, w = os.pipe()
@@ -914,9 +914,7 @@ def test_a_reader_that_stops_reading_stdout_is_one_line_and_exit_1(tmp_path):
     finally:
         os.close(w)
     assert p.returncode == 1, p.stderr
-    assert p.stderr.splitlines() == ["leanbake: error: standard output or error is a closed pipe: the rest of "
-                                     "the report was not printed (outputs are written only whole: each is "
-                                     "complete or untouched)"], p.stderr
+    assert p.stderr.splitlines() == [json.dumps({"error": f"standard output or error is a closed pipe: {WHOLE}"})]
     assert run("check", out).returncode == 0
 
 
@@ -942,6 +940,85 @@ def test_a_closed_pipe_is_told_from_open_ones_on_stdout_and_stderr(tmp_path):
     assert ask(subprocess.PIPE, subprocess.PIPE) == "False"
     with open(tmp_path / "log", "w") as f:
         assert ask(f, subprocess.DEVNULL) == "False"
+
+
+WHOLE = "the rest of the report was not printed (outputs are written only whole: each is complete or untouched)"
+
+
+def test_a_closed_stdout_fails_a_command_with_a_report_and_not_one_without(tmp_path):
+    """``>&-``: the JSON result cannot be printed, so the bake, its outputs committed, says so in
+    one line and exits 1, as writing to a closed descriptor does in any Unix tool; the same bake
+    with no report to print (no ``--json``) succeeds."""
+    src = small_height(tmp_path)
+
+    def bake_closed(out, *extra):
+        cmd = 'exec "$0" -m leanbake bake "$1" -o "$2" -q "${@:3}" >&-'
+        return subprocess.run(["bash", "-c", cmd, sys.executable, str(src), str(out), *extra],
+                              capture_output=True, text=True, timeout=TIMEOUT)
+
+    p = bake_closed(tmp_path / "json", "--json")
+    assert p.returncode == 1, p.stderr
+    assert p.stderr.splitlines() == [json.dumps({"error": f"standard output is closed: {WHOLE}"})], p.stderr
+    assert run("check", tmp_path / "json").returncode == 0
+    p = bake_closed(tmp_path / "plain")
+    assert (p.returncode, p.stderr) == (0, "")
+    assert run("check", tmp_path / "plain").returncode == 0
+
+
+@pytest.mark.parametrize("args", [["--help"], ["bake", "--help"], ["build", "--help"], ["--version"]],
+                         ids=["help", "bake-help", "lazy-command-help", "version"])
+@pytest.mark.parametrize("stdout", ["closed pipe", "closed"])
+def test_help_that_stdout_refuses_is_one_line_and_exit_1(args, stdout):
+    """``leanbake --help | head -c0`` or ``>&-``: click alone exits 1 without a word; the
+    command line says what was lost."""
+    if stdout == "closed":
+        p = subprocess.run(["bash", "-c", 'exec "$0" -m leanbake "$@" >&-', sys.executable, *args],
+                           capture_output=True, text=True, timeout=TIMEOUT)
+        expected = f"leanbake: error: standard output is closed: {WHOLE}"
+    else:
+        r, w = os.pipe()
+        os.close(r)
+        try:
+            p = subprocess.run([sys.executable, "-m", "leanbake", *args], stdout=w, stderr=subprocess.PIPE,
+                               text=True, timeout=TIMEOUT)
+        finally:
+            os.close(w)
+        expected = f"leanbake: error: standard output or error is a closed pipe: {WHOLE}"
+    assert p.returncode == 1, p.stderr
+    assert p.stderr.splitlines() == [expected]
+
+
+def test_a_json_run_fails_in_json_on_both_streams(tmp_path):
+    """``--json``: a failure's stderr line is a JSON object like every other stderr line of
+    the run, with the same message as the ``{"ok": false}`` result on stdout."""
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    p = run("bake", bad, "-o", tmp_path / "out", "--json")
+    assert p.returncode == 1, p.stderr
+    lines = [json.loads(line) for line in p.stderr.splitlines()]  # every line JSON
+    result = json.loads(p.stdout)
+    assert result["ok"] is False and "bad.png" in result["error"]
+    assert lines[-1] == {"error": result["error"]}
+    assert all("error" not in line for line in lines[:-1])
+
+
+def test_an_interrupted_json_bake_says_so_in_json(tmp_path, held):
+    """``--json`` and SIGTERM while textures are staged: stderr's one line is JSON, stdout the
+    ``{"ok": false, "error": "interrupted"}`` result, exit 130, no temporary file."""
+    env, pids = held
+    src = small_height(tmp_path)
+    out = tmp_path / "out"
+    proc = start_bake(src, out, env, "--json")
+    try:
+        wait_for(lambda: len(list(pids.iterdir())) >= 1 and len(temps(out)) >= 2, "the bake to stage textures")
+        os.kill(proc.pid, signal.SIGTERM)
+        stdout, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 130, err
+    assert err.splitlines() == [json.dumps({"error": "interrupted; earlier outputs are untouched"})]
+    assert json.loads(stdout) == {"ok": False, "error": "interrupted"}
+    assert temps(out) == []
 
 
 def test_signals_held_still_holds_after_a_held_interrupt_was_delivered():

@@ -12,6 +12,7 @@ so ``bake`` does not pay for the others' imports.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 from pathlib import Path
@@ -22,7 +23,7 @@ from leanbake import __version__, fileio
 from leanbake.core import pipeline, precision
 from leanbake.formats import info as info_mod, manifest
 from leanbake.cli.util import (INPUT_FILE, bake_options, build_record_option, check_name_option, command_lock,
-                               emit_json, fail, json_option, no_lock_option, quiet_option, resolve_options,
+                               emit_json, fail, json_option, lost_report, no_lock_option, quiet_option, resolve_options,
                                usage_fail, user_errors)
 from leanbake.errors import BadInput, LeanbakeError
 from leanbake.progress import Progress
@@ -51,6 +52,16 @@ class OneLineErrors(click.Group):
             self.add_command(getattr(module, name.replace("-", "_")), name)
         return super().get_command(ctx, name)
 
+    def make_context(self, *args, **kwargs):
+        """The group's context; its ``--help`` or ``--version`` refused by stdout is one line (:func:`reports_lost`)."""
+        with reports_lost():
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx):
+        """Run the command; a subcommand's ``--help`` refused by stdout is one line (:func:`reports_lost`)."""
+        with reports_lost():
+            return super().invoke(ctx)
+
     def main(self, *args, **kwargs):
         """Run the command line; a :class:`click.UsageError` becomes ``leanbake: error: ...``.
 
@@ -73,6 +84,25 @@ class OneLineErrors(click.Group):
         except click.exceptions.Abort:
             fail("aborted", code=130)
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+@contextlib.contextmanager
+def reports_lost():
+    """Turn a write that stdout or stderr refused (:func:`~leanbake.cli.util.lost_report`) into its one line, exit 1.
+
+    Click's own handling of a closed pipe exits 1 without a word; this runs inside it.
+
+    Yields
+    ------
+    None
+    """
+    try:
+        yield
+    except OSError as e:
+        lost = lost_report(e)
+        if lost is None:
+            raise
+        fail(lost)
 
 
 @click.group(cls=OneLineErrors, context_settings={"help_option_names": ["-h", "--help"]})

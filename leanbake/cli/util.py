@@ -20,7 +20,7 @@ import click
 
 from leanbake.scene import presets
 from leanbake import fileio
-from leanbake.errors import INTERRUPT_SIGNALS, BadInput, LeanbakeError, handled_interrupts
+from leanbake.errors import INTERRUPT_SIGNALS, INTERRUPTED, BadInput, LeanbakeError, StdoutClosed, handled_interrupts
 from leanbake.options import OPTION_FIELDS, BakeOptions
 
 #: The click type of every parameter naming a file a command reads.  Click checks nothing
@@ -122,7 +122,7 @@ def _interrupted(as_json: bool):
     with contextlib.suppress(OSError, ValueError):  # a terminal that hung up (SIGHUP) cannot be written
         if as_json:
             emit_json({"ok": False, "error": "interrupted"})
-        click.echo("leanbake: interrupted; earlier outputs are untouched", err=True)
+        click.echo(json.dumps({"error": INTERRUPTED}) if as_json else f"leanbake: {INTERRUPTED}", err=True)
         sys.stdout.flush()
         sys.stderr.flush()
     os._exit(130)  # not sys.exit: interpreter shutdown must not wait on anything
@@ -167,9 +167,9 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
         except LeanbakeError as e:
             fail(str(e), as_json, getattr(e, "exit_code", code))
         except OSError as e:
-            if isinstance(e, BrokenPipeError) and std_pipe_closed():  # whoever read them stopped
-                fail("standard output or error is a closed pipe: the rest of the report was not printed "
-                     "(outputs are written only whole: each is complete or untouched)", False, code)
+            lost = lost_report(e)
+            if lost:  # stdout or stderr refused it: no JSON error is printed after it
+                fail(lost, as_json, code, json_result=False)
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
         except (click.exceptions.Exit, click.ClickException):
@@ -179,6 +179,29 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
                 raise
             fail(f"internal error: {type(e).__name__}: {e}", as_json, code)
     return wrapper
+
+
+def lost_report(e: OSError) -> str | None:
+    """The one line for a report that stdout or stderr refused, or None for any other OSError.
+
+    Refused: stdout or stderr is a pipe whose reader has gone (:func:`std_pipe_closed`), or the
+    caller closed stdout (``>&-``: :class:`~leanbake.errors.StdoutClosed`).
+
+    Parameters
+    ----------
+    e : OSError
+        The error a write (or anything else) raised.
+
+    Returns
+    -------
+    str or None
+    """
+    whole = "the rest of the report was not printed (outputs are written only whole: each is complete or untouched)"
+    if isinstance(e, StdoutClosed):
+        return f"standard output is closed: {whole}"
+    if isinstance(e, BrokenPipeError) and std_pipe_closed():  # whoever read them stopped
+        return f"standard output or error is a closed pipe: {whole}"
+    return None
 
 
 def std_pipe_closed() -> bool:
@@ -200,29 +223,49 @@ def std_pipe_closed() -> bool:
     return any(events & select.POLLERR for _, events in poller.poll(0))
 
 
-def fail(message: str, as_json: bool = False, code: int = 1):
-    """Print ``message`` as one stderr line (and a JSON error with ``as_json``), then exit.
+def error_line(message: str, as_json: bool = False) -> str:
+    """The stderr line of a failure: ``leanbake: error: MESSAGE``, or ``{"error": MESSAGE}`` with ``--json``.
 
     Parameters
     ----------
     message : str
         Whitespace is collapsed to one line.
     as_json : bool
-        Also print ``{"ok": false, "error": ...}`` on stdout.
+        A JSON object, as every stderr line of a ``--json`` run is.
+
+    Returns
+    -------
+    str
+    """
+    message = " ".join(message.split())  # always one line
+    return json.dumps({"error": message}) if as_json else f"leanbake: error: {message}"
+
+
+def fail(message: str, as_json: bool = False, code: int = 1, *, json_result: bool = True):
+    """Print ``message`` as one stderr line (:func:`error_line`) and, with ``as_json``, a JSON error on stdout; exit.
+
+    Parameters
+    ----------
+    message : str
+        Whitespace is collapsed to one line.
+    as_json : bool
+        The stderr line as JSON, and ``{"ok": false, "error": ...}`` on stdout.
     code : int
         Exit status.
+    json_result : bool
+        With ``as_json``, print the JSON error on stdout (False: stdout is what failed).
 
     Returns
     -------
     NoReturn
         Raises SystemExit.
     """
-    message = " ".join(message.split())  # always one line
+    message = " ".join(message.split())
     # the line first: stdout may be the stream that failed; a stream that cannot take its
     # line (a closed pipe) does not change the exit status
     with contextlib.suppress(OSError):
-        click.echo(f"leanbake: error: {message}", err=True)
-    if as_json:
+        click.echo(error_line(message, as_json), err=True)
+    if as_json and json_result:
         with contextlib.suppress(OSError):
             emit_json({"ok": False, "error": message})
     sys.exit(code)
