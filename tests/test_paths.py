@@ -217,6 +217,30 @@ def test_check_manifest_symlinked_out_of_outdir(built, tmp_path):
     assert [p.category for p in rep.problems if p.file.endswith("x.lean.json")] == ["path"]
 
 
+def test_a_scene_manifest_symlinked_out_of_outdir_is_not_read(built, tmp_path):
+    """OUTDIR's scene manifest replaced by a symlink to a file outside, which lists one more
+    output: check calls the path a problem and does not read what it lists (no "missing" for
+    the extra output); a build does not take it as the last build's record, replaces the
+    symlink with its own scene manifest and leaves the outside file as it was."""
+    s, out = built
+    sm = out / "leanbake-scene.json"
+    doc = json.loads(sm.read_text())
+    doc["outputs"].append(dict(doc["outputs"][0], manifest="dds/ghost.lean.json"))
+    outside = tmp_path / "elsewhere-scene.json"
+    outside.write_text(json.dumps(doc))
+    before = outside.read_bytes()
+    sm.unlink()
+    sm.symlink_to(outside)
+    rep = check_mod.check(out)
+    mine = [(p.category, p.detail) for p in rep.problems if p.file == str(sm)]
+    assert len(mine) == 1 and mine[0][0] == "path" and "outside" in mine[0][1] and mine[0][1].endswith("not read")
+    assert not [p for p in rep.problems if "ghost" in p.file]
+    run("build", s, "-o", out, "-q", "--prune")
+    assert not sm.is_symlink() and "ghost" not in sm.read_text()
+    assert outside.read_bytes() == before
+    assert run_cli("check", out).returncode == 0
+
+
 def test_build_rebuilds_a_job_whose_manifest_names_outside_paths(built, tmp_path):
     """job_status refuses the planted path (so the job is rebuilt) and never hashes the victim."""
     s, out = built

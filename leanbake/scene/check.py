@@ -436,6 +436,9 @@ def _check_scene_manifest(outdir: Path, report: Report) -> set[str]:
         return set()
     try:
         doc = scene_manifest.read_scene_manifest(outdir)
+    except paths.PathRefused as e:
+        report.problems.append(Problem(str(path), "path", f"{e.reason}; not read"))
+        return set()
     except BadInput as e:
         report.problems.append(Problem(str(path), "unreadable", _one_line(str(e).removeprefix(f"{path}: "))))
         return set()

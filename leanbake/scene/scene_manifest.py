@@ -44,11 +44,11 @@ def read_scene_manifest(outdir) -> dict:
     Raises
     ------
     BadInput
-        One line: missing, not a regular file, too large or too deeply
-        nested (see :func:`leanbake.formats.manifest.read_json`), not JSON or
-        not valid.
+        One line: a symlink out of ``outdir`` (:class:`leanbake.paths.PathRefused`: not
+        read, as no output manifest there is), missing, not a regular file, too large or too
+        deeply nested (see :func:`leanbake.formats.manifest.read_json`), not JSON or not valid.
     """
-    path = Path(outdir) / SCENE_MANIFEST
+    path = paths.confine(outdir, SCENE_MANIFEST, root=outdir)
     doc = manifest.read_json(path, "scene manifest")
     error = manifest.schema_error(doc, SCENE_SCHEMA)
     if error:
