@@ -1002,6 +1002,30 @@ def test_a_json_run_fails_in_json_on_both_streams(tmp_path):
     assert all("error" not in line for line in lines[:-1])
 
 
+@pytest.mark.parametrize("args", [["bake", "SRC", "-o", "OUT", "--name", "a/b"],
+                                  ["bake", "SRC", "SRC", "-o", "OUT", "--name", "n"],
+                                  ["bake", "SRC", "-o", "OUT", "--precision", "texel:p5"],
+                                  ["check", "SRC", "--scene", "SRC"]],
+                         ids=["bad-name", "name-of-two", "bad-precision", "scene-of-a-file"])
+@pytest.mark.parametrize("as_json", [False, True], ids=["plain", "json"])
+def test_a_usage_error_found_by_a_command_is_one_line_exit_2_in_json_with_json(tmp_path, args, as_json):
+    """Usage errors a command finds in its own body (not click's parser) are one line naming the
+    command's help, exit 2, and with ``--json`` (given first) a JSON line and result."""
+    src = small_height(tmp_path)
+    argv = [str(src) if a == "SRC" else str(tmp_path / "out") if a == "OUT" else a for a in args]
+    p = run(argv[0], *(["--json"] if as_json else []), *argv[1:])
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.splitlines()
+    if as_json:
+        result = json.loads(p.stdout)
+        assert result["ok"] is False and json.loads(line) == {"error": result["error"]}
+        line = result["error"]
+    else:
+        assert p.stdout == "" and line.startswith("leanbake: error: ")
+    assert line.endswith(f" leanbake {argv[0]} --help)")  # python -m leanbake, as run here
+    assert not (tmp_path / "out").exists()
+
+
 def test_an_interrupted_json_bake_says_so_in_json(tmp_path, held):
     """``--json`` and SIGTERM while textures are staged: stderr's one line is JSON, stdout the
     ``{"ok": false, "error": "interrupted"}`` result, exit 130, no temporary file."""

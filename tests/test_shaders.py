@@ -259,6 +259,18 @@ def test_shader_command_writes_what_generate_returns(kinds, tmp_path):
     assert '#include "f.leanbake.gdshaderinc"' in (tmp_path / "f.leanbake.gdshader").read_text()
 
 
+def test_shader_json_result_holds_the_include_when_it_goes_to_stdout(kinds, tmp_path):
+    """``--json`` without ``-o``: stdout is one JSON result whose ``code`` is the include; with
+    ``-o`` it names the files instead."""
+    p = run_cli("shader", kinds["lean"], "--lang", "wgsl", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout) == {"ok": True, "lang": "wgsl", "container": "dds", "files": [],
+                                    "code": shaders.generate(manifest.load(kinds["lean"]), "wgsl")}
+    out = tmp_path / "r.wgsl"
+    p = run_cli("shader", kinds["lean"], "--lang", "wgsl", "--json", "-o", out)
+    assert p.returncode == 0 and json.loads(p.stdout)["files"] == [str(out)] and "code" not in p.stdout
+
+
 def test_shader_command_bad_input_is_one_line(kinds, tmp_path):
     other = tmp_path / "other.json"
     other.write_text(json.dumps({"format": "something-else", "textures": []}))

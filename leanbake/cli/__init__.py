@@ -77,8 +77,7 @@ class OneLineErrors(click.Group):
             e.show()
             sys.exit(e.exit_code)
         except click.UsageError as e:
-            where = e.ctx.command_path if e.ctx is not None else "leanbake"
-            usage_fail(f"{e.format_message()} (see {where} --help)")
+            usage_fail(e)
         except click.ClickException as e:
             fail(e.format_message(), code=e.exit_code)
         except click.exceptions.Abort:
@@ -138,8 +137,8 @@ def bake(inputs, outdir, name, shininess, allow_unsafe, precision_mode, tau, pre
          precision_map_levels, build_record, no_lock, quiet, as_json, **kwargs):
     """Bake each INPUT into OUTDIR as NAME.lean1/.lean2 (.exr, .dds) and NAME.lean.json."""
     if precision_mode not in precision.PRECISION_MODES:  # a usage error: exit 2, one line
-        fail(f"--precision {precision_mode!r}: expected one of {', '.join(precision.PRECISION_MODES)}",
-             as_json, code=2)
+        raise click.UsageError(f"--precision {precision_mode!r}: expected one of "
+                               f"{', '.join(precision.PRECISION_MODES)}")
     if not (tau > 0 and math.isfinite(tau)):
         raise BadInput(f"--tau {tau:g}: must be a positive number")
     if precision_map:

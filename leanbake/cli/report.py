@@ -8,7 +8,7 @@ import click
 
 from leanbake.core import pipeline, precision
 from leanbake.cli.util import (INPUT_FILE, bake_options, emit_json, json_option, parse_floats, quiet_option,
-                               resolve_options, usage_fail, user_errors)
+                               resolve_options, user_errors)
 from leanbake.errors import BadInput
 from leanbake.progress import Progress
 
@@ -136,7 +136,7 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
     from leanbake.evaluation import report as report_mod
 
     if gpu_timing not in gputime.MODES:
-        usage_fail(f"--gpu-timing {gpu_timing!r}: expected one of {', '.join(gputime.MODES)}")
+        raise click.UsageError(f"--gpu-timing {gpu_timing!r}: expected one of {', '.join(gputime.MODES)}")
     viewport = _size(gpu_size, "--gpu-size")
     for value, name in ((points, "--points"), (max_points, "--max-points"), (max_texels, "--max-texels"),
                         (footprint_budget, "--footprint-budget"), (repeats, "--repeats")):

@@ -39,7 +39,8 @@ def shader(manifest_path, lang, container, output, as_json):
     text = shaders.generate(doc, lang, container=container, layers=layers)
     written = []
     if output is None:
-        click.echo(text, nl=False)
+        if not as_json:
+            click.echo(text, nl=False)
     else:
         out_path = Path(output)
         with OutputSet() as out:
@@ -55,5 +56,6 @@ def shader(manifest_path, lang, container, output, as_json):
                 out.write_text(material, shaders.godot_material(doc, out_path.name, container=container,
                                                                 layers=layers))
                 written.append(str(material))
-    if as_json and output is not None:
-        emit_json({"ok": True, "lang": lang, "container": container, "files": written})
+    if as_json:  # without -o the include itself is the result: its text is "code"
+        emit_json({"ok": True, "lang": lang, "container": container, "files": written,
+                   **({"code": text} if output is None else {})})

@@ -172,6 +172,8 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
                 fail(lost, as_json, code, json_result=False)
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
+        except click.UsageError as e:  # one line, exit 2; in JSON with --json
+            usage_fail(e, as_json)
         except (click.exceptions.Exit, click.ClickException):
             raise
         except Exception as e:
@@ -271,24 +273,28 @@ def fail(message: str, as_json: bool = False, code: int = 1, *, json_result: boo
     sys.exit(code)
 
 
-def usage_fail(message: str):
+def usage_fail(e: click.UsageError, as_json: bool = False):
     """A usage error as one line (click's own UsageError prints three), exit status 2.
 
     Parameters
     ----------
-    message : str
-        The problem.
+    e : click.UsageError
+        The problem, found while parsing the command line or in a command's body.
+    as_json : bool
+        ``--json`` was given (known only in a command's body): a JSON line and result, as :func:`fail`.
 
     Returns
     -------
     NoReturn
         Raises SystemExit(2).
     """
-    fail(message, code=2)
+    ctx = e.ctx or click.get_current_context(silent=True)  # raised in a command's body: that command's
+    where = ctx.command_path if ctx is not None else "leanbake"
+    fail(f"{e.format_message()} (see {where} --help)", as_json, code=2)
 
 
 def check_name_option(option: str, value: str | None) -> None:
-    """Exit 2 in one line unless an output base-name option is a plain base name.
+    """Raise a :class:`click.UsageError` (exit 2, one line) unless an output base-name option is a plain base name.
 
     Parameters
     ----------
@@ -305,7 +311,7 @@ def check_name_option(option: str, value: str | None) -> None:
         return
     why = fileio.base_name_problem(value)
     if why:
-        usage_fail(f"{option} {value!r} {why}")
+        raise click.UsageError(f"{option} {value!r} {why}")
 
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="No progress on stderr.")
