@@ -478,6 +478,11 @@ def _ignored_by_children():
     discards one pending in this process, so a pending one is raised again afterwards (inside
     :func:`leanbake.fileio.signals_held` it then takes effect when that block ends).
 
+    Only while they stay blocked (that block) does one arriving meanwhile wait instead of being
+    discarded.  multiprocessing's resource tracker unblocks SIGINT and SIGTERM after starting
+    its process (on a process's first spawn), which would lose a Ctrl-C here, so
+    :class:`WorkerPool` starts it before.
+
     Yields
     ------
     None
@@ -530,9 +535,11 @@ class WorkerPool:
         self.closed = False
 
     def __enter__(self) -> "WorkerPool":
-        from multiprocessing import get_context  # only process pools need it: not imported by a bake
+        from multiprocessing import get_context, resource_tracker  # only pools need them: not imported by a bake
 
         ctx = get_context("spawn")
+        with signals_held():
+            resource_tracker.ensure_running()  # before the workers: see _ignored_by_children
         with signals_held(), _ignored_by_children():
             try:
                 for _ in range(self.size):

@@ -3,7 +3,8 @@ the output lock, inputs that are not regular files, alpha, multi-part and deep E
 
 Everything that could hang runs in a subprocess with a hard timeout, so a regression fails
 instead of hanging.  Jobs are held at a known point (textures staged, manifest not yet written)
-by a ``sitecustomize`` hook on PYTHONPATH, which every spawned worker imports too.
+by a ``sitecustomize`` hook on PYTHONPATH, which every spawned worker imports too; the same hook
+can send a signal to the build's group once its first worker has been spawned.
 """
 
 from __future__ import annotations
@@ -42,6 +43,14 @@ if os.environ.get("LEANBAKE_TEST_HOLD"):
             time.sleep(float(os.environ.get("LEANBAKE_TEST_HOLD_SECONDS", "60")))
         return _write_text(self, target, text)
     fileio.OutputSet.write_text = _held
+if os.environ.get("LEANBAKE_TEST_SIGNAL_AT_SPAWN"):
+    from leanbake import workers
+    _init = workers._Worker.__init__
+    def _signalled(self, *args):
+        _init(self, *args)
+        if os.environ.pop("LEANBAKE_TEST_SIGNAL_AT_SPAWN", None):  # once, and not in later workers
+            os.killpg(os.getpgrp(), int(os.environ["LEANBAKE_TEST_SIGNAL"]))
+    workers._Worker.__init__ = _signalled
 '''
 
 
@@ -339,6 +348,24 @@ def test_interrupt_while_starting_exits_130_with_one_line(tmp_path, delay, held)
     _, err = finish(proc, timeout=30)
     assert proc.returncode == 130, err
     assert error_lines(err) == ["leanbake: interrupted; earlier outputs are untouched"], err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["ctrl-c", "sigterm", "sighup"])
+def test_interrupt_while_workers_are_spawned_exits_130_with_one_line(tmp_path, held, sig):
+    """A signal to the group of a ``-j 2`` build once its first worker is spawned (and with it
+    multiprocessing's resource tracker), the second not yet: exit 130, one line, no temp files.
+    The jobs are held only 1 s, so a lost signal shows as a build that ends normally."""
+    env, _pids = held
+    env = dict(env, LEANBAKE_TEST_HOLD_SECONDS="1", LEANBAKE_TEST_SIGNAL_AT_SPAWN="1",
+               LEANBAKE_TEST_SIGNAL=str(int(sig)))
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    proc = start_build(scene, out, env, "-j", "2", "-q")
+    try:
+        _, err = finish(proc, timeout=30)
+    finally:
+        kill_group(proc)
+    assert_interrupted(proc, err, out)
 
 
 def test_workers_exit_when_the_parent_is_killed(tmp_path, held):
