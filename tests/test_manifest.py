@@ -78,6 +78,28 @@ def test_schema_rejects_broken_manifests(baked):
             manifest.validate(d)
 
 
+def test_a_manifest_of_many_violations_is_judged_by_its_first_few(baked, monkeypatch):
+    """10,000 broken textures: the message names the first by location (textures/0), and the
+    validator is asked for no more than SCHEMA_ERRORS_LOOKED_AT of them (collecting all of a
+    hostile file's violations cost minutes and gigabytes)."""
+    doc = json.loads(baked[1].read_text())
+    doc["textures"] = [0] * 10_000 + doc["textures"]
+    real = manifest._validator("manifest.schema.json")
+
+    class Counting:
+        drawn = 0
+
+        def iter_errors(self, instance):
+            for e in real.iter_errors(instance):
+                Counting.drawn += 1
+                yield e
+
+    monkeypatch.setattr(manifest, "_validator", lambda name: Counting())
+    with pytest.raises(BadInput, match="invalid manifest at textures/0: 0 is not of type 'object'"):
+        manifest.validate(doc, "m.lean.json")
+    assert 1 <= Counting.drawn <= manifest.SCHEMA_ERRORS_LOOKED_AT
+
+
 def test_every_kind_of_manifest_the_writers_make_is_schema_valid(tmp_path, rng):
     """Manifests are validated where they are read, not when written; so every writer's
     output is checked here, with jsonschema directly: a height bake on the banded path,

@@ -8,6 +8,7 @@ output: each channel is ``value = stored * scale + offset``.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -74,9 +75,16 @@ def _validator(name: str):
     return jsonschema.Draft202012Validator(load_schema(name))
 
 
+#: How many schema violations :func:`schema_error` collects before it names the first of them by
+#: location: enough for a stable message on real mistakes, and a bounded cost on a hostile file
+#: (collecting all of a 1 MB manifest's 500,000 violations took 28 s and 1.8 GB).
+SCHEMA_ERRORS_LOOKED_AT = 32
+
+
 def schema_error(doc, name: str = "manifest.schema.json") -> str | None:
-    """``at LOCATION: MESSAGE`` for the first violation (by location) of the shipped schema
-    ``name`` in ``doc``, or None when ``doc`` is valid.
+    """``at LOCATION: MESSAGE`` for the first violation (by location, among the first
+    :data:`SCHEMA_ERRORS_LOOKED_AT` found) of the shipped schema ``name`` in ``doc``, or None
+    when ``doc`` is valid.
 
     Parameters
     ----------
@@ -89,7 +97,9 @@ def schema_error(doc, name: str = "manifest.schema.json") -> str | None:
     -------
     str or None
     """
-    errors = sorted(_validator(name).iter_errors(doc), key=lambda e: list(e.absolute_path))
+    # the first few found, not all: a hostile document can hold millions of violations
+    first = itertools.islice(_validator(name).iter_errors(doc), SCHEMA_ERRORS_LOOKED_AT)
+    errors = sorted(first, key=lambda e: list(e.absolute_path))
     if not errors:
         return None
     e = errors[0]
