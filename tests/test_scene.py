@@ -90,6 +90,20 @@ def test_plan_decisions(tmp_path):
     assert not any("ground_" in j.id for j in p.jobs)
 
 
+def test_a_source_shared_by_many_materials_is_hashed_once(tmp_path, monkeypatch):
+    """The sample scene's rock.png is the source of several layers (a layer with itself, two
+    targets): planning reads each distinct file once, so a scene of thousands of materials on a
+    few sources costs thousands of lookups, not thousands of hashes."""
+    scene = scene_mod.load(write_scene(tmp_path, targets='["godot", "unreal"]'))
+    hashed = []
+    real = plan_mod.sha256_file
+    monkeypatch.setattr(plan_mod, "sha256_file", lambda path: hashed.append(str(path)) or real(path))
+    plan_mod.plan(scene)
+    distinct = {str(d.source) for m in scene.materials for d in m.layers}
+    assert sum(len(m.layers) for m in scene.materials) > len(distinct)  # some source is shared
+    assert sorted(hashed) == sorted(distinct)
+
+
 def test_plan_cli_table_and_json(tmp_path):
     s = write_scene(tmp_path)
     out = run_cli("plan", s, check=True).stdout

@@ -279,12 +279,14 @@ def plan(scene: Scene, cache: dict | None = None) -> Plan:
     cache = dict(cache or {})
     jobs: list[Job] = []
     left: list[LeftOut] = []
-    sha = {str(d.source): sha256_file(d.source) for m in scene.materials for d in m.layers}
+    sources = {str(d.source): d.source for m in scene.materials for d in m.layers}  # a shared one once
+    sha = {key: sha256_file(path) for key, path in sources.items()}
     layout = {str(d.source): lay for m in scene.materials for d, lay in zip(m.layers, m.layouts)}
     owners: dict[str, str] = {}
+    by_name = {m.name: m for m in scene.materials}  # a lookup per job: a scan would be quadratic
 
     def add(job: Job, dep_keys: list[str] = ()) -> Job:
-        mat = next(m for m in scene.materials if m.name == job.material)
+        mat = by_name[job.material]
         for f in job.files():
             if f in owners:
                 raise error_at(scene, ("materials", mat.name),
