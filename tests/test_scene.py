@@ -169,6 +169,25 @@ def test_bad_scene_cli_one_line(tmp_path):
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.json"))
 
 
+@pytest.mark.parametrize("where", ["scene", "preset"])
+def test_toml_nested_deeper_than_the_parser_recurses_is_one_line(tmp_path, where):
+    """``x = [[[[...]]]]`` 2,000 deep (the standard parser recurses per level): a scene file, or a
+    preset a scene target names, is refused as invalid TOML in one line, not a RecursionError."""
+    deep = "x = " + "[" * 2000 + "]" * 2000 + "\n"
+    if where == "scene":
+        s = write_scene(tmp_path, "[materials]\n" + deep)
+        bad = s
+    else:
+        s = write_scene(tmp_path, SCENE.format(targets='["deep.toml"]'))
+        bad = tmp_path / "deep.toml"
+        bad.write_text("[bake]\n" + deep)
+    p = run_cli("plan", s)
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    (line,) = p.stderr.splitlines()
+    assert line.startswith(f"leanbake: error: {s}") and str(bad) in line and line.endswith(
+        "invalid TOML: arrays or inline tables nested too deeply"), line
+
+
 def test_sample_scene_plans_every_case():
     p = run_cli("plan", "sample_assets/scene.toml", "--json", check=True)
     doc = json.loads(p.stdout)

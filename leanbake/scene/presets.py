@@ -111,6 +111,28 @@ def _read(name_or_path: str) -> tuple[str, str]:
     return f"preset {name_or_path}", res.read_text(encoding="utf-8")
 
 
+def parse_toml(text: str) -> dict:
+    """``tomllib.loads(text)``, with nesting too deep for the parser raised as its own error.
+
+    The standard parser recurses once per nested array or inline table, so a hostile file
+    of a few hundred ``[`` ends in RecursionError; here that is a :class:`tomllib.TOMLDecodeError`
+    like any other invalid TOML.
+
+    Parameters
+    ----------
+    text : str
+        The TOML document.
+
+    Returns
+    -------
+    dict
+    """
+    try:
+        return tomllib.loads(text)
+    except RecursionError:
+        raise tomllib.TOMLDecodeError("arrays or inline tables nested too deeply") from None
+
+
 def load(name_or_path: str) -> dict:
     """The ``[bake]`` table of a preset, checked for unknown keys.
 
@@ -130,7 +152,7 @@ def load(name_or_path: str) -> dict:
     """
     where, text = _read(name_or_path)
     try:
-        doc = tomllib.loads(text)
+        doc = parse_toml(text)
     except tomllib.TOMLDecodeError as e:
         raise BadInput(f"{where}: invalid TOML: {e}") from None
     table = doc.get("bake", {})

@@ -508,7 +508,7 @@ def load(path, shaders=None) -> Scene:
     except (OSError, UnicodeDecodeError) as e:
         raise BadInput(f"{path}: cannot read scene file: {e}") from None
     try:
-        doc = tomllib.loads(text)
+        doc = presets.parse_toml(text)
     except tomllib.TOMLDecodeError as e:
         raise toml_error(path, text, e) from None
     ck = _Checker(path, text)
