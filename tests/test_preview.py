@@ -60,6 +60,22 @@ def test_trilinear_is_exact_on_linear_data():
     np.testing.assert_allclose(got, col - 0.5)
 
 
+def test_preview_never_replaces_its_input_or_precision_map(tmp_path):
+    """``preview IN.png -o IN.png``, or ``-o`` its precision map (an EXR under a .png name): one
+    line, exit 1, the file as it was; an input is never overwritten."""
+    src = _waves(tmp_path / "in.png")
+    pmap = tmp_path / "smax.exr"
+    run_cli("bake", src, "-o", tmp_path / "out", "-q", "--precision-map", pmap, check=True)
+    pmap = pmap.rename(tmp_path / "smax.png")
+    for target in (src, pmap):
+        before = target.read_bytes()
+        p = run_cli("preview", src, "-o", target, "--precision-map", pmap, "--width", 16, "--height", 16,
+                    "--supersample", 1, "-q")
+        assert p.returncode == 1 and p.stderr.splitlines() == [
+            f"leanbake: error: {target}: is an input of this run; an input is never overwritten"], p.stderr
+        assert target.read_bytes() == before
+
+
 def test_preview_rejects_non_png(tmp_path):
     src = _waves(tmp_path / "w.png")
     p = run_cli("preview", src, "-o", tmp_path / "x.jpg", "-q")

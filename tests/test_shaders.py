@@ -259,6 +259,25 @@ def test_shader_command_writes_what_generate_returns(kinds, tmp_path):
     assert '#include "f.leanbake.gdshaderinc"' in (tmp_path / "f.leanbake.gdshader").read_text()
 
 
+def test_shader_output_may_not_name_any_file_of_the_bake_it_describes(kinds):
+    """``shader MIX -o F`` for F each file the mixture describes, read from the JSON here: its own
+    manifest and textures, its layers' manifests and their textures in every container (the
+    include samples DDS, so the EXR ones are not even read): one line, exit 1, F unchanged."""
+    mix = kinds["mixture"]
+    doc = json.loads(mix.read_text())
+    files = [mix] + [mix.parent / t["path"] for t in doc["textures"]]
+    for layer in doc["layers"]:
+        lp = mix.parent / layer["manifest"]["path"]
+        files += [lp] + [lp.parent / t["path"] for t in json.loads(lp.read_text())["textures"]]
+    assert {f.suffix for f in files} == {".json", ".exr", ".dds"} and len(files) == 13
+    for f in files:
+        before = f.read_bytes()
+        p = run_cli("shader", mix, "--lang", "glsl", "-o", f)
+        assert p.returncode == 1 and p.stderr.splitlines() == [
+            f"leanbake: error: {f}: is an input of this run; an input is never overwritten"], p.stderr
+        assert f.read_bytes() == before
+
+
 def test_shader_json_result_holds_the_include_when_it_goes_to_stdout(kinds, tmp_path):
     """``--json`` without ``-o``: stdout is one JSON result whose ``code`` is the include; with
     ``-o`` it names the files instead."""

@@ -197,7 +197,8 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     surface = techniques.Surface(pipeline.default_name(input_path), src.slopes.b)
     progress.step(f"rendering {width}x{height} x 4 panels at s = {s:g}{' on the GPU' if gpu else ''}")
     result = preview_mod.preview(surface, s, options, output, width=width, height=height,
-                                 supersample=supersample, gpu=gpu, precision_map=precision_map)
+                                 supersample=supersample, gpu=gpu, precision_map=precision_map,
+                                 source=input_path)
     progress.finish()
     for line in result["warnings"]:  # shown even with --quiet
         progress.warning(line)

@@ -35,7 +35,7 @@ def shader(manifest_path, lang, container, output, as_json):
     require_regular_file(manifest_path)
     doc, layers = shaders.load_with_layers(manifest_path)
     container = shaders.choose_container(doc, container)
-    textures = shaders.texture_files(manifest_path, doc, container, layers)  # BadInput for a missing one
+    shaders.texture_files(manifest_path, doc, container, layers)  # BadInput for a missing one
     text = shaders.generate(doc, lang, container=container, layers=layers)
     written = []
     if output is None:
@@ -44,9 +44,8 @@ def shader(manifest_path, lang, container, output, as_json):
     else:
         out_path = Path(output)
         with OutputSet() as out:
-            # -o may not name the bake it describes (any container's texture)
-            out.read_only(manifest_path, *textures,
-                          *(Path(manifest_path).parent / str(t.get("path", "")) for t in doc["textures"]))
+            # -o may not name the bake it describes (any container's texture, a mixture's layers)
+            out.read_only(*shaders.bake_files(manifest_path, doc, layers))
             out.write_text(out_path, text)
             written.append(str(out_path))
             if lang == "godot":

@@ -566,7 +566,7 @@ def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
 
 
 def preview(surface: techniques.Surface, s: float, options, path, *, width: int = 320, height: int = 200,
-            supersample: int = 8, gpu: bool = False, precision_map=None) -> dict:
+            supersample: int = 8, gpu: bool = False, precision_map=None, source=None) -> dict:
     """Render, compose and write the preview; returns a summary with panel errors.
 
     ``gpu``: shade the panels on the GPU through the generated GLSL
@@ -596,6 +596,9 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
         Render on the GPU.
     precision_map : str or Path, optional
         A precision-map EXR of this input.
+    source : str or Path, optional
+        The input file ``surface`` was read from. Neither it nor ``precision_map`` is ever
+        replaced by the preview (OutputError when ``path`` names one).
 
     Returns
     -------
@@ -618,6 +621,7 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
     figures = panel_errors(images, [k for k, _ in PANELS[:3]])
     rgb = compose(images)
     with OutputSet() as out:   # everything is computed: only the write itself can fail now
+        out.read_only(*(p for p in (source, precision_map) if p is not None))
         write_png(out, path, rgb)
     errs = {k: f["value"] for k, f in figures.items()}
     unresolved = [k for k, f in figures.items() if f["value"] is None]

@@ -426,20 +426,45 @@ def texture_files(path, doc: dict, container: str, layers: list[dict] | None) ->
     -------
     list of Path
     """
-    pairs = [(Path(path).parent, doc)]
-    if layers:
-        pairs += [(Path(path).parent / Path(lk["manifest"]["path"]).parent, ld)
-                  for lk, ld in zip(doc["layers"], layers)]
     files = []
-    for base, d in pairs:
+    for mpath, d in _manifests(path, doc, layers):
         for tex in d["textures"]:
             if tex["container"] != container:
                 continue
-            f = base / tex["path"]
+            f = mpath.parent / tex["path"]
             if not f.is_file():
                 raise BadInput(f"{path}: texture {f} is missing")
             files.append(f)
     return files
+
+
+def bake_files(path, doc: dict, layers: list[dict] | None) -> list[Path]:
+    """Every file of the bake ``doc`` describes, in every container: what a shader written for
+    it must not replace (``leanbake shader -o``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The manifest file.
+    doc : dict
+        Its contents.
+    layers : list of dict or None
+        A mixture's layer manifests.
+
+    Returns
+    -------
+    list of Path
+        The manifest, its textures, and for a mixture each layer's manifest and textures.
+    """
+    return [f for mpath, d in _manifests(path, doc, layers)
+            for f in (mpath, *(mpath.parent / str(t.get("path", "")) for t in d["textures"]))]
+
+
+def _manifests(path, doc: dict, layers: list[dict] | None):
+    """(manifest path, manifest) of the bake and, for a mixture, of each of its layers."""
+    yield Path(path), doc
+    for lk, ld in zip(doc["layers"], layers) if layers else ():
+        yield Path(path).parent / lk["manifest"]["path"], ld
 
 
 def file_names(name: str, lang: str) -> list[str]:
