@@ -898,15 +898,39 @@ class LockBusy(LeanbakeError):
     exit_code = 75
 
 
-def _created_dirs(path: Path) -> list[Path]:
-    """Create ``path`` and missing parents; returns the ones created, deepest first."""
+def _make_dirs(path: Path) -> list[Path]:
+    """Create ``path`` and its missing parents; returns the ones this call made, deepest first.
+
+    The path is taken as named (a symlink in it is followed: the user chose it).  A
+    directory another process makes meanwhile is not counted: only its maker removes it.
+    """
     missing = []
     p = path
     while not p.exists() and p != p.parent:
         missing.append(p)
         p = p.parent
-    ensure_dir(path)
-    return missing
+    made = []
+    try:
+        for d in reversed(missing):  # shallowest first
+            try:
+                os.mkdir(d)
+            except FileExistsError:
+                continue
+            except OSError:
+                break  # ensure_dir fails the same way, with the one message for it
+            made.insert(0, d)
+        ensure_dir(path)
+    except BaseException:
+        _remove_dirs(made)
+        raise
+    return made
+
+
+def _remove_dirs(dirs: list[Path]) -> None:
+    """``rmdir`` each of ``dirs`` (deepest first) that is empty; the rest, and errors, are left."""
+    for d in dirs:
+        with contextlib.suppress(OSError):
+            os.rmdir(d)
 
 
 @contextlib.contextmanager
@@ -917,9 +941,11 @@ def output_lock(outdir, *, wait: bool = True, on_wait=None):
     missing, never an output, never removed while the directory has other
     files).  It is released when the block ends, or by the kernel when the
     process dies, so a killed build never leaves a directory locked.
-    ``OUTDIR`` and its missing parents are created; when the block fails and
-    they hold nothing but the lock file, they are removed again, so a failed
-    run leaves no empty output directory behind.
+    ``OUTDIR`` and its missing parents are created, again after waiting when
+    the holder waited for removed them (it failed in directories it made);
+    when the block fails and the ones this call made hold nothing but the
+    lock file, they are removed again, so a failed run leaves no empty
+    output directory behind.
 
     Parameters
     ----------
@@ -937,12 +963,16 @@ def output_lock(outdir, *, wait: bool = True, on_wait=None):
         ``outdir``.
     """
     outdir = Path(outdir)
-    created = _created_dirs(outdir)
     lock = outdir / LOCK_NAME
+    created: list[Path] = []   # the directories this run made, deepest first
     fd = None
+    locked = ok = False
     try:
         told = False
         while True:
+            # Made on every try, not once: the holder we waited for may have failed and
+            # removed the directories it made; then they are ours to make (and to remove).
+            created = sorted({*created, *_make_dirs(outdir)}, key=lambda p: len(p.parts), reverse=True)
             try:
                 fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
             except OSError as e:
@@ -971,24 +1001,22 @@ def output_lock(outdir, *, wait: bool = True, on_wait=None):
                 break
             os.close(fd)
             fd = None
-        ok = False
-        try:
-            yield outdir
-            ok = True
-        finally:
-            if not ok and created:
-                _remove_if_only_lock(created, lock)
+        locked = True
+        yield outdir
+        ok = True
     finally:
+        if not ok and created:
+            # The lock file goes only while we hold it: another holder's must stay. Without
+            # it the directories stay too (not empty), for that holder.
+            _remove_if_only_lock(created, lock if locked else None)
         if fd is not None:
             os.close(fd)
 
 
-def _remove_if_only_lock(created: list[Path], lock: Path) -> None:
-    """Remove the directories a failed run created, when they hold nothing but the lock file."""
-    try:
-        if [p.name for p in created[0].iterdir()] == [LOCK_NAME]:
+def _remove_if_only_lock(created: list[Path], lock: Path | None) -> None:
+    """Remove the directories a failed run created (deepest first) when they hold nothing but
+    the lock file ``lock`` (None: not this run's to remove, so they must be empty)."""
+    with contextlib.suppress(OSError):
+        if lock is not None and [p.name for p in created[0].iterdir()] == [LOCK_NAME]:
             os.unlink(lock)
-        for d in created:
-            os.rmdir(d)  # only succeeds while empty
-    except OSError:
-        pass
+    _remove_dirs(created)

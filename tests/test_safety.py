@@ -13,6 +13,7 @@ import errno
 import json
 import os
 import re
+import shutil
 import signal
 import struct
 import subprocess
@@ -509,38 +510,98 @@ def test_stale_temps_of_a_killed_build_are_reported_by_check_and_removed_by_buil
 # The output lock
 # --------------------------------------------------------------------------
 
+def hold_lock(out: Path) -> subprocess.Popen:
+    """A process holding ``output_lock(out)`` (it has once it printed ``held``) until a line on
+    its stdin: ``ok`` ends the block normally, anything else fails it (SystemExit 1)."""
+    return subprocess.Popen([sys.executable, "-c", "import sys\nfrom leanbake import fileio\n"
+                             "with fileio.output_lock(sys.argv[1]):\n print('held', flush=True)\n"
+                             " if sys.stdin.readline().strip() != 'ok': sys.exit(1)", str(out)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def release(holder: subprocess.Popen, how: str) -> None:
+    """End :func:`hold_lock`'s block: ``how`` is ``ok`` or ``fail``."""
+    holder.stdin.write(how + "\n")
+    holder.stdin.flush()
+
+
+def start_waiting(*args) -> subprocess.Popen:
+    """``leanbake ARGS``, once it said it waits for OUTDIR's lock (and is still running)."""
+    w = subprocess.Popen([sys.executable, "-m", "leanbake", *map(str, args)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        assert "waiting for another leanbake process" in readline_within(w.stderr)
+        assert w.poll() is None
+    except BaseException:
+        w.kill()
+        w.communicate()
+        raise
+    return w
+
+
+def end_all(*procs: subprocess.Popen) -> None:
+    """Kill what still runs of ``procs`` (after a failed test) and reap them."""
+    for w in procs:
+        if w.poll() is None:
+            w.kill()
+        w.communicate(timeout=10)
+
+
 def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
     """While another process holds OUTDIR's lock, `build --no-wait` exits 75 in one line; `build`
     and `bake` say they wait, and go on once the lock is released."""
     scene = write_scene(tmp_path, names=("a",))
     out = tmp_path / "out"
     assert cli("build", scene, "-o", out, "-j", 1, "-q").returncode == 0
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom leanbake import fileio\n"
-                               "with fileio.output_lock(sys.argv[1]):\n print('held', flush=True)\n"
-                               " sys.stdin.readline()", str(out)],
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    holder = hold_lock(out)
     waiting = []
     try:
         assert readline_within(holder.stdout).strip() == "held"
         p = run("build", scene, "-o", out, "--no-wait", "-q")
         assert_one_line(p, 75, "another leanbake process", str(out))
         for args in (["build", scene, "-o", out, "-j", "1", "-q"], ["bake", tmp_path / "a.png", "-o", out, "-q"]):
-            w = subprocess.Popen([sys.executable, "-m", "leanbake", *map(str, args)], stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True)
-            waiting.append(w)
-            assert "waiting for another leanbake process" in readline_within(w.stderr)
-            assert w.poll() is None
-        holder.stdin.write("\n")
-        holder.stdin.flush()
+            waiting.append(start_waiting(*args))
+        release(holder, "ok")
         for w in waiting:
             _, err = finish(w)
             assert w.returncode == 0, err
     finally:
-        for w in [holder, *waiting]:
-            if w.poll() is None:
-                w.kill()
-        holder.communicate()
+        end_all(holder, *waiting)
     assert (out / fileio.LOCK_NAME).is_file() and cli("check", out).returncode == 0
+
+
+def test_a_waiting_writer_makes_again_the_directory_a_failed_holder_removed(tmp_path):
+    """The holder a writer waits for fails and removes the OUTDIR it made (and its new parents):
+    the waiting `build` and `bake` make them again and succeed; a waiting writer that then fails
+    itself removes what it made, so nothing is left."""
+    scene = write_scene(tmp_path, names=("a",))
+    out = tmp_path / "new" / "deeper" / "out"
+    holder = hold_lock(out)
+    waiting = []
+    try:
+        assert readline_within(holder.stdout).strip() == "held"
+        for args in (["build", scene, "-o", out, "-j", "1", "-q"], ["bake", tmp_path / "a.png", "-o", out, "-q"]):
+            waiting.append(start_waiting(*args))
+        release(holder, "fail")
+        for w in waiting:
+            _, err = finish(w)
+            assert w.returncode == 0, err
+        finish(holder)
+        assert holder.returncode == 1
+        assert cli("check", out).returncode == 0
+
+        shutil.rmtree(tmp_path / "new")
+        holder = hold_lock(out)
+        assert readline_within(holder.stdout).strip() == "held"
+        failing = start_waiting("bake", tmp_path / "a.png", "-o", out, "--height-scale", "1e6", "-q")
+        waiting.append(failing)
+        release(holder, "fail")
+        _, err = finish(failing)
+        lines = error_lines(err)  # after the waiting line: the bake's own error, not the lock's
+        assert failing.returncode == 1 and len(lines) == 1 and "clamped" in lines[0], err
+        assert not (tmp_path / "new").exists()
+    finally:
+        end_all(holder, *waiting)
 
 
 def test_output_lock_is_exclusive_across_processes(tmp_path):
