@@ -1013,6 +1013,77 @@ def output_lock(outdir, *, wait: bool = True, on_wait=None):
             os.close(fd)
 
 
+class NewDirectories:
+    """The directories below ``root`` a run is about to make, removed again when the run fails
+    and leaves them empty (the output lock does the same for ``root`` itself).
+
+    The run's writers make them, possibly in other processes (a build's workers), so they are
+    not known by who made them: :meth:`note` records those of a run's directories that are
+    missing before it writes.  The run must hold ``root``'s lock (:func:`output_lock`), so no
+    other leanbake writer makes them meanwhile.  Use as a context manager: leaving the block
+    with an exception removes each noted directory that is then empty, deepest first, reached
+    from ``root`` through real directories (:func:`open_dir_within`) and removed with
+    ``rmdir``, which never follows a symlink, so nothing outside ``root`` is touched.
+
+    Parameters
+    ----------
+    root : str or Path
+        The output directory.
+    """
+
+    def __init__(self, root) -> None:
+        self.root = Path(root)
+        self._missing: set[tuple[str, ...]] = set()   # components below root
+
+    def note(self, dirs) -> None:
+        """Record which of ``dirs``, and of their parents below ``root``, do not exist now.
+
+        Parameters
+        ----------
+        dirs : iterable of str or Path
+            Directories relative to ``root`` (``.``: ``root`` itself, never noted).
+
+        Returns
+        -------
+        None
+            OutputError for a directory not below ``root``.
+        """
+        for d in dirs:
+            parts = _parts_below(self.root, self.root / d)
+            for n in range(1, len(parts) + 1):
+                if not os.path.lexists(self.root.joinpath(*parts[:n])):  # nor anything below it
+                    self._missing.update(parts[:k] for k in range(n, len(parts) + 1))
+                    break
+
+    def remove_empty(self) -> None:
+        """Remove every noted directory that is empty now, deepest first; others, and errors, are left.
+
+        Returns
+        -------
+        None
+        """
+        for parts in sorted(self._missing, key=len, reverse=True):
+            try:
+                fd = open_dir_within(self.root, parts[:-1])
+            except (NotRealDirectory, OSError):
+                continue
+            if fd is None:
+                continue
+            try:
+                os.rmdir(parts[-1], dir_fd=fd)  # not a symlink's target: rmdir fails on a symlink
+            except OSError:
+                pass
+            finally:
+                os.close(fd)
+
+    def __enter__(self) -> "NewDirectories":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.remove_empty()
+
+
 def _remove_if_only_lock(created: list[Path], lock: Path | None) -> None:
     """Remove the directories a failed run created (deepest first) when they hold nothing but
     the lock file ``lock`` (None: not this run's to remove, so they must be empty)."""

@@ -848,18 +848,72 @@ def test_refused_mix_leaves_earlier_outputs_untouched(tmp_path):
 
 
 def test_failed_commands_create_no_output_directory(tmp_path):
-    """A failed bake, mix, combine or build (bad input or scene) leaves no new directory behind."""
+    """A failed bake, mix, combine or build (bad input or scene, or a failure once OUTDIR is locked)
+    leaves no new directory behind."""
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not a png")
     good = height_png(tmp_path / "g.png", np.random.default_rng(4).random((8, 8)))
     scene = tmp_path / "scene.toml"
     scene.write_text('[materials.m]\nlayers = [{ source = "missing.png" }]\n')
     for args in (["bake", bad], ["mix", good, bad], ["combine", good, bad, "--weights", "1,1"],
-                 ["build", scene]):
+                 ["build", scene], ["bake", good, "--height-scale", "1e6"],
+                 ["build", failing_scene(tmp_path), "-j", 1]):
         out = tmp_path / "new" / "deeper" / "out"
         p = cli(*args, "-o", out)
         assert p.returncode == 1, (args, p.stderr)
         assert not (tmp_path / "new").exists(), args
+
+
+def failing_scene(tmp_path: Path) -> Path:
+    """A scene whose one material fails in its job (every texel too steep), after OUTDIR is
+    locked: written to ``TARGET/sub/rock`` for the targets exr and godot (two jobs)."""
+    height_png(tmp_path / "steep.png", np.random.default_rng(5).random((16, 16)))
+    scene = tmp_path / "fail.toml"
+    scene.write_text('[scene]\nname = "f"\ntargets = ["exr", "godot"]\n[materials.rock]\noutput = "sub/rock"\n'
+                     'layers = [{ source = "steep.png", height_scale = 1e6 }]\n')
+    return scene
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_a_failed_build_removes_the_empty_directories_it_made(tmp_path, jobs):
+    """A build whose job fails removes the target directories its jobs made (made in a worker
+    with -j 2) and a new OUTDIR with its new parents; directories that were there before stay,
+    empty or not, and so does an OUTDIR that was there."""
+    scene = failing_scene(tmp_path)
+    p = run("build", scene, "-o", tmp_path / "new" / "deeper" / "out", "-j", jobs, "-q")
+    assert_one_line(p, 1, "clamped")
+    assert not (tmp_path / "new").exists()
+
+    out = tmp_path / "out"
+    (out / "godot" / "keep").mkdir(parents=True)  # an empty target directory, not this build's
+    p = run("build", scene, "-o", out, "-j", jobs, "-q")
+    assert_one_line(p, 1, "clamped")
+    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == [fileio.LOCK_NAME, "godot", "godot/keep"]
+
+
+def test_new_directories_are_removed_only_when_empty_and_never_through_a_symlink(tmp_path):
+    """NewDirectories removes on failure only the noted directories that were missing when noted and
+    are empty; a directory swapped for a symlink (or beneath one) is left, and so is what it points to."""
+    out, victim = tmp_path / "out", tmp_path / "victim"
+    (out / "old").mkdir(parents=True)
+    (victim / "b").mkdir(parents=True)
+    with pytest.raises(RuntimeError), fileio.NewDirectories(out) as new_dirs:
+        new_dirs.note(["old", "a/b", "c/d", "e", "."])
+        for d in ("a/b", "c/d", "e"):
+            (out / d).mkdir(parents=True)
+        (out / "c" / "d" / "f.txt").write_text("kept")
+        (out / "e").rmdir()
+        (out / "e").symlink_to(victim, target_is_directory=True)
+        os.rename(out / "a", tmp_path / "a_moved")
+        (out / "a").symlink_to(victim, target_is_directory=True)
+        raise RuntimeError("the run failed")
+    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == ["a", "c", "c/d", "c/d/f.txt", "e",
+                                                                             "old"]
+    assert (out / "a").is_symlink() and (out / "e").is_symlink() and (victim / "b").is_dir()
+    with fileio.NewDirectories(out) as new_dirs:  # a run that succeeds removes nothing
+        new_dirs.note(["g"])
+        (out / "g").mkdir()
+    assert (out / "g").is_dir()
 
 
 def test_relative_motion_with_three_layers_builds_every_layer(tmp_path):

@@ -188,8 +188,9 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
     scene_path : str or Path
         The scene file.
     outdir : str or Path
-        The output directory; created when missing (and removed again when
-        the build fails and it holds nothing).
+        The output directory; created when missing.  When the build fails,
+        the directories it made (this one, the target directories) are
+        removed again if they hold nothing.
     jobs : int, optional
         Worker processes (default: the number of cores).
     prune : bool
@@ -222,21 +223,24 @@ def build(scene_path, outdir, *, jobs: int | None = None, prune: bool = False,
         from leanbake.scene import distributed
         distributed.parse_scheduler(scheduler)  # a bad address fails before any work
     scene = scene_mod.load(scene_path, shaders)  # a bad scene fails before OUTDIR exists
-    with fileio.output_lock(outdir, wait=wait, on_wait=on_wait):
+    # On failure: stale temporary files first, then the empty directories the jobs made,
+    # then OUTDIR itself if the lock made it (the blocks end in that order).
+    with fileio.output_lock(outdir, wait=wait, on_wait=on_wait), fileio.NewDirectories(outdir) as new_dirs:
         removed = fileio.remove_stale_temps(outdir)
         try:
-            res = _build_locked(scene, outdir, jobs=jobs, prune=prune, progress=progress, scheduler=scheduler,
-                                worker_timeout=worker_timeout)
+            res = _build_locked(scene, outdir, new_dirs, jobs=jobs, prune=prune, progress=progress,
+                                scheduler=scheduler, worker_timeout=worker_timeout)
         finally:
             fileio.remove_stale_temps(outdir)  # those of workers killed by this run
     res["stale_temps_removed"] = [Path(p).relative_to(outdir).as_posix() for p in removed]
     return res
 
 
-def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, prune: bool = False,
-                  progress: Progress | None = None, scheduler: str | None = None,
+def _build_locked(scene: scene_mod.Scene, outdir, new_dirs: fileio.NewDirectories, *, jobs: int | None = None,
+                  prune: bool = False, progress: Progress | None = None, scheduler: str | None = None,
                   worker_timeout: float | None = None) -> dict:
-    """:func:`build`'s work, while holding the output lock."""
+    """:func:`build`'s work, while holding the output lock; the directories its jobs will make are
+    noted in ``new_dirs``."""
     start = time.monotonic()
     progress = progress or Progress(quiet=True)
     outdir = ensure_dir(outdir)
@@ -260,6 +264,7 @@ def _build_locked(scene: scene_mod.Scene, outdir, *, jobs: int | None = None, pr
             if s != "up to date":
                 stale_ids.add(j.id)
         todo = [j for j in p.jobs if j.id in stale_ids]
+        new_dirs.note({PurePath(f).parent for j in todo for f in j.files()})
         extra, refused = prunable(p, outdir, old)
         written: dict = {}  # job id -> its manifest, as the bake returned it
         if todo and scheduler is not None:
