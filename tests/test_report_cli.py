@@ -104,3 +104,66 @@ def test_report_of_a_1x1_map(tmp_path):
     for r in surface["results"]:
         assert r["lobe_overall"] < 1e-12 and r["mean_overall"] == r["cov_overall"] == 0, r["technique"]
         assert 0 < r["shade_time"]["median"] < float("inf")
+
+
+def test_options_past_the_memory_or_work_limits_are_refused_in_one_line_before_any_work(tmp_path, rng):
+    """report's sample and timing options and preview's size options are checked against the
+    memory budget (and the work limits) up front: one line naming the option and the limit, exit 1,
+    JSON with --json; they once allocated without bound (186 TiB: a traceback; 19 GiB; 5 GB)."""
+    a, _ = _maps(tmp_path, rng)
+    report = ["report", a, "--gpu-timing", "off"]
+    cases = [
+        (report + ["--points", "100000000000"], "--points 100000000000", "GiB limit"),
+        (report + ["--points", "10000000"], "--points 10000000", "GiB limit"),
+        (report + ["--points", "1000000", "--max-points", "1000000"], "--points 1000000", "GiB limit"),
+        (report + ["--shade-pixels", "100000000"], "--shade-pixels 100000000", "GiB limit"),
+        (report + ["--repeats", "1000000000"], "--repeats 1000000000", "limit of"),
+        (["preview", a, "-o", tmp_path / "p.png", "--width", "4096", "--height", "4096", "--supersample", "64"],
+         "--width 4096 --height 4096", "GiB limit"),
+        (["preview", a, "-o", tmp_path / "p.png", "--width", "2048", "--height", "2048", "--supersample", "64"],
+         "--supersample 64", "limit of"),
+    ]
+    for args, option, limit in cases:
+        for as_json in (False, True):
+            p = run_cli(*args, "-q", *(["--json"] if as_json else []))
+            assert p.returncode == 1, (args, p.stderr)
+            assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
+            line = json.loads(p.stderr)["error"] if as_json else p.stderr
+            assert as_json or line.startswith("leanbake: error:"), line
+            assert option in line and limit in line, line
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_an_allocation_that_fails_is_one_line_not_a_traceback():
+    """A MemoryError anywhere in a command (numpy's names the size) is one line, exit 1."""
+    import click
+    from click.testing import CliRunner
+
+    from leanbake.cli.util import json_option, user_errors
+
+    @click.command()
+    @json_option
+    @user_errors
+    def huge(as_json):
+        np.empty((1 << 30, 1 << 20))  # 8 PiB
+
+    for args in ([], ["--json"]):
+        res = CliRunner().invoke(huge, args)
+        assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+        assert "out of memory: Unable to allocate" in res.output, res.output
+
+
+def test_sample_growth_stops_at_the_memory_budget(monkeypatch, rng):
+    """Growth rounds count the memory budget as a cap: the sample never outgrows it."""
+    from leanbake.evaluation import limits, sampling, techniques
+    from leanbake.options import BakeOptions
+
+    surface = techniques.Surface("r", rng.normal(0, 0.3, (32, 32, 2)))
+    plan = dict(points=12, max_points=1536, max_texels=16, footprint_budget=1024)
+    texels, groups = sampling.initial_plan(32, 32, **plan)
+    budget = 2 * sampling.evaluation_bytes(texels, groups, 1)
+    monkeypatch.setattr(limits, "MEMORY_BUDGET", budget)
+    acc, _, bad, _ = sampling.converge(surface, [1000.0], BakeOptions(), ["exr-half"], ci_target=1e-6,
+                                       max_rounds=6, seed=0, **plan)
+    grown = sampling.evaluation_bytes([lv.sample.texels for lv in acc.levels], [lv.groups for lv in acc.levels], 1)
+    assert acc.round > 1 and bad and budget / 2 < grown <= budget

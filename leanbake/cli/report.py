@@ -103,8 +103,9 @@ def load_surfaces(inputs, options, height_scales: str | None, layer_pairs, layer
               help="Texels drawn per mip level to start with (random, seeded).")
 @click.option("--footprint-budget", type=int, default=1 << 18, show_default=True,
               help="Base texels covered per level to start with (ground-truth work).")
-@click.option("--shade-pixels", type=click.IntRange(1024, 1 << 24), default=1 << 18, show_default=True,
-              help="(texel, half-vector) pairs timed for the shading cost.")
+@click.option("--shade-pixels", type=click.IntRange(min=1024), default=1 << 18, show_default=True,
+              help="(texel, half-vector) pairs timed for the shading cost (memory and work limits: "
+                   "docs/evaluation.md).")
 @click.option("--repeats", type=int, default=7, show_default=True,
               help="Timed runs of each reference shader after a warm-up (median and IQR reported).")
 @click.option("--gpu-timing", default="auto", show_default=True, metavar="[auto|on|off]",
@@ -146,6 +147,8 @@ def report(inputs, shininess, outdir, height_scales, layer_pairs, layer_weights,
         raise BadInput(f"--max-rounds {max_rounds}: must be 0 or more")
     if not (0 < ci_target < 1):
         raise BadInput(f"--ci-target {ci_target:g}: must be a fraction in (0, 1)")
+    from leanbake.evaluation import timing
+    timing.check_shade_options(shade_pixels, repeats)  # the sample's own limits need the maps' sizes: run()
     options, extra = resolve_options(kwargs)
     svals = _shininess(shininess, extra)
     surfaces = load_surfaces(inputs, options, height_scales, layer_pairs, layer_weights)
@@ -188,6 +191,7 @@ def preview(input_path, shininess, output, width, height, supersample, gpu, prec
     from leanbake.evaluation import techniques
     from leanbake.evaluation import preview as preview_mod
 
+    preview_mod.check_size(width, height, supersample)
     options, extra = resolve_options(kwargs)
     s = _shininess([shininess] if shininess is not None else [], extra if "shininess" in extra
                    else {"shininess": precision.DEFAULT_SHININESS})[0]

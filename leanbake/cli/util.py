@@ -133,7 +133,7 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
 
     Exit status: ``code`` (1) for a :class:`LeanbakeError` (or its
     ``exit_code``, e.g. 75 when the output directory is locked and the command
-    must not wait) or an OSError, 130 for an interrupt (SIGINT, SIGTERM or SIGHUP).  ``internal=True``
+    must not wait), an OSError or a MemoryError (an allocation that failed), 130 for an interrupt (SIGINT, SIGTERM or SIGHUP).  ``internal=True``
     also turns an unexpected exception into one line with status ``code``, for
     commands (``check``) whose exit status must keep its documented meaning
     whatever happens.
@@ -172,6 +172,8 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
                 fail(lost, as_json, code, json_result=False)
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
+        except MemoryError as e:  # an allocation past the machine's memory (numpy names its size)
+            fail(f"out of memory: {e or 'an allocation failed'}", as_json, code)
         except click.UsageError as e:  # one line, exit 2; in JSON with --json
             usage_fail(e, as_json)
         except (click.exceptions.Exit, click.ClickException):

@@ -133,7 +133,10 @@ def evaluate_surface(surface: Surface, shininess: list[float], options: BakeOpti
     behind every coarse figure whose ci95 is above ``ci_target`` x its value
     double their texels or their half-vectors, whichever dominates the
     variance, up to ``max_points`` half-vectors per texel, TEXEL_GROWTH x
-    the initial texels and TRUTH_TERMS ground-truth terms per level.
+    the initial texels, TRUTH_TERMS ground-truth terms per level and the memory
+    budget (:data:`leanbake.evaluation.limits.MEMORY_BUDGET`).  A first round
+    that would not fit in that budget is refused before any work
+    (:func:`leanbake.evaluation.sampling.check_plan`).
 
     ``options``: the bake options (edge, mip filter); roughness is never baked.
     Returns an :class:`Evaluation` whose ``results`` hold one dict per

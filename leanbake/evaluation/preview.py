@@ -33,7 +33,7 @@ import os
 import numpy as np
 import OpenImageIO as oiio
 
-from leanbake.evaluation import techniques
+from leanbake.evaluation import limits, techniques
 from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
@@ -213,6 +213,40 @@ def radiance(l, v, center, sigma, s) -> np.ndarray:
         (...) float64, 1/sr.
     """
     return shading.specular(l, v, center, sigma, s) * np.maximum(l[..., 2], 0.0)
+
+
+#: Peak bytes per panel pixel of a preview: the rays, texel coordinates, derivatives and level
+#: of detail, each panel's trilinear fetches and radiance, the truth's subset sums and the
+#: composed RGB image.  Measured (peak RSS less the run's baseline, 1024x1024): about 500 B;
+#: rounded up.
+PIXEL_BYTES = 560
+#: Ground-truth sub-samples (width x height x supersample^2) of a preview, at most: the
+#: largest documented setting, 320x200 at --supersample 64 (2.6e8, 150 s here), fits; the
+#: truth's time grows with it, about 0.6 us a sub-sample.
+MAX_SUBSAMPLES = 1 << 28
+
+
+def check_size(width: int, height: int, supersample: int) -> None:
+    """Refuse, before any work, a panel size past the memory budget or a truth past :data:`MAX_SUBSAMPLES`.
+
+    Parameters
+    ----------
+    width, height : int
+        Panel size in pixels.
+    supersample : int
+        Ground-truth sub-samples per pixel along each axis.
+
+    Returns
+    -------
+    None
+        BadInput naming the options and the limit.
+    """
+    limits.check_memory(width * height * PIXEL_BYTES, f"--width {width} --height {height}: "
+                        f"{width * height} pixels per panel", "lower --width or --height")
+    if width * height * supersample ** 2 > MAX_SUBSAMPLES:
+        raise BadInput(f"--width {width} --height {height} --supersample {supersample}: "
+                       f"{width * height * supersample ** 2} ground-truth sub-samples, more than the limit "
+                       f"of {MAX_SUBSAMPLES}; lower --supersample, --width or --height")
 
 
 CI_TARGET = 0.1  # preview figures whose ci95 exceeds this fraction of their value are warned about
@@ -610,6 +644,7 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
     """
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
+    check_size(width, height, supersample)
     smax = None if precision_map is None else read_precision_map(precision_map, surface.size)
     if gpu:
         from leanbake.evaluation import preview_gpu

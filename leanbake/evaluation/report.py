@@ -112,6 +112,10 @@ def run(surfaces: list[techniques.Surface], shininess: list[float], options, *,
         raise BadInput(f"--gpu-repeats {gpu_repeats}: at least {gputime.MIN_REPEATS} (median and IQR)")
     if min(gpu_viewport) < 1 or max(gpu_viewport) > 16384:
         raise BadInput(f"--gpu-size {gpu_viewport[0]}x{gpu_viewport[1]}: each side must be 1..16384 pixels")
+    timing.check_shade_options(shade_pixels, repeats)
+    for surface in surfaces:  # every surface before any work: none is refused after another's evaluation
+        sampling.check_plan(surface, len(shininess), points=points, max_points=max_points,
+                            max_texels=max_texels, footprint_budget=footprint_budget)
     evaluations, shade, pixel, gpu = [], {}, {}, {}
     missing = costs.missing_tools() if costs_needed else []
     gpu_record, ctx = gputime.open_device(gpu_timing)

@@ -22,7 +22,7 @@ import numpy as np
 
 from leanbake.core import maths, pipeline
 from leanbake.core.encoding import ENCODINGS
-from leanbake.evaluation import groundtruth, shading
+from leanbake.evaluation import groundtruth, limits, shading
 from leanbake.evaluation.confidence import COARSE_FOOTPRINT, combine, coarse_levels, level_figure, t95
 from leanbake.evaluation.metrics import group_sums, lobe_texel_estimates, moment_errors
 from leanbake.evaluation.techniques import Surface, technique_lobe, techniques_for
@@ -41,6 +41,83 @@ TEXEL_GROWTH = 16
 MIN_DOF = 24
 #: Ground-truth terms (texel x half-vector x base texel) per level and shininess, at most.
 TRUTH_TERMS = 1 << 28
+#: Peak bytes per evaluated (texel, half-vector, shininess) of a surface's evaluation: its
+#: slope, direction, log G and weight held until the round's techniques are shaded, the
+#: per-group sums of every (technique, encoding), and the temporaries of the block being
+#: drawn.  Measured (peak RSS less the run's baseline, 32x32 map, up to 7e6 points): 77-113 B
+#: for a single map, 130 B for a layered one; rounded up for the temporaries of big blocks.
+POINT_BYTES = 160
+
+
+def initial_plan(width: int, height: int, *, points: int, max_points: int, max_texels: int,
+                 footprint_budget: int) -> tuple[list[int], list[int]]:
+    """Texels and groups per level of the first round of :func:`converge`.
+
+    Parameters
+    ----------
+    width, height : int
+        Level-0 size in texels.
+    points, max_points, max_texels, footprint_budget : int
+        As for :func:`converge`.
+
+    Returns
+    -------
+    texels, groups : list of int
+        Per level: texels drawn and groups of GROUP_POINTS half-vectors per texel.
+    """
+    texels = groundtruth.initial_texels(width, height, max_texels=max_texels, footprint_budget=footprint_budget)
+    g0 = max(2, -(-points // groundtruth.GROUP_POINTS))
+    # levels of few texels get more groups, so that their ci95 rests on MIN_DOF degrees of freedom
+    groups = [max(g0, min(max(2, max_points // groundtruth.GROUP_POINTS), 1 + -(-MIN_DOF // n)))
+              for n in texels]
+    return texels, groups
+
+
+def evaluation_bytes(texels: list[int], groups: list[int], shininess: int) -> int:
+    """Estimated peak bytes of an evaluation that has ``texels[L]`` texels of ``groups[L]`` groups.
+
+    Parameters
+    ----------
+    texels, groups : list of int
+        Per level.
+    shininess : int
+        Exponents evaluated.
+
+    Returns
+    -------
+    int
+        :data:`POINT_BYTES` per (texel, half-vector, shininess).
+    """
+    return POINT_BYTES * shininess * groundtruth.GROUP_POINTS * sum(t * g for t, g in zip(texels, groups))
+
+
+def check_plan(surface: Surface, shininess: int, *, points: int, max_points: int, max_texels: int,
+               footprint_budget: int) -> None:
+    """Refuse, before any work, a first round that would not fit in :data:`limits.MEMORY_BUDGET`.
+
+    Parameters
+    ----------
+    surface : Surface
+        The surface (its size).
+    shininess : int
+        Exponents evaluated.
+    points, max_points, max_texels, footprint_budget : int
+        As for :func:`converge`.
+
+    Returns
+    -------
+    None
+        BadInput naming the options.
+    """
+    w, h = surface.size
+    texels, groups = initial_plan(w, h, points=points, max_points=max_points, max_texels=max_texels,
+                                  footprint_budget=footprint_budget)
+    pairs = groundtruth.GROUP_POINTS * sum(t * g for t, g in zip(texels, groups))
+    limits.check_memory(evaluation_bytes(texels, groups, shininess),
+                        f"--points {points} (--max-texels {max_texels}, --footprint-budget {footprint_budget}) "
+                        f"on {surface.name} ({w}x{h}): {pairs} (texel, half-vector) pairs x {shininess} "
+                        f"shininess",
+                        f"lower --points, --max-texels or --footprint-budget (docs/evaluation.md, \"Limits\")")
 
 
 @dataclass
@@ -338,7 +415,9 @@ def grow(acc: Accumulator, bad: list[dict], max_points: int, texel_cap: list[int
 
     A coarse level whose share of a failing figure's variance is above its
     fair share doubles whichever of its texel count or half-vector count
-    dominates that share (the other one when the first is capped).
+    dominates that share (the other one when the first is capped).  Neither
+    grows past :data:`leanbake.evaluation.limits.MEMORY_BUDGET`
+    (:func:`evaluation_bytes` of the grown evaluation): that is a cap too.
 
     Parameters
     ----------
@@ -364,19 +443,25 @@ def grow(acc: Accumulator, bad: list[dict], max_points: int, texel_cap: list[int
     groups = [lv.groups for lv in acc.levels]
     max_groups = max(2, max_points // groundtruth.GROUP_POINTS)
     hit = set()
+
+    def fits(L, t, g):  # level L at t texels of g groups keeps the evaluation within the memory budget
+        return evaluation_bytes(texels[:L] + [t] + texels[L + 1:], groups[:L] + [g] + groups[L + 1:],
+                                len(acc.shininess)) <= limits.MEMORY_BUDGET
     for fig in bad:
         n = len(fig["levels"])
         for lv, L in zip(fig["levels"], coarse):
             if lv["var"] / n ** 2 <= fig["target_var"] / n:
                 continue
             smp = samples[L]
-            can_t = texels[L] < min(smp.population, texel_cap[L])
-            can_j = groups[L] < max_groups and \
+            more_j = max(groups[L], min(max_groups, acc.levels[L].groups * 2))
+            more_t = max(texels[L], min(smp.population, texel_cap[L], 2 * smp.texels))
+            can_t = texels[L] < min(smp.population, texel_cap[L]) and fits(L, more_t, groups[L])
+            can_j = groups[L] < max_groups and fits(L, texels[L], more_j) and \
                 texels[L] * 2 * groups[L] * groundtruth.GROUP_POINTS * smp.footprint <= TRUTH_TERMS
             if lv["var_points"] >= lv["var_texels"] and can_j or (can_j and not can_t):
-                groups[L] = max(groups[L], min(max_groups, acc.levels[L].groups * 2))
+                groups[L] = more_j
             elif can_t:
-                texels[L] = max(texels[L], min(smp.population, texel_cap[L], 2 * smp.texels))
+                texels[L] = more_t
             else:
                 hit.add(L)
     return texels, groups, sorted(hit)
@@ -414,14 +499,13 @@ def converge(surface: Surface, shininess: list[float], opt, encodings: list[str]
         The levels that hit a cap in the last growth round.
     """
     w, h = surface.size
+    check_plan(surface, len(shininess), points=points, max_points=max_points, max_texels=max_texels,
+               footprint_budget=footprint_budget)
     acc = Accumulator(surface, shininess, opt, encodings, seed, progress)
-    texels = groundtruth.initial_texels(w, h, max_texels=max_texels, footprint_budget=footprint_budget)
+    texels, groups = initial_plan(w, h, points=points, max_points=max_points, max_texels=max_texels,
+                                  footprint_budget=footprint_budget)
     cap = [min(n * TEXEL_GROWTH, smp_pop) for n, smp_pop in
            zip(texels, (lw * lh for lw, lh in maths.level_sizes(w, h)))]
-    g0 = max(2, -(-points // groundtruth.GROUP_POINTS))
-    # levels of few texels get more groups, so that their ci95 rests on MIN_DOF degrees of freedom
-    groups = [max(g0, min(max(2, max_points // groundtruth.GROUP_POINTS), 1 + -(-MIN_DOF // n)))
-              for n in texels]
     acc.advance(texels, groups)
     figs = acc.all_figures()
     bad = unconverged(acc, figs, ci_target)

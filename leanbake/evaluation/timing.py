@@ -15,7 +15,7 @@ import numpy as np
 from leanbake.core import precision
 from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput
-from leanbake.evaluation import shading
+from leanbake.evaluation import limits, shading
 from leanbake.evaluation.techniques import Surface, Technique, technique_lobe
 from leanbake.options import BakeOptions
 
@@ -45,7 +45,37 @@ def median_iqr(times, repeats: int) -> dict:
             "repeats": repeats}
 
 
-SHADE_REPEATS = 7
+#: Peak bytes per timed (texel, half-vector) pair of :func:`shading_time`: the stored texels
+#: of every role, the half-vectors and the decode, lobe and log D temporaries.  Measured (peak
+#: RSS less the run's baseline at 2^22 pairs): 350 B; rounded up.
+SHADE_PIXEL_BYTES = 400
+#: Timed shading runs x pairs per run (``(repeats + 1) * pixels``) of one technique and
+#: encoding, at most: at about 0.5 us a pair here, some 30 s per technique and encoding, a few
+#: minutes for a report's 15-24 of them (the defaults: 8 x 2^18, 3% of it).
+SHADE_WORK = 1 << 26
+
+
+def check_shade_options(pixels: int, repeats: int) -> None:
+    """Refuse, before any work, timing options past :data:`SHADE_WORK` or the memory budget.
+
+    Parameters
+    ----------
+    pixels : int
+        (texel, half-vector) pairs per timed run (``--shade-pixels``).
+    repeats : int
+        Timed runs after the warm-up (``--repeats``).
+
+    Returns
+    -------
+    None
+        BadInput naming the option and the limit.
+    """
+    limits.check_memory(pixels * SHADE_PIXEL_BYTES, f"--shade-pixels {pixels}: timed (texel, half-vector) pairs",
+                        "lower --shade-pixels")
+    if (repeats + 1) * pixels > SHADE_WORK:
+        raise BadInput(f"--repeats {repeats} with --shade-pixels {pixels}: {repeats + 1} runs x {pixels} pairs "
+                       f"is more than the limit of {SHADE_WORK} timed pairs per technique and encoding; "
+                       "lower --repeats or --shade-pixels")
 
 
 #: Timed shaders sample textures baked from a crop of at most this many texels square.
