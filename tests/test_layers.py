@@ -336,3 +336,37 @@ def test_mix_of_two_images_writes_every_shader(tmp_path):
     assert {f.name for f in out.glob("*.leanbake.glsl")} == {"a.leanbake.glsl", "b.leanbake.glsl",
                                                               "a_b_mix.leanbake.glsl"}
     assert run_cli("check", out).returncode == 0
+
+
+def test_mix_weights_past_the_metric_bound_are_one_line(tmp_path, rng):
+    """Weights whose squares leave float64 once printed numpy warnings and a NaN that JSON
+    refused (a traceback), or exited 0 with ``nan%``: now one line, exit 1, nothing written."""
+    height_png(tmp_path / "a.png", rng.random((16, 16)))
+    height_png(tmp_path / "b.png", rng.random((16, 16)))
+    top = layers.MAX_METRIC_WEIGHT
+    for weights in ("1e200,1", "1e308,1e308", f"1,{-2 * top!r}"):
+        for args in (["-o", tmp_path / "o9"], ["--report"], ["--report", "--json"]):
+            p = run_cli("mix", tmp_path / "a.png", tmp_path / "b.png", *args, "--weights", weights, "-q")
+            assert p.returncode == 1, (weights, args, p.stdout, p.stderr)
+            assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
+            line = json.loads(p.stderr)["error"] if "--json" in args else p.stderr
+            assert "must be at most" in line and "nan" not in p.stdout, line
+    assert not (tmp_path / "o9").exists()
+
+
+@pytest.mark.parametrize("weights", ["top,top", "top,-top", "1e-300,1e-300", "0,0", "5e-324,1"])
+def test_mix_report_is_finite_at_the_weight_bound_and_for_tiny_weights(tmp_path, weights):
+    """At the largest allowed weights, on slopes at the clamp (the largest moments there are),
+    and at tiny or zero weights, every figure of the metric is a finite number: no warning, no NaN."""
+    top = repr(layers.MAX_METRIC_WEIGHT)
+    y, x = np.mgrid[0:16, 0:16]
+    height_png(tmp_path / "a.png", (x % 2).astype(float))           # slopes of 1 x 1000: clamped
+    height_png(tmp_path / "b.png", ((x + 2 * y) % 3) / 2.0)
+    p = run_cli("mix", tmp_path / "a.png", tmp_path / "b.png", "--report", "--json", "--height-scale", 1000,
+                "--max-clamped", 1, "--weights", weights.replace("top", top), "-q")
+    assert p.returncode == 0, p.stderr
+    assert "Warning" not in p.stderr and p.stderr == "", p.stderr
+    rep = json.loads(p.stdout)["approximation"]
+    figures = [rep["max_sigma_rel"], rep["max_peak_rel"]] + [lv[k] for lv in rep["levels"]
+                                                             for k in ("sigma_rel", "peak_rel")]
+    assert all(np.isfinite(figures)), figures

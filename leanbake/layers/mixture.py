@@ -121,8 +121,18 @@ def approximate_cross(lean_f: np.ndarray, lean_g: np.ndarray) -> np.ndarray:
     return maths.cross_moments(lean_f[..., 3:5], lean_g[..., 3:5])
 
 
+#: The largest |weight| the approximation-error metric takes.  Not :func:`max_combine_weight`:
+#: that keeps the weighted *slopes* inside float64, but the metric also squares them (the
+#: recombined M = t^2 Mf + ..., B B^T) and multiplies those squares (det S), so its largest
+#: intermediate is about ((|t| + |u|) MAX_SLOPE)^4.  At this bound that is at most 1/16 of
+#: float64's largest value: nothing overflows, and no ``inf - inf`` makes a NaN.  (No lower
+#: bound: tiny or zero weights underflow to the exact 0 error of S = I/s.)
+MAX_METRIC_WEIGHT = float(np.finfo(np.float64).max) ** 0.25 / (4.0 * maths.MAX_SLOPE)
+
+
 def check_metric(weights, shininess: float) -> None:
-    """BadInput unless the error metric's weights are finite and ``shininess`` is positive and finite.
+    """BadInput unless the error metric's weights are finite and at most :data:`MAX_METRIC_WEIGHT`
+    in magnitude, and ``shininess`` is positive and finite.
 
     Parameters
     ----------
@@ -137,6 +147,9 @@ def check_metric(weights, shininess: float) -> None:
     """
     if not all(np.isfinite(w) for w in weights):
         raise BadInput(f"weights {list(weights)} must be finite numbers")
+    if any(abs(w) > MAX_METRIC_WEIGHT for w in weights):
+        raise BadInput(f"weights {list(weights)}: each |weight| must be at most {MAX_METRIC_WEIGHT:.3g} for the "
+                       "approximation error, or its squared moments leave float64's range")
     precision.check_shininess_value(shininess)
 
 
@@ -152,7 +165,11 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
     * ``sigma_rel = ||S' - S||_2 / ||S||_2`` (spectral norms; dimensionless);
     * ``peak_rel = |sqrt(det S / det S') - 1|``, the relative error of the
       Beckmann lobe peak 1 / (2 pi sqrt(det S)), over texels where S' is
-      positive definite; ``not_pd_texels`` counts the others.
+      positive definite; ``not_pd_texels`` counts the others (and those whose
+      det S' is so near 0 that the ratio leaves float64).
+
+    Every figure is finite for weights within :data:`MAX_METRIC_WEIGHT`
+    (:func:`check_metric`).
 
     Each level reports the largest value over its texels; ``max_sigma_rel`` is
     the largest over all levels.  Inputs are float64 mip chains: (h, w, 8) LEAN
@@ -187,8 +204,10 @@ def approximation_error(levels_f: list[np.ndarray], levels_g: list[np.ndarray],
         rel = maths.spectral_norm2(approx - exact) / maths.spectral_norm2(s_exact)
         det_e = s_exact[..., 0] * s_exact[..., 2] - s_exact[..., 1] ** 2
         det_a = s_approx[..., 0] * s_approx[..., 2] - s_approx[..., 1] ** 2
-        pd = (det_a > 0) & (s_approx[..., 0] > 0)
-        peak = np.abs(np.sqrt(det_e[pd] / det_a[pd]) - 1.0)
+        with np.errstate(over="ignore"):  # a det_a near 0 (S' singular to rounding): counted as not PD
+            ratio = np.where((det_a > 0) & (s_approx[..., 0] > 0), det_e / np.where(det_a > 0, det_a, 1.0), np.inf)
+        pd = np.isfinite(ratio)
+        peak = np.abs(np.sqrt(ratio[pd]) - 1.0)
         h, w = lf.shape[:2]
         per_level.append({"level": k, "width": w, "height": h,
                           "sigma_rel": float(rel.max()),
