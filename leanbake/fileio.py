@@ -898,27 +898,38 @@ class LockBusy(LeanbakeError):
     exit_code = 75
 
 
+#: Walks of :func:`_make_dirs` when parents keep going while it makes them (each walk starts
+#: again from what exists); past this many, :func:`ensure_dir` has the last word.
+MAKE_DIRS_TRIES = 8
+
+
 def _make_dirs(path: Path) -> list[Path]:
     """Create ``path`` and its missing parents; returns the ones this call made, deepest first.
 
     The path is taken as named (a symlink in it is followed: the user chose it).  A
     directory another process makes meanwhile is not counted: only its maker removes it.
     """
-    missing = []
-    p = path
-    while not p.exists() and p != p.parent:
-        missing.append(p)
-        p = p.parent
     made = []
     try:
-        for d in reversed(missing):  # shallowest first
+        for _ in range(MAKE_DIRS_TRIES):
+            missing = []
+            p = path
+            while not p.exists() and p != p.parent:
+                missing.append(p)
+                p = p.parent
             try:
-                os.mkdir(d)
-            except FileExistsError:
-                continue
+                for d in reversed(missing):  # shallowest first
+                    try:
+                        os.mkdir(d)
+                    except FileExistsError:
+                        continue
+                    if d not in made:  # made again after it went
+                        made.insert(0, d)
+                break
+            except FileNotFoundError:
+                continue  # a parent went meanwhile (a failed writer removed what it made): walk again
             except OSError:
                 break  # ensure_dir fails the same way, with the one message for it
-            made.insert(0, d)
         ensure_dir(path)
     except BaseException:
         _remove_dirs(made)
@@ -968,13 +979,18 @@ def output_lock(outdir, *, wait: bool = True, on_wait=None):
     fd = None
     locked = ok = False
     try:
-        told = False
+        told, vanished = False, 0
         while True:
             # Made on every try, not once: the holder we waited for may have failed and
             # removed the directories it made; then they are ours to make (and to remove).
             created = sorted({*created, *_make_dirs(outdir)}, key=lambda p: len(p.parts), reverse=True)
             try:
                 fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except FileNotFoundError as e:
+                if vanished >= MAKE_DIRS_TRIES:
+                    raise OutputError(f"{lock}: cannot create the output lock: {e.strerror or e}") from None
+                vanished += 1  # a failed holder removed OUTDIR since it was made: make it again
+                continue
             except OSError as e:
                 raise OutputError(f"{lock}: cannot create the output lock: {e.strerror or e}") from None
             if not stat.S_ISREG(os.fstat(fd).st_mode):

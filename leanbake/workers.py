@@ -538,8 +538,11 @@ class WorkerPool:
         from multiprocessing import get_context, resource_tracker  # only pools need them: not imported by a bake
 
         ctx = get_context("spawn")
+        # Before the workers (see _ignored_by_children). Python's ensure_running unblocks
+        # SIGINT and SIGTERM itself, so the block cannot hold them there: a signal in that
+        # window reaches signals_held's recording handler, which keeps it until the block ends.
         with signals_held():
-            resource_tracker.ensure_running()  # before the workers: see _ignored_by_children
+            resource_tracker.ensure_running()
         with signals_held(), _ignored_by_children():
             try:
                 for _ in range(self.size):

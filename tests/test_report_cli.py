@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import OpenImageIO as oiio
+import pytest
 
 from conftest import height_png, run_cli
 
@@ -134,8 +135,12 @@ def test_options_past_the_memory_or_work_limits_are_refused_in_one_line_before_a
     assert not (tmp_path / "p.png").exists()
 
 
-def test_an_allocation_that_fails_is_one_line_not_a_traceback():
-    """A MemoryError anywhere in a command (numpy's names the size) is one line, exit 1."""
+@pytest.mark.parametrize("allocate, words", [(lambda: np.empty((1 << 30, 1 << 20)), "Unable to allocate"),
+                                             (lambda: (_ for _ in ()).throw(MemoryError()), "an allocation failed")],
+                         ids=["numpy-8-PiB", "bare-MemoryError"])
+def test_an_allocation_that_fails_is_one_line_not_a_traceback(allocate, words):
+    """A MemoryError anywhere in a command is one line, exit 1: numpy's names the size, Python's
+    own (a list or bytes too big) has no message and gets one."""
     import click
     from click.testing import CliRunner
 
@@ -145,12 +150,12 @@ def test_an_allocation_that_fails_is_one_line_not_a_traceback():
     @json_option
     @user_errors
     def huge(as_json):
-        np.empty((1 << 30, 1 << 20))  # 8 PiB
+        allocate()
 
     for args in ([], ["--json"]):
         res = CliRunner().invoke(huge, args)
         assert res.exit_code == 1 and "Traceback" not in res.output, res.output
-        assert "out of memory: Unable to allocate" in res.output, res.output
+        assert f"out of memory: {words}" in res.output, res.output
 
 
 def test_sample_growth_stops_at_the_memory_budget(monkeypatch, rng):

@@ -570,6 +570,36 @@ def test_second_writer_waits_for_the_lock_or_refuses_with_no_wait(tmp_path):
     assert (out / fileio.LOCK_NAME).is_file() and cli("check", out).returncode == 0
 
 
+def test_a_directory_that_goes_while_the_lock_is_taken_is_made_again_and_counted(tmp_path, monkeypatch):
+    """Two moments of a failed holder removing what it made, played in one process: the new
+    parent goes just before OUTDIR's ``mkdir``, then OUTDIR goes just before the lock file's
+    ``open``. The writer makes both again, takes the lock, and when its own block fails it
+    removes them, as it made them."""
+    top, out = tmp_path / "p", tmp_path / "p" / "out"
+    real_mkdir, real_open = os.mkdir, os.open
+    gone = []
+
+    def mkdir(path, *args, **kwargs):
+        if Path(path) == out and "parent" not in gone:
+            gone.append("parent")
+            shutil.rmtree(top)
+        return real_mkdir(path, *args, **kwargs)
+
+    def open_(path, flags, *args, **kwargs):
+        if str(path) == str(out / fileio.LOCK_NAME) and "outdir" not in gone:
+            gone.append("outdir")
+            shutil.rmtree(top)
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    monkeypatch.setattr(os, "open", open_)
+    with pytest.raises(RuntimeError):
+        with fileio.output_lock(out):
+            assert (out / fileio.LOCK_NAME).is_file()
+            raise RuntimeError("the run fails")
+    assert gone == ["parent", "outdir"] and not top.exists()
+
+
 def test_a_waiting_writer_makes_again_the_directory_a_failed_holder_removed(tmp_path):
     """The holder a writer waits for fails and removes the OUTDIR it made (and its new parents):
     the waiting `build` and `bake` make them again and succeed; a waiting writer that then fails
@@ -1168,22 +1198,32 @@ def test_a_usage_error_found_by_a_command_is_one_line_exit_2_in_json_with_json(t
     assert not (tmp_path / "out").exists()
 
 
-def test_an_interrupted_json_bake_says_so_in_json(tmp_path, held):
+def _stdout_closed() -> None:
+    """In a child before exec: as from a terminal, then descriptor 1 closed (``>&-``)."""
+    as_from_a_terminal()
+    os.close(1)
+
+
+@pytest.mark.parametrize("stdout", ["open", "closed"])
+def test_an_interrupted_json_bake_says_so_in_json(tmp_path, held, stdout):
     """``--json`` and SIGTERM while textures are staged: stderr's one line is JSON, stdout the
-    ``{"ok": false, "error": "interrupted"}`` result, exit 130, no temporary file."""
+    ``{"ok": false, "error": ...}`` result with the same message, exit 130, no temporary file."""
     env, pids = held
     src = small_height(tmp_path)
     out = tmp_path / "out"
-    proc = start_bake(src, out, env, "--json")
+    proc = start_bake(src, out, env, "--json", **({"preexec_fn": _stdout_closed} if stdout == "closed" else {}))
     try:
         wait_for(lambda: len(list(pids.iterdir())) >= 1 and len(temps(out)) >= 2, "the bake to stage textures")
         os.kill(proc.pid, signal.SIGTERM)
-        stdout, err = finish(proc, timeout=30)
+        result, err = finish(proc, timeout=30)
     finally:
         kill_group(proc)
     assert proc.returncode == 130, err
     assert err.splitlines() == [json.dumps({"error": "interrupted; earlier outputs are untouched"})]
-    assert json.loads(stdout) == {"ok": False, "error": "interrupted"}
+    if stdout == "open":
+        assert json.loads(result) == {"ok": False, "error": "interrupted; earlier outputs are untouched"}
+    else:  # the line is all there is: a closed stdout costs the result, not the line
+        assert result == ""
     assert temps(out) == []
 
 

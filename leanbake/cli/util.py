@@ -119,12 +119,15 @@ def _interrupted(as_json: bool):
     """Exit 130 after an interrupt: one line, and no later signal can change the exit."""
     for sig in INTERRUPT_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    with contextlib.suppress(OSError, ValueError):  # a terminal that hung up (SIGHUP) cannot be written
-        if as_json:
-            emit_json({"ok": False, "error": "interrupted"})
+    # the line first, each stream on its own: a terminal that hung up (SIGHUP) or a closed
+    # stdout cannot be written, and must not cost the other stream its line
+    with contextlib.suppress(OSError, ValueError):
         click.echo(json.dumps({"error": INTERRUPTED}) if as_json else f"leanbake: {INTERRUPTED}", err=True)
-        sys.stdout.flush()
         sys.stderr.flush()
+    if as_json:
+        with contextlib.suppress(OSError, ValueError):
+            emit_json({"ok": False, "error": INTERRUPTED})
+            sys.stdout.flush()
     os._exit(130)  # not sys.exit: interpreter shutdown must not wait on anything
 
 
@@ -173,7 +176,7 @@ def user_errors(fn=None, *, code: int = 1, internal: bool = False):
             where = f"{e.filename}: " if getattr(e, "filename", None) else ""
             fail(f"{where}{e.strerror or e}", as_json, code)
         except MemoryError as e:  # an allocation past the machine's memory (numpy names its size)
-            fail(f"out of memory: {e or 'an allocation failed'}", as_json, code)
+            fail(f"out of memory: {str(e) or 'an allocation failed'}", as_json, code)
         except click.UsageError as e:  # one line, exit 2; in JSON with --json
             usage_fail(e, as_json)
         except (click.exceptions.Exit, click.ClickException):

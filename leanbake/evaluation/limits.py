@@ -24,8 +24,8 @@ def check_memory(need: int, what: str, hint: str) -> None:
     need : int
         Estimated peak bytes of what the options ask for.
     what : str
-        The options and what they ask for, e.g. ``--points 10000000: 597 texels x 10000008
-        half-vectors x 2 shininess``.
+        The options and what they ask for (the message's start, before "need about"), e.g.
+        ``--shade-pixels 100000000: timed (texel, half-vector) pairs``.
     hint : str
         Which options to lower.
 
