@@ -440,16 +440,8 @@ def texture_files(path, doc: dict, container: str, layers: list[dict] | None) ->
 
 def bake_files(path, doc: dict, layers: list[dict] | None) -> list[Path]:
     """Every file of the bake ``doc`` describes, in every container: what a shader written for
-    it must not replace (``leanbake shader -o``).
-
-    Parameters
-    ----------
-    path : str or Path
-        The manifest file.
-    doc : dict
-        Its contents.
-    layers : list of dict or None
-        A mixture's layer manifests.
+    it must not replace (``leanbake shader -o``).  Parameters as :func:`texture_files`, without
+    ``container``.
 
     Returns
     -------
