@@ -861,6 +861,26 @@ def test_an_output_name_that_is_not_utf8_is_one_line(tmp_path):
     assert png.read_bytes().startswith(b"\x89PNG") and temps(tmp_path) == []
 
 
+def test_a_mixture_builds_into_an_output_directory_that_is_not_utf8(tmp_path):
+    """A scene with a mixture, built for a DDS target into ``out\\xff``: the mixture job reads its
+    layers' sources through their manifests there (``out\\xff/godot/../a.png``), a name
+    OpenImageIO cannot take, by the same file's resolved name. The build succeeds and checks
+    clean; the plain bake of each layer is byte-identical to one in a UTF-8 directory."""
+    rng = np.random.default_rng(8)
+    for n in ("a", "b"):
+        height_png(tmp_path / f"{n}.png", rng.random((16, 16)))
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[scene]\nname = "s"\ntargets = ["godot"]\n[materials.w]\nruntime_weights = true\n'
+                     'layers = [{ source = "a.png", height_scale = 4 }, { source = "b.png", height_scale = 2 }]\n')
+    out, plain = tmp_path / f"out{NOT_UTF8}", tmp_path / "plain"
+    for d in (out, plain):
+        p = run("build", scene, "-o", d, "-q")
+        assert p.returncode == 0 and not p.stderr, p.stderr
+    assert run("check", out, "--scene", scene).returncode == 0
+    assert {f for f in snapshot(out) if f.endswith(".mix.dds")} == {"godot/w.mix.dds"}
+    assert snapshot(out)["godot/w_a.lean1.dds"] == snapshot(plain)["godot/w_a.lean1.dds"]
+
+
 # --------------------------------------------------------------------------
 # Atomic, confined outputs; scene rules
 # --------------------------------------------------------------------------

@@ -36,21 +36,26 @@ def oiio_path(path, error: type[Exception] = BadInput) -> str:
     Returns
     -------
     str
-        ``str(path)``, unchanged.
+        ``str(path)``, unchanged; or, when that is not UTF-8, the same file's resolved name
+        (``os.path.realpath``, as the kernel resolves ``..`` and symlinks) if that one is: a
+        source named through a directory whose name is not UTF-8 (``OUT\\xff/exr/../../a.png``,
+        a mixture's layer read from its manifest) is opened like any other.
 
     Raises
     ------
     error
         ``PATH: file name is not valid UTF-8; OpenImageIO cannot open it``, the
-        name's undecodable bytes shown as ``\\xNN``.
+        name's undecodable bytes shown as ``\\xNN``, when neither name is UTF-8.
     """
     text = str(path)
-    try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        shown = os.fsencode(text).decode("utf-8", "backslashreplace")
-        raise error(f"{shown}: file name is not valid UTF-8; OpenImageIO cannot open it") from None
-    return text
+    for name in (text, os.path.realpath(text)):
+        try:
+            name.encode("utf-8")
+            return name
+        except UnicodeEncodeError:
+            continue
+    shown = os.fsencode(text).decode("utf-8", "backslashreplace")
+    raise error(f"{shown}: file name is not valid UTF-8; OpenImageIO cannot open it")
 
 
 def oiio_error(obj=None, default: str = "unknown error") -> str:
