@@ -718,11 +718,28 @@ class OutputSet:
             with contextlib.suppress(OSError, ValueError):
                 self._inputs.setdefault(os.path.realpath(p), Path(p))
 
-    def _check_target(self, target: Path, where: str) -> None:
+    def check_target(self, target) -> None:
+        """Refuse ``target`` now, as :meth:`stage` will, before the work that makes it: OutputError
+        when it names one of :meth:`read_only`'s files or an output staged here.  Nothing is
+        created or recorded (its directory may not exist yet).
+
+        Parameters
+        ----------
+        target : str or Path
+            The final path.
+
+        Returns
+        -------
+        None
+        """
+        target = Path(target)
+        self._check_target(target, str(target.parent), record=False)
+
+    def _check_target(self, target: Path, where: str, record: bool = True) -> None:
         """OutputError when ``target`` is already staged here or names one of :meth:`read_only`'s files.
 
         ``where``: the directory it is created through.  The target's own name is not followed:
-        a symlink there is replaced, so it counts as itself.
+        a symlink there is replaced, so it counts as itself.  ``record``: count it as staged.
         """
         real = os.path.join(os.path.realpath(where), target.name)
         if real in self._names:
@@ -731,7 +748,8 @@ class OutputSet:
             named = self._inputs[real]
             what = "is" if str(named) == str(target) else f"is {named},"
             raise OutputError(f"{target}: {what} an input of this run; an input is never overwritten")
-        self._names.add(real)
+        if record:
+            self._names.add(real)
 
     def _directory(self, parent: Path) -> str:
         """The path to create ``parent``'s files through: ``parent``, or with ``root`` its descriptor's name."""

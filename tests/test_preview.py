@@ -76,6 +76,22 @@ def test_preview_never_replaces_its_input_or_precision_map(tmp_path):
         assert target.read_bytes() == before
 
 
+def test_preview_refuses_its_input_as_output_before_rendering(tmp_path, monkeypatch):
+    """The refusal comes before the render (a 4096-pixel panel would take minutes first)."""
+    from leanbake.errors import OutputError
+    from leanbake.evaluation import techniques
+
+    src = _waves(tmp_path / "in.png")
+
+    def render(*args, **kwargs):
+        raise AssertionError("rendered before the output was checked")
+
+    monkeypatch.setattr(preview, "render", render)
+    surface = techniques.Surface("in", np.zeros((8, 8, 2)))
+    with pytest.raises(OutputError, match="is an input of this run"):
+        preview.preview(surface, 100.0, BakeOptions(), src, width=16, height=16, supersample=1, source=src)
+
+
 def test_preview_rejects_non_png(tmp_path):
     src = _waves(tmp_path / "w.png")
     p = run_cli("preview", src, "-o", tmp_path / "x.jpg", "-q")

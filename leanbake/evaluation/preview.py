@@ -645,6 +645,9 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
     if not str(path).lower().endswith(".png"):
         raise BadInput(f"{path}: the preview is written as PNG; give a .png file name")
     check_size(width, height, supersample)
+    out = OutputSet()
+    out.read_only(*(p for p in (source, precision_map) if p is not None))
+    out.check_target(path)  # an input named as the output: refused before the render, not after it
     smax = None if precision_map is None else read_precision_map(precision_map, surface.size)
     if gpu:
         from leanbake.evaluation import preview_gpu
@@ -655,8 +658,7 @@ def preview(surface: techniques.Surface, s: float, options, path, *, width: int 
         images["flagged"] = flagged_pixels(smax, s, width, height)
     figures = panel_errors(images, [k for k, _ in PANELS[:3]])
     rgb = compose(images)
-    with OutputSet() as out:   # everything is computed: only the write itself can fail now
-        out.read_only(*(p for p in (source, precision_map) if p is not None))
+    with out:   # everything is computed: only the write itself can fail now
         write_png(out, path, rgb)
     errs = {k: f["value"] for k, f in figures.items()}
     unresolved = [k for k, f in figures.items() if f["value"] is None]
