@@ -73,6 +73,11 @@ def initial_plan(width: int, height: int, *, points: int, max_points: int, max_t
     return texels, groups
 
 
+def pairs_of(texels: list[int], groups: list[int]) -> int:
+    """(texel, half-vector) pairs of a sample of ``texels[L]`` texels of ``groups[L]`` groups per level."""
+    return groundtruth.GROUP_POINTS * sum(t * g for t, g in zip(texels, groups))
+
+
 def evaluation_bytes(texels: list[int], groups: list[int], shininess: int) -> int:
     """Estimated peak bytes of an evaluation that has ``texels[L]`` texels of ``groups[L]`` groups.
 
@@ -88,7 +93,7 @@ def evaluation_bytes(texels: list[int], groups: list[int], shininess: int) -> in
     int
         :data:`POINT_BYTES` per (texel, half-vector, shininess).
     """
-    return POINT_BYTES * shininess * groundtruth.GROUP_POINTS * sum(t * g for t, g in zip(texels, groups))
+    return POINT_BYTES * shininess * pairs_of(texels, groups)
 
 
 def check_plan(surface: Surface, shininess: int, *, points: int, max_points: int, max_texels: int,
@@ -112,7 +117,7 @@ def check_plan(surface: Surface, shininess: int, *, points: int, max_points: int
     w, h = surface.size
     texels, groups = initial_plan(w, h, points=points, max_points=max_points, max_texels=max_texels,
                                   footprint_budget=footprint_budget)
-    pairs = groundtruth.GROUP_POINTS * sum(t * g for t, g in zip(texels, groups))
+    pairs = pairs_of(texels, groups)
     limits.check_memory(evaluation_bytes(texels, groups, shininess),
                         f"--points {points} (--max-texels {max_texels}, --footprint-budget {footprint_budget}) "
                         f"on {surface.name} ({w}x{h}): {pairs} (texel, half-vector) pairs x {shininess} "
