@@ -198,3 +198,21 @@ def test_preview_to_a_file_name_that_is_not_utf8(tmp_path):
     assert p.returncode == 0, p.stderr
     assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
     assert [q.name for q in tmp_path.iterdir() if q.name.startswith(".")] == []
+
+
+def test_png_encoder_reads_back_exactly_through_openimageio(tmp_path):
+    """The preview's own PNG encoder, read by an independent reader (OpenImageIO's libpng):
+    every pixel of an odd-sized random image, 8-bit RGB, marked sRGB."""
+    from leanbake.formats import png
+
+    pixels = np.random.default_rng(11).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    path = tmp_path / "t.png"
+    path.write_bytes(png.encode_rgb8(pixels))
+    inp = oiio.ImageInput.open(str(path))
+    assert inp is not None, oiio.geterror()
+    spec = inp.spec()
+    assert (spec.width, spec.height, spec.nchannels, spec.format) == (7, 5, 3, oiio.UINT8)
+    back = inp.read_image(format=oiio.UINT8)
+    inp.close()
+    assert np.array_equal(back, pixels)
+    assert "srgb" in str(spec.getattribute("oiio:ColorSpace")).lower()

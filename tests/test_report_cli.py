@@ -158,6 +158,33 @@ def test_an_allocation_that_fails_is_one_line_not_a_traceback(allocate, words):
         assert f"out of memory: {words}" in res.output, res.output
 
 
+def test_report_outputs_are_staged_never_written_through_a_fifo_or_a_symlink(tmp_path):
+    """``report -o DIR``: a FIFO where report.csv goes is refused in one line (it used to block
+    forever), the other files as they were; a symlink where report.md goes is replaced, and the
+    file it pointed to, outside DIR, keeps its bytes."""
+    import os
+
+    src = height_png(tmp_path / "a.png", np.random.default_rng(4).random((16, 16)))
+    fast = [*FAST, "--gpu-timing", "off", "-q"]
+    fifo_dir, link_dir = tmp_path / "fifo", tmp_path / "link"
+    for d in (fifo_dir, link_dir):
+        d.mkdir()
+    (fifo_dir / "report.json").write_text("earlier\n")
+    os.mkfifo(fifo_dir / "report.csv")
+    p = run_cli("report", src, "-o", fifo_dir, *fast)
+    assert p.returncode == 1 and p.stderr.splitlines()[-1] == (
+        f"leanbake: error: {fifo_dir / 'report.csv'}: is a FIFO (named pipe), not a regular file; not replaced")
+    assert sorted(os.listdir(fifo_dir)) == ["report.csv", "report.json"]
+    assert (fifo_dir / "report.json").read_text() == "earlier\n"
+    victim = tmp_path / "victim.md"
+    victim.write_text("keep me\n")
+    (link_dir / "report.md").symlink_to(victim)
+    p = run_cli("report", src, "-o", link_dir, *fast)
+    assert p.returncode == 0, p.stderr
+    assert victim.read_text() == "keep me\n"
+    assert not (link_dir / "report.md").is_symlink() and (link_dir / "report.md").read_text().startswith("#")
+
+
 def test_sample_growth_stops_at_the_memory_budget(monkeypatch, rng):
     """Growth rounds count the memory budget as a cap: the sample never outgrows it."""
     from leanbake.evaluation import limits, sampling, techniques

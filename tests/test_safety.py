@@ -284,6 +284,20 @@ def test_disk_already_full_names_the_cause_and_the_output(tmp_path, small_disk):
     assert temps(out) == []
 
 
+def test_a_preview_that_does_not_fit_on_the_disk_fails_and_keeps_the_earlier_one(tmp_path, small_disk):
+    """A preview PNG written onto a full disk (OpenImageIO's PNG writer fails only when it is
+    closed): one line naming the PNG, exit 1, the earlier preview byte-identical, no temporary
+    file. It used to say "wrote" and leave a 0-byte PNG."""
+    src = height_png(tmp_path / "src.png", np.random.default_rng(9).random((64, 64)))
+    png = small_disk / "p.png"
+    args = ("preview", src, "-o", png, "-q", "--width", "256", "--height", "256", "--supersample", "1")
+    assert run(*args[:-6], "--width", "16", "--height", "16", "--supersample", "1").returncode == 0
+    before = png.read_bytes()
+    fill(small_disk)
+    assert_one_line(run(*args), 1, f"{png}: cannot write", "space")
+    assert png.read_bytes() == before and temps(small_disk) == []
+
+
 def test_raw_exr_writer_on_a_full_disk_raises_the_write_error(small_disk):
     """The uncompressed EXR stream writer, opened where its header cannot be written, raises the
     write's own error and closes its file."""
@@ -843,7 +857,7 @@ def test_an_output_name_that_is_not_utf8_is_one_line(tmp_path):
     """An output directory that is not UTF-8: the uncompressed bake writes it; ``check`` and
     ``info`` then report each EXR in one line (check: exit 1, never 3), and a compressed bake
     (written through OpenImageIO) is refused in one line, leaving nothing; a preview PNG (written
-    through its staged file's descriptor) is written."""
+    by leanbake itself) is written."""
     src = height_png(tmp_path / "h.png", np.random.default_rng(6).random((16, 16)))
     out = tmp_path / f"out{NOT_UTF8}"
     assert run("bake", src, "-o", out, "-q").returncode == 0

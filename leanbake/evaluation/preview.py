@@ -28,10 +28,8 @@ white) and a 1/2.2 display gamma.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
-import OpenImageIO as oiio
 
 from leanbake.evaluation import limits, techniques
 from leanbake.evaluation import shading
@@ -39,7 +37,7 @@ from leanbake.core.encoding import ENCODINGS, encode_levels
 from leanbake.errors import BadInput, OutputError
 from leanbake import fileio
 from leanbake.fileio import OutputSet
-from leanbake.formats.oiio_text import oiio_error
+from leanbake.formats import png
 
 CAMERA_HEIGHT = 1.0
 PITCH_DEG = 20.0
@@ -562,10 +560,11 @@ def compose(images: dict[str, np.ndarray], labels: bool = True) -> np.ndarray:
 
 
 def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
-    """Stage (H, W, 3) values in [0, 1] as an 8-bit PNG ``path`` in ``outputs`` (OpenImageIO).
+    """Stage (H, W, 3) values in [0, 1] as an 8-bit sRGB PNG ``path`` in ``outputs``.
 
-    OpenImageIO is given the staged file's descriptor name (:func:`leanbake.fileio.fd_name`), not its
-    path, so a file name that is not UTF-8 is written like any other.
+    The PNG is encoded in memory (:func:`leanbake.formats.png.encode_rgb8`) and written to the
+    staged file by this process, so a failed write (a full disk) is an error here. OpenImageIO's
+    PNG writer did not report one: it said the file was written and left it empty.
 
     Parameters
     ----------
@@ -582,21 +581,11 @@ def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
         OutputError on a failed write.
     """
     data = np.ascontiguousarray(np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
-    h, w = data.shape[:2]
-    fd = os.open(outputs.stage(path), os.O_WRONLY)
     try:
-        out = oiio.ImageOutput.create("png")
-        if out is None:
-            raise OutputError(f"{path}: cannot create an image writer: {oiio_error()}")
-        spec = oiio.ImageSpec(w, h, 3, oiio.UINT8)
-        spec.attribute("oiio:ColorSpace", "sRGB")
-        if not out.open(fileio.fd_name(fd), spec) or not out.write_image(data):
-            err = oiio_error(out)
-            out.close()
-            raise OutputError(f"{path}: cannot write: {err}")
-        out.close()
-    finally:
-        os.close(fd)
+        with open(outputs.stage(path), "wb") as f:
+            f.write(png.encode_rgb8(data))
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
 
 
 def preview(surface: techniques.Surface, s: float, options, path, *, width: int = 320, height: int = 200,

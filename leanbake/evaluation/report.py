@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import __version__
-from leanbake.errors import BadInput
+from leanbake.errors import BadInput, OutputError
+from leanbake.fileio import OutputSet
 from leanbake.evaluation import (confidence, costs, evaluate, gputime, precision_check, sampling, techniques,
                                  timing)
 from leanbake.evaluation.evaluate import REPORT_FORMATS
@@ -454,16 +455,18 @@ def cost_axes(doc: dict) -> list[tuple]:
                                f"GPU ms / megapixel on {device} (median, GL timer queries)")]
 
 
-def write_plots(doc: dict, outdir) -> list[str]:
+def write_plots(doc: dict, outdir, out: OutputSet) -> list[str]:
     """error_vs_cost.png (one row per surface and shininess, one column per cost kind of
-    :func:`cost_axes`: GPU time too when timed) and error_vs_level.png in ``outdir``.
+    :func:`cost_axes`: GPU time too when timed) and error_vs_level.png in ``outdir``, staged in ``out``.
 
     Parameters
     ----------
     doc : dict
         A :func:`run` document.
     outdir : str or Path
-        An existing directory.
+        The directory.
+    out : OutputSet
+        Where the PNGs are staged; they replace earlier ones when it commits.
 
     Returns
     -------
@@ -511,7 +514,7 @@ def write_plots(doc: dict, outdir) -> list[str]:
                title_fontsize=8)
     fig.tight_layout(rect=(0, 0.09, 1, 1))
     p = Path(outdir) / "error_vs_cost.png"
-    fig.savefig(p, dpi=100)
+    _write_staged(out, p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
     plt.close(fig)
     paths.append(str(p))
 
@@ -538,14 +541,26 @@ def write_plots(doc: dict, outdir) -> list[str]:
         ax.axis("off")
     fig.tight_layout()
     p = Path(outdir) / "error_vs_level.png"
-    fig.savefig(p, dpi=110)
+    _write_staged(out, p, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     paths.append(str(p))
     return paths
 
 
+def _write_staged(out: OutputSet, target: Path, write) -> None:
+    """Stage ``target`` in ``out`` and ``write(temporary path)`` its bytes; a failed write names ``target``."""
+    tmp = out.stage(target)
+    try:
+        write(tmp)
+    except OSError as e:
+        raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
+
+
 def write_outputs(doc: dict, outdir) -> list[str]:
-    """report.json, report.csv, report.md and the two plots in ``outdir``.
+    """report.json, report.csv, report.md and the two plots in ``outdir``, staged and renamed
+    together (:class:`leanbake.fileio.OutputSet`): a failure or an interrupt leaves the earlier
+    ones as they were, and a target that is a FIFO, a directory or a symlink is never written
+    through.
 
     Parameters
     ----------
@@ -560,9 +575,9 @@ def write_outputs(doc: dict, outdir) -> list[str]:
         The paths written.
     """
     outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    (outdir / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    write_csv(doc, outdir / "report.csv")
-    (outdir / "report.md").write_text(markdown(doc), encoding="utf-8")
-    return [str(outdir / "report.json"), str(outdir / "report.csv"), str(outdir / "report.md"),
-            *write_plots(doc, outdir)]
+    with OutputSet() as out:
+        out.write_text(outdir / "report.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
+        _write_staged(out, outdir / "report.csv", lambda tmp: write_csv(doc, tmp))
+        out.write_text(outdir / "report.md", markdown(doc))
+        plots = write_plots(doc, outdir, out)
+    return [str(outdir / "report.json"), str(outdir / "report.csv"), str(outdir / "report.md"), *plots]
