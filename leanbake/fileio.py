@@ -838,10 +838,49 @@ class OutputSet:
         -------
         None
         """
-        tmp = self.stage(target)
-        try:
+        def write(tmp):
             with open(tmp, "w", encoding="utf-8", newline="\n") as f:
                 f.write(text)
+        self.write_with(target, write)
+
+    def write_bytes(self, target, data: bytes) -> None:
+        """Stage ``data`` as ``target``; a failed write names ``target`` and the cause.
+
+        Parameters
+        ----------
+        target : str or Path
+            The final path.
+        data : bytes
+            The file's bytes.
+
+        Returns
+        -------
+        None
+        """
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                f.write(data)
+        self.write_with(target, write)
+
+    def write_with(self, target, write) -> None:
+        """Stage ``target`` and let ``write(temporary path)`` fill it (a writer that takes a file
+        name: csv, matplotlib); a failed write names ``target`` and the cause.
+
+        Parameters
+        ----------
+        target : str or Path
+            The final path.
+        write : callable(str)
+            Writes the file's bytes to the path it is given.
+
+        Returns
+        -------
+        None
+            OutputError on an OSError from ``write``.
+        """
+        tmp = self.stage(target)
+        try:
+            write(tmp)
         except OSError as e:
             raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
 

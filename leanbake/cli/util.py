@@ -236,7 +236,7 @@ def error_line(message: str, as_json: bool = False) -> str:
     Parameters
     ----------
     message : str
-        Whitespace is collapsed to one line.
+        One line (:func:`fail` collapses its whitespace).
     as_json : bool
         A JSON object, as every stderr line of a ``--json`` run is.
 
@@ -244,7 +244,6 @@ def error_line(message: str, as_json: bool = False) -> str:
     -------
     str
     """
-    message = " ".join(message.split())  # always one line
     return json.dumps({"error": message}) if as_json else f"leanbake: error: {message}"
 
 
@@ -267,7 +266,7 @@ def fail(message: str, as_json: bool = False, code: int = 1, *, json_result: boo
     NoReturn
         Raises SystemExit.
     """
-    message = " ".join(message.split())
+    message = " ".join(message.split())  # always one line
     # the line first: stdout may be the stream that failed; a stream that cannot take its
     # line (a closed pipe) does not change the exit status
     with contextlib.suppress(OSError):

@@ -34,7 +34,7 @@ import numpy as np
 from leanbake.evaluation import limits, techniques
 from leanbake.evaluation import shading
 from leanbake.core.encoding import ENCODINGS, encode_levels
-from leanbake.errors import BadInput, OutputError
+from leanbake.errors import BadInput
 from leanbake import fileio
 from leanbake.fileio import OutputSet
 from leanbake.formats import png
@@ -581,11 +581,7 @@ def write_png(outputs: OutputSet, path, rgb: np.ndarray) -> None:
         OutputError on a failed write.
     """
     data = np.ascontiguousarray(np.rint(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
-    try:
-        with open(outputs.stage(path), "wb") as f:
-            f.write(png.encode_rgb8(data))
-    except OSError as e:
-        raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
+    outputs.write_bytes(path, png.encode_rgb8(data))
 
 
 def preview(surface: techniques.Surface, s: float, options, path, *, width: int = 320, height: int = 200,

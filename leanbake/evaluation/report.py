@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from leanbake import __version__
-from leanbake.errors import BadInput, OutputError
+from leanbake.errors import BadInput
 from leanbake.fileio import OutputSet
 from leanbake.evaluation import (confidence, costs, evaluate, gputime, precision_check, sampling, techniques,
                                  timing)
@@ -514,7 +514,7 @@ def write_plots(doc: dict, outdir, out: OutputSet) -> list[str]:
                title_fontsize=8)
     fig.tight_layout(rect=(0, 0.09, 1, 1))
     p = Path(outdir) / "error_vs_cost.png"
-    _write_staged(out, p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+    out.write_with(p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
     plt.close(fig)
     paths.append(str(p))
 
@@ -541,19 +541,10 @@ def write_plots(doc: dict, outdir, out: OutputSet) -> list[str]:
         ax.axis("off")
     fig.tight_layout()
     p = Path(outdir) / "error_vs_level.png"
-    _write_staged(out, p, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    out.write_with(p, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     paths.append(str(p))
     return paths
-
-
-def _write_staged(out: OutputSet, target: Path, write) -> None:
-    """Stage ``target`` in ``out`` and ``write(temporary path)`` its bytes; a failed write names ``target``."""
-    tmp = out.stage(target)
-    try:
-        write(tmp)
-    except OSError as e:
-        raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
 
 
 def write_outputs(doc: dict, outdir) -> list[str]:
@@ -577,7 +568,7 @@ def write_outputs(doc: dict, outdir) -> list[str]:
     outdir = Path(outdir)
     with OutputSet() as out:
         out.write_text(outdir / "report.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
-        _write_staged(out, outdir / "report.csv", lambda tmp: write_csv(doc, tmp))
+        out.write_with(outdir / "report.csv", lambda tmp: write_csv(doc, tmp))
         out.write_text(outdir / "report.md", markdown(doc))
         plots = write_plots(doc, outdir, out)
     return [str(outdir / "report.json"), str(outdir / "report.csv"), str(outdir / "report.md"), *plots]

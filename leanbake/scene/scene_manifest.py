@@ -48,7 +48,7 @@ def read_scene_manifest(outdir) -> dict:
         read, as no output manifest there is), missing, not a regular file, too large or too
         deeply nested (see :func:`leanbake.formats.manifest.read_json`), not JSON or not valid.
     """
-    path = paths.confine(outdir, SCENE_MANIFEST, root=outdir)
+    path = paths.confine(outdir, SCENE_MANIFEST)
     doc = manifest.read_json(path, "scene manifest")
     error = manifest.schema_error(doc, SCENE_SCHEMA)
     if error:
