@@ -48,14 +48,22 @@ def oiio_path(path, error: type[Exception] = BadInput) -> str:
         name's undecodable bytes shown as ``\\xNN``, when neither name is UTF-8.
     """
     text = str(path)
-    for name in (text, os.path.realpath(text)):
-        try:
-            name.encode("utf-8")
-            return name
-        except UnicodeEncodeError:
-            continue
+    if _utf8(text):
+        return text
+    real = os.path.realpath(text)  # only here: the common name costs no lookups
+    if _utf8(real):
+        return real
     shown = os.fsencode(text).decode("utf-8", "backslashreplace")
     raise error(f"{shown}: file name is not valid UTF-8; OpenImageIO cannot open it")
+
+
+def _utf8(name: str) -> bool:
+    """Whether ``name`` (a ``str`` path, surrogate-escaped where its bytes are not UTF-8) is UTF-8."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def oiio_error(obj=None, default: str = "unknown error") -> str:
